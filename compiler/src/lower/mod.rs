@@ -3,5 +3,6 @@
 pub mod activation;
 pub mod builder;
 pub mod conv;
+pub mod layout;
 pub mod linear;
 pub mod poly;

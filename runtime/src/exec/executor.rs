@@ -10,7 +10,7 @@
 use std::collections::{BTreeMap, HashMap};
 use std::time::Instant;
 
-use fhec_ir::plan::{ConstData, CtId, CtOp, Instr, Plan, PtId};
+use fhec_ir::plan::{CtId, CtOp, Instr, Plan, PtId};
 use indicatif::ProgressBar;
 use num_complex::Complex64;
 use rayon::prelude::*;
@@ -213,12 +213,13 @@ impl<'p> PlanExecutor<'p> {
                 Complex64::new(v.re, v.im)
             })
             .collect();
-        match &constant.data {
-            ConstData::Real(_) => {
-                let re: Vec<f64> = values.iter().map(|v| v.re).collect();
-                self.encoder.encode_real(&re, slots, level, scale)
-            }
-            ConstData::Complex { .. } => self.encoder.encode_complex(&values, slots, level, scale),
+        // Any constant kind the plan format adds is read through `at`/`is_real`, so the executor
+        // needs no change when the compiler gets a more compact representation.
+        if constant.data.is_real() {
+            let re: Vec<f64> = values.iter().map(|v| v.re).collect();
+            self.encoder.encode_real(&re, slots, level, scale)
+        } else {
+            self.encoder.encode_complex(&values, slots, level, scale)
         }
     }
 
