@@ -20,7 +20,8 @@ use rayon::prelude::*;
 use crate::ckks::encoder::reduce_f64_integer;
 use crate::ckks::keys::{EvaluationKeys, SwitchingKey};
 use crate::ckks::keyswitch::{
-    decompose, key_inner_product, lift_by_p, mod_down_rescale, switch_key, Decomposition,
+    check_key_level, decompose, key_inner_product, lift_by_p, mod_down_rescale, switch_key,
+    Decomposition,
 };
 use crate::ckks::params::Parameters;
 use crate::ckks::{Ciphertext, Plaintext};
@@ -411,6 +412,7 @@ impl Evaluator {
             });
         }
         let key = self.relin_key()?;
+        check_key_level("relinearize", key, a.level, || "relinearisation".into())?;
         let c2 = a.polys.pop().ok_or(RuntimeError::Internal {
             what: "degree-2 ciphertext without c2",
         })?;
@@ -444,6 +446,9 @@ impl Evaluator {
             });
         }
         let key = self.relin_key()?;
+        check_key_level("mul_relin_rescale", key, t.level, || {
+            "relinearisation".into()
+        })?;
         let c2 = t.polys.pop().ok_or(RuntimeError::Internal {
             what: "tensor product without c2",
         })?;
@@ -593,7 +598,10 @@ impl Evaluator {
                     if g == 1 {
                         None
                     } else {
-                        Some(self.galois("rotate", g, || format!("rotation by {k}"))?)
+                        let (key, perm) =
+                            self.galois("rotate", g, || format!("rotation by {k}"))?;
+                        check_key_level("rotate", key, a.level, || format!("rotation by {k}"))?;
+                        Some((key, perm))
                     },
                 ))
             })
@@ -614,6 +622,7 @@ impl Evaluator {
         self.check_degree("conjugate", a)?;
         let g = galois_element_for_conjugation(self.params.n());
         let (key, perm) = self.galois("conjugate", g, || "conjugation".into())?;
+        check_key_level("conjugate", key, a.level, || "conjugation".into())?;
         let dec = decompose(&self.params, &a.polys[1]);
         Ok(self.apply_galois(a, &dec, key, perm))
     }

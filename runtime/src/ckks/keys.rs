@@ -70,8 +70,12 @@ impl PublicKey {
     }
 }
 
-/// A hybrid key-switching key from s' to s: per digit d, (b_d, a_d) over QP with
+/// A hybrid key-switching key from s' to s: per digit d, (b_d, a_d) over Q_L' P with
 /// b_d = -a_d s + e_d + P [d's CRT idempotent] s'.
+///
+/// A key may be level-truncated: made for ciphertexts at levels <= L' only, it holds just the q limbs
+/// 0..=L' (and P) and the ceil((L'+1)/alpha) digits such a ciphertext decomposes into. The key's level is
+/// its polynomials' q limb count minus one (no separate field, so it cannot disagree with the data).
 #[derive(Clone, Debug, PartialEq)]
 pub struct SwitchingKey {
     pub(crate) seed: [u8; 32],
@@ -82,6 +86,20 @@ pub struct SwitchingKey {
 impl SwitchingKey {
     pub fn digits(&self) -> usize {
         self.b.len()
+    }
+
+    /// The highest ciphertext level this key can switch.
+    pub fn max_level(&self) -> usize {
+        self.b.first().map_or(0, |b| b.q_len().saturating_sub(1))
+    }
+
+    /// Bytes held in memory by both halves (b and the expanded uniform a).
+    pub fn size_bytes(&self) -> usize {
+        self.b
+            .iter()
+            .chain(&self.a)
+            .map(|p| p.data().len() * 8)
+            .sum()
     }
 }
 
@@ -177,21 +195,26 @@ impl KeyGenerator {
         }
     }
 
-    /// A switching key from `s_prime` (NTT form over all q and p) to the secret key.
-    fn switching_key(&mut self, s_prime: &RnsPoly) -> SwitchingKey {
+    /// A switching key from `s_prime` to the secret key, for ciphertexts at levels <= `max_level` (clamped
+    /// to the chain's top): q limbs 0..=max_level and P, `digits_at(max_level)` digits. `s_prime` is in NTT
+    /// form over at least q_0..q_max_level (its p limbs, if any, are not used: P s' is 0 modulo P).
+    pub(crate) fn switching_key(&mut self, s_prime: &RnsPoly, max_level: usize) -> SwitchingKey {
         let params = self.params.clone();
         let ring = params.ring();
-        let (q_len, p_len) = (params.q().len(), params.p().len());
+        let max_level = max_level.min(params.max_level());
+        let (q_len, p_len) = (max_level + 1, params.p().len());
         let n = params.n();
         let seed = fresh_seed(&mut self.rng);
         let alpha = params.alpha();
-        let mut bs = Vec::with_capacity(params.dnum());
-        let mut as_ = Vec::with_capacity(params.dnum());
-        for d in 0..params.dnum() {
+        let digits = params.digits_at(max_level);
+        let s = self.secret.s_qp.q_prefix_with_p(q_len);
+        let mut bs = Vec::with_capacity(digits);
+        let mut as_ = Vec::with_capacity(digits);
+        for d in 0..digits {
             let a = uniform_poly_from_seed(ring, &seed, d as u64, q_len, p_len);
             let mut b = self.error(q_len, p_len);
             let mut a_s = a.clone();
-            ring.mul_assign(&mut a_s, &self.secret.s_qp);
+            ring.mul_assign(&mut a_s, &s);
             ring.sub_assign(&mut b, &a_s);
             for i in d * alpha..((d + 1) * alpha).min(q_len) {
                 let m = *ring.modulus(q_len, i);
@@ -212,26 +235,49 @@ impl KeyGenerator {
         }
     }
 
-    /// The relinearisation key (switches s^2 to s).
+    /// The relinearisation key (switches s^2 to s), for every level.
     pub fn relin_key(&mut self) -> SwitchingKey {
-        let mut s2 = self.secret.s_qp.clone();
-        self.params.ring().mul_assign(&mut s2, &self.secret.s_qp);
-        self.switching_key(&s2)
+        self.relin_key_up_to(self.params.max_level())
     }
 
-    /// The Galois key for X -> X^g (switches s(X^g) to s).
+    /// The relinearisation key for ciphertexts at levels <= `max_level` only (smaller: see `SwitchingKey`).
+    pub fn relin_key_up_to(&mut self, max_level: usize) -> SwitchingKey {
+        let q_len = max_level.min(self.params.max_level()) + 1;
+        let s = self.secret.s_qp.q_prefix(q_len);
+        let mut s2 = s.clone();
+        self.params.ring().mul_assign(&mut s2, &s);
+        self.switching_key(&s2, max_level)
+    }
+
+    /// The Galois key for X -> X^g (switches s(X^g) to s), for every level.
     pub fn galois_key(&mut self, g: u64) -> SwitchingKey {
+        self.galois_key_up_to(g, self.params.max_level())
+    }
+
+    /// The Galois key for X -> X^g for ciphertexts at levels <= `max_level` only.
+    pub fn galois_key_up_to(&mut self, g: u64, max_level: usize) -> SwitchingKey {
+        let q_len = max_level.min(self.params.max_level()) + 1;
         let perm = ntt_permutation(self.params.eval_exponents(), g);
         let s = &self.secret.s_qp;
-        let mut sg = RnsPoly::zero(s.n(), s.q_len(), s.p_len(), Form::Ntt);
-        for i in 0..s.limbs() {
+        let mut sg = RnsPoly::zero(s.n(), q_len, 0, Form::Ntt);
+        for i in 0..q_len {
             permute_ntt(s.limb(i), &perm, sg.limb_mut(i));
         }
-        self.switching_key(&sg)
+        self.switching_key(&sg, max_level)
     }
 
     /// Evaluation keys with relinearisation, the given left rotations, and conjugation if asked.
     pub fn evaluation_keys(&mut self, rotations: &[i64], conjugation: bool) -> EvaluationKeys {
+        self.evaluation_keys_up_to(rotations, conjugation, self.params.max_level())
+    }
+
+    /// As `evaluation_keys`, with every key truncated to ciphertexts at levels <= `max_level`.
+    pub fn evaluation_keys_up_to(
+        &mut self,
+        rotations: &[i64],
+        conjugation: bool,
+        max_level: usize,
+    ) -> EvaluationKeys {
         let n = self.params.n();
         let mut galois = BTreeMap::new();
         let mut elements: Vec<u64> = rotations
@@ -243,13 +289,13 @@ impl KeyGenerator {
         }
         for g in elements {
             if g != 1 && !galois.contains_key(&g) {
-                let key = self.galois_key(g);
+                let key = self.galois_key_up_to(g, max_level);
                 galois.insert(g, key);
             }
         }
         EvaluationKeys {
             fingerprint: self.params.fingerprint(),
-            relin: Some(self.relin_key()),
+            relin: Some(self.relin_key_up_to(max_level)),
             galois,
         }
     }

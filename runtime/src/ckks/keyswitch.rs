@@ -7,6 +7,7 @@ use rayon::prelude::*;
 
 use crate::ckks::keys::SwitchingKey;
 use crate::ckks::params::Parameters;
+use crate::error::RuntimeError;
 use crate::ring::{Form, RnsPoly};
 
 /// Coefficients per block of the key inner product (two u128 accumulators of this size stay in L1).
@@ -59,6 +60,29 @@ pub fn decompose(params: &Parameters, c: &RnsPoly) -> Decomposition {
     Decomposition { level, digits }
 }
 
+/// Whether `key` can switch a ciphertext at `level`: a level-truncated key serves levels up to its own.
+/// `what` names the key in the error ("rotation by 3", "relinearisation").
+pub fn check_key_level(
+    op: &'static str,
+    key: &SwitchingKey,
+    level: usize,
+    what: impl FnOnce() -> String,
+) -> Result<(), RuntimeError> {
+    if level > key.max_level() {
+        return Err(RuntimeError::MissingGaloisKey {
+            op,
+            what: format!(
+                "{} at level {level} (the key was made for levels <= {}; make it with a max level >= \
+                 {level}, or drop the ciphertext to level {} first)",
+                what(),
+                key.max_level(),
+                key.max_level()
+            ),
+        });
+    }
+    Ok(())
+}
+
 /// sum_d digit_d * key_d over Q_l P, for both halves of the key; with `perm`, the digits are first mapped by
 /// the automorphism whose NTT permutation it is. Products are summed in u128 and reduced once.
 pub fn key_inner_product(
@@ -71,7 +95,9 @@ pub fn key_inner_product(
     let n = params.n();
     let q_len = dec.level + 1;
     let p_len = params.p().len();
-    let full_q = params.q().len();
+    // The key may be level-truncated: its p limbs follow its own q limbs.
+    let key_q = key.max_level() + 1;
+    debug_assert!(dec.level <= key.max_level() && dec.digits.len() <= key.digits());
     let mut out0 = RnsPoly::zero(n, q_len, p_len, Form::Ntt);
     let mut out1 = RnsPoly::zero(n, q_len, p_len, Form::Ntt);
     let digits = dec.digits.len();
@@ -81,7 +107,7 @@ pub fn key_inner_product(
         .enumerate()
         .for_each(|(i, (o0, o1))| {
             let m = ring.modulus(q_len, i);
-            let ki = if i < q_len { i } else { full_q + (i - q_len) };
+            let ki = if i < q_len { i } else { key_q + (i - q_len) };
             // Digit and key residues are below this limb's prime: the sum stays below digits * q^2.
             let q = m.value() as u128;
             let fast = m.can_reduce_sum(digits as u128 * q * q);
@@ -166,7 +192,8 @@ pub fn mod_down(params: &Parameters, mut x: RnsPoly) -> RnsPoly {
 }
 
 /// Key-switches `c` (NTT form at level l) with `key`, after the automorphism `perm` if given: returns
-/// (d_0, d_1) over Q_l with d_0 + d_1 s = c' s' + small, c' = c or its automorphic image.
+/// (d_0, d_1) over Q_l with d_0 + d_1 s = c' s' + small, c' = c or its automorphic image. The key's max
+/// level must be >= l (`check_key_level` first).
 pub fn switch_key(
     params: &Parameters,
     dec: &Decomposition,

@@ -20,8 +20,12 @@ use crate::error::RuntimeError;
 use crate::ring::{Form, RingContext, RnsPoly};
 
 const MAGIC: &[u8; 8] = b"FHECKKS\0";
-/// Bumped on any layout change; readers refuse other versions.
-pub const FORMAT_VERSION: u16 = 1;
+/// Bumped on any layout change; readers refuse other versions, except that the kinds whose layout did not
+/// change since `FIRST_READABLE` still load.
+///
+/// Version 2: switching keys carry their max level (level-truncated keys). Ciphertexts, public and secret
+/// keys are laid out as in version 1.
+pub const FORMAT_VERSION: u16 = 2;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 #[repr(u8)]
@@ -41,6 +45,13 @@ impl Kind {
             Kind::EvaluationKeys => "evaluation keys",
             Kind::SecretKey => "secret key",
             Kind::EncapsulationKeys => "bootstrapping (encapsulation) keys",
+        }
+    }
+    /// The oldest format version whose layout of this kind this build still reads.
+    fn first_readable_version(self) -> u16 {
+        match self {
+            Kind::Ciphertext | Kind::PublicKey | Kind::SecretKey => 1,
+            Kind::EvaluationKeys | Kind::EncapsulationKeys => 2,
         }
     }
     fn from_u8(b: u8) -> Option<Self> {
@@ -142,7 +153,8 @@ impl<'a> Reader<'a> {
         };
         let version = u16::from_le_bytes([bytes[8], bytes[9]]);
         r.offset += 2;
-        if version != FORMAT_VERSION {
+        // Older versions are read where this kind's layout has not changed since (checked after the kind).
+        if version == 0 || version > FORMAT_VERSION {
             return Err(RuntimeError::UnsupportedVersion {
                 kind: name,
                 found: version,
@@ -158,6 +170,17 @@ impl<'a> Reader<'a> {
             return Err(RuntimeError::WrongKind {
                 expected: name,
                 found,
+            });
+        }
+        if version < kind.first_readable_version() {
+            return Err(RuntimeError::Corrupt {
+                kind: name,
+                offset: 8,
+                what: format!(
+                    "format version {version} predates level-truncated switching keys (version {}); \
+                     regenerate the keys (`fhec keygen`)",
+                    kind.first_readable_version()
+                ),
             });
         }
         let fingerprint = r.u64()?;
@@ -353,8 +376,10 @@ impl PublicKey {
     }
 }
 
+/// `seed | max level u32 | digits u32 | b_0 .. b_{digits-1}` (each b over q_0..q_max_level and P).
 fn write_switching_key(w: &mut Writer, key: &SwitchingKey) {
     w.bytes(&key.seed);
+    w.u32(key.max_level() as u32);
     w.u32(key.b.len() as u32);
     key.b.iter().for_each(|b| w.poly(b));
 }
@@ -364,14 +389,21 @@ fn read_switching_key(
     params: &Parameters,
 ) -> Result<SwitchingKey, RuntimeError> {
     let seed = r.seed()?;
-    let digits = r.u32()? as usize;
-    if digits != params.dnum() {
+    let level = r.u32()? as usize;
+    if level > params.max_level() {
         return Err(r.corrupt(format!(
-            "switching key has {digits} digits, the parameters use {}",
-            params.dnum()
+            "switching key made for level {level}, above the parameters' top level {}",
+            params.max_level()
         )));
     }
-    let (q_len, p_len) = (params.q().len(), params.p().len());
+    let digits = r.u32()? as usize;
+    if digits != params.digits_at(level) {
+        return Err(r.corrupt(format!(
+            "switching key up to level {level} has {digits} digits, the parameters use {} there",
+            params.digits_at(level)
+        )));
+    }
+    let (q_len, p_len) = (level + 1, params.p().len());
     let b = (0..digits)
         .map(|_| r.poly(params, q_len, p_len))
         .collect::<Result<Vec<_>, _>>()?;
@@ -630,6 +662,67 @@ mod tests {
         assert!(matches!(
             PublicKey::from_bytes(&params, &[]),
             Err(RuntimeError::BadMagic { .. })
+        ));
+    }
+
+    /// Rewrites the version field and the checksum, as an older writer would have left them.
+    fn with_version(bytes: &[u8], version: u16) -> Vec<u8> {
+        let mut out = bytes[..bytes.len() - 8].to_vec();
+        out[8..10].copy_from_slice(&version.to_le_bytes());
+        let sum = checksum(&out);
+        out.extend_from_slice(&sum.to_le_bytes());
+        out
+    }
+
+    #[test]
+    fn version_1_keys_ask_for_regeneration_and_other_kinds_still_load() {
+        let (params, mut kg) = setup();
+        let keys = kg.evaluation_keys(&[1], false).to_bytes();
+        let err = EvaluationKeys::from_bytes(&params, &with_version(&keys, 1)).unwrap_err();
+        assert!(
+            matches!(&err, RuntimeError::Corrupt { what, .. } if what.contains("regenerate the keys")),
+            "{err}"
+        );
+        // Version 1 ciphertexts and public keys have today's layout.
+        let pk = kg.public_key();
+        let pk1 = PublicKey::from_bytes(&params, &with_version(&pk.to_bytes(), 1)).unwrap();
+        assert_eq!(pk1, pk);
+        let sk = kg.secret_key().to_bytes();
+        assert!(SecretKey::from_bytes(&params, &with_version(&sk, 1)).is_ok());
+        assert!(matches!(
+            EvaluationKeys::from_bytes(&params, &with_version(&keys, 0)),
+            Err(RuntimeError::UnsupportedVersion { .. })
+        ));
+    }
+
+    #[test]
+    fn truncated_keys_round_trip_and_bad_levels_are_refused() {
+        let (params, mut kg) = setup();
+        let keys = kg.evaluation_keys_up_to(&[1, 2], true, 1);
+        let bytes = keys.to_bytes();
+        let back = EvaluationKeys::from_bytes(&params, &bytes).unwrap();
+        assert_eq!(back, keys);
+        assert!(back.galois.values().all(|k| k.max_level() == 1));
+        // Much smaller than the full keys' file: (2 q + 2 p limbs) x 1 digit against (5 + 2) x 3.
+        assert!(bytes.len() < kg.evaluation_keys(&[1, 2], true).to_bytes().len() / 2);
+        // A level above the chain, or a digit count that does not match the level, is corrupt.
+        let mut w = Writer::new(Kind::EvaluationKeys, params.fingerprint(), 0);
+        w.u8(1);
+        w.bytes(&[0u8; 32]);
+        w.u32(params.max_level() as u32 + 1);
+        w.u32(1);
+        assert!(matches!(
+            EvaluationKeys::from_bytes(&params, &w.finish()),
+            Err(RuntimeError::Corrupt { .. })
+        ));
+        let mut w = Writer::new(Kind::EvaluationKeys, params.fingerprint(), 0);
+        w.u8(1);
+        w.bytes(&[0u8; 32]);
+        w.u32(1);
+        w.u32(params.dnum() as u32);
+        assert!(matches!(
+            EvaluationKeys::from_bytes(&params, &w.finish()),
+            Err(RuntimeError::Corrupt { .. })
         ));
     }
 }

@@ -408,3 +408,93 @@ fn secure_n16_precision() {
     let want: Vec<_> = (0..slots).map(|j| prod[(j + 1) % slots]).collect();
     assert!(bits(&dec(&r), &want) > 17.0, "{}", bits(&dec(&r), &want));
 }
+
+#[test]
+fn level_truncated_keys_switch_at_every_level_up_to_theirs() {
+    // N = 2^11, 7 q primes, alpha = 3: keys up to level 4 hold 5 q limbs and 2 digits (3 in full keys).
+    let params =
+        Parameters::preset("TEST_INSECURE_N11_L6", AllowInsecure::YesForTestsOnly).unwrap();
+    let max = 4;
+    let mut kg = KeyGenerator::new(&params).unwrap();
+    let pk = kg.public_key();
+    let keys = kg.evaluation_keys_up_to(&[1, -3], true, max);
+    let full = kg.relin_key();
+    assert_eq!(keys.relin.as_ref().unwrap().max_level(), max);
+    assert_eq!(keys.relin.as_ref().unwrap().digits(), 2);
+    assert_eq!(full.digits(), 3);
+    // (5 + 3 limbs) x 2 digits against (7 + 3) x 3.
+    assert_eq!(
+        keys.relin.as_ref().unwrap().size_bytes() * 30,
+        full.size_bytes() * 16
+    );
+    // The file round trip keeps the level, and the reloaded keys work (below).
+    let keys = EvaluationKeys::from_bytes(&params, &keys.to_bytes()).unwrap();
+    let mut k = Kit {
+        encoder: Encoder::new(&params),
+        encryptor: Encryptor::new(&params, pk).unwrap(),
+        decryptor: Decryptor::new(kg.into_secret_key()).unwrap(),
+        eval: Evaluator::new(&params, keys).unwrap(),
+        params,
+    };
+    let slots = k.params.slots();
+    let a = values(slots, 21);
+    let top = k.encrypt(&a);
+    let rot = |r: i64| -> Vec<Complex64> {
+        (0..slots)
+            .map(|j| a[(j as i64 + r).rem_euclid(slots as i64) as usize])
+            .collect()
+    };
+    let square: Vec<Complex64> = a.iter().map(|x| x * x).collect();
+    let conj: Vec<Complex64> = a.iter().map(|x| x.conj()).collect();
+    for level in 0..=max {
+        let ct = k.eval.drop_level(&top, level).unwrap();
+        // Same thresholds as the full-key tests at this size (fresh public-key noise ~2^-25 dominates).
+        for r in [1i64, -3] {
+            let got = bits(&k.decrypt(&k.eval.rotate(&ct, r).unwrap()), &rot(r));
+            assert!(got > 21.0, "level {level}, rotation {r}: {got} bits");
+        }
+        let got = bits(&k.decrypt(&k.eval.conjugate(&ct).unwrap()), &conj);
+        assert!(got > 21.0, "level {level}, conjugation: {got} bits");
+        if level == 0 {
+            // q_0 (50 bits) cannot hold a 2^80 product: square at scale 2^24 instead. Fresh noise ~2^15
+            // is 2^-9 at that scale and the product doubles it: 6 bits, against ~0 for a wrong key.
+            let pt = k
+                .encoder
+                .encode_complex(&a, slots, 0, 2f64.powi(24))
+                .unwrap();
+            let ct = k.encryptor.encrypt(&pt).unwrap();
+            let got = bits(&k.decrypt(&k.eval.mul(&ct, &ct).unwrap()), &square);
+            assert!(got > 6.0, "level 0, mul+relin: {got} bits");
+        } else {
+            // Relinearised product without rescale: scale 2^80 fits Q_1 and above.
+            let got = bits(&k.decrypt(&k.eval.mul(&ct, &ct).unwrap()), &square);
+            assert!(got > 21.0, "level {level}, mul+relin: {got} bits");
+            let c = k.eval.mul_relin_rescale(&ct, &ct).unwrap();
+            assert_eq!(c.level(), level - 1);
+            let got = bits(&k.decrypt(&c), &square);
+            assert!(got > 21.0, "level {level}, mul+relin+rescale: {got} bits");
+        }
+    }
+    // Above the keys' level: a clear error naming the key's level, never a wrong result.
+    for level in max + 1..=k.params.max_level() {
+        let ct = k.eval.drop_level(&top, level).unwrap();
+        let err = k.eval.rotate(&ct, 1).unwrap_err();
+        assert!(
+            matches!(&err, RuntimeError::MissingGaloisKey { what, .. }
+                if what.contains(&format!("levels <= {max}"))),
+            "{err}"
+        );
+        assert!(matches!(
+            k.eval.mul_relin_rescale(&ct, &ct),
+            Err(RuntimeError::MissingGaloisKey { .. })
+        ));
+        assert!(matches!(
+            k.eval.mul(&ct, &ct),
+            Err(RuntimeError::MissingGaloisKey { .. })
+        ));
+        assert!(matches!(
+            k.eval.conjugate(&ct),
+            Err(RuntimeError::MissingGaloisKey { .. })
+        ));
+    }
+}

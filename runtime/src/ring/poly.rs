@@ -109,6 +109,21 @@ impl RnsPoly {
         self.p_len = 0;
     }
 
+    /// A copy of the first `q_len` q limbs and all the p limbs (a polynomial over Q_l P).
+    pub fn q_prefix_with_p(&self, q_len: usize) -> Self {
+        debug_assert!(q_len <= self.q_len);
+        let mut data = Vec::with_capacity((q_len + self.p_len) * self.n);
+        data.extend_from_slice(&self.data[..q_len * self.n]);
+        data.extend_from_slice(self.p_part());
+        Self {
+            n: self.n,
+            q_len,
+            p_len: self.p_len,
+            form: self.form,
+            data,
+        }
+    }
+
     /// A copy of the first `q_len` q limbs only.
     pub fn q_prefix(&self, q_len: usize) -> Self {
         Self {
