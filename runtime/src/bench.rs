@@ -298,6 +298,77 @@ pub fn key_switch_profile(preset: &str, reps: usize) -> Result<Vec<(String, f64)
     })
 }
 
+/// Paired single-thread comparison of the scalar and the AVX-512 IFMA basis conversions at the top level
+/// of `preset`: the ModUp of digit 0 and the (centred) ModDown, thread CPU ms, median of `reps`, the two
+/// paths alternating within each repetition. Rows: (conversion, scalar_ms, simd_ms or NaN without IFMA).
+pub fn conversion_comparison(
+    preset: &str,
+    reps: usize,
+) -> Result<Vec<(String, f64, f64)>, RuntimeError> {
+    use cpu_time::ThreadTime;
+    let params = Parameters::preset(preset, AllowInsecure::No)?;
+    let n = params.n();
+    let level = params.max_level();
+    let modup = params.modup(level, 0).clone();
+    let moddown = params.moddown(level).clone();
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .map_err(|_| RuntimeError::Internal {
+            what: "could not build the rayon pool",
+        })?;
+    let ms = |t: Option<ThreadTime>| {
+        t.and_then(|t| t.try_elapsed().ok())
+            .map_or(f64::NAN, |d| d.as_secs_f64() * 1e3)
+    };
+    let median = |mut v: Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
+    };
+    pool.install(|| {
+        let mut rows = Vec::new();
+        for (name, conv) in [
+            (
+                format!("modup {}->{}", modup.from_len(), modup.to_len()),
+                modup,
+            ),
+            (
+                format!(
+                    "moddown {}->{} centred",
+                    moddown.from_len(),
+                    moddown.to_len()
+                ),
+                moddown,
+            ),
+        ] {
+            // Inputs below 2^40, under every prime of the chain.
+            let input: Vec<u64> = (0..n * conv.from_len())
+                .map(|i| (i as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 24)
+                .collect();
+            let mut out = vec![0u64; n * conv.to_len()];
+            let scalar = conv.scalar_only();
+            let (mut t_scalar, mut t_simd) = (Vec::new(), Vec::new());
+            for _ in 0..reps.max(1) + 1 {
+                let t = ThreadTime::try_now().ok();
+                scalar.convert(n, &input, out.chunks_mut(n).collect());
+                t_scalar.push(ms(t));
+                if conv.uses_simd() {
+                    let t = ThreadTime::try_now().ok();
+                    conv.convert(n, &input, out.chunks_mut(n).collect());
+                    t_simd.push(ms(t));
+                }
+            }
+            // The first repetition warms up.
+            t_scalar.remove(0);
+            if !t_simd.is_empty() {
+                t_simd.remove(0);
+            }
+            rows.push((name, median(t_scalar), median(t_simd)));
+        }
+        Ok(rows)
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

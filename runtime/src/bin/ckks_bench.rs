@@ -3,6 +3,8 @@
 //! Run: `cargo run --release -p fhec-runtime --bin ckks_bench -- [--presets N14_L5,N15_L14,N16_L30]
 //!       [--threads 1,2] [--reps 5] [--ops rotate,mul_relin_rescale] [--openfhe FILE.json]`
 //! With `--openfhe`, the rows of bench/openfhe/ckks_bench.py --json in FILE are merged in with ratios.
+//! `--profile [PRESET]` prints the per-phase times of one rotation's key switch; `--conversions [PRESET]`
+//! the paired scalar/IFMA basis-conversion times.
 
 use fhec_runtime::bench::{ckks_ours, merge_openfhe, BenchConfig, BenchRow};
 
@@ -22,6 +24,16 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         let preset = std::env::args().nth(2).unwrap_or_else(|| "N16_L30".into());
         for (phase, ms) in fhec_runtime::bench::key_switch_profile(&preset, 5)? {
             println!("{phase:<14} {ms:>9.2} ms (thread CPU time)");
+        }
+        return Ok(());
+    }
+    if std::env::args().nth(1).as_deref() == Some("--conversions") {
+        let preset = std::env::args().nth(2).unwrap_or_else(|| "N16_L30".into());
+        for (name, scalar, simd) in fhec_runtime::bench::conversion_comparison(&preset, 9)? {
+            println!(
+                "{name:<26} scalar {scalar:>8.2} ms  ifma {simd:>8.2} ms  ({:.2}x, thread CPU time)",
+                scalar / simd
+            );
         }
         return Ok(());
     }

@@ -28,6 +28,20 @@ pub struct BasisConverter {
     /// For a centred conversion: 1/q_i, to find u = round(sum_i y_i / q_i) in f64 (HPS), so that the
     /// output is the centred x itself rather than x + u Q. Row j then has one more entry, [-Q]_{p_j}.
     inv_from: Option<Vec<f64>>,
+    /// The 52-bit Shoup tables of the AVX-512 IFMA path, when this CPU has it and every prime is below
+    /// 2^51 (see `ring/ifma.rs`); `None` selects the scalar path.
+    simd: Option<SimdTables>,
+}
+
+/// Shoup companions (beta = 2^52) of the conversion constants, for `ring/ifma.rs`.
+#[derive(Clone, Debug)]
+struct SimdTables {
+    /// floor(hat_inv_i 2^52 / q_i).
+    hat_inv_shoup: Vec<u64>,
+    /// Row j: floor(hat_mod_to[j][i] 2^52 / p_j), same layout as `hat_mod_to`.
+    row_shoup: Vec<Vec<u64>>,
+    /// ceil(log2(2 k)): the reduction steps of a k-term lazy sum.
+    steps: u32,
 }
 
 impl BasisConverter {
@@ -42,7 +56,61 @@ impl BasisConverter {
             row.push(pj.neg(q_mod));
         }
         conv.inv_from = Some(from.iter().map(|m| 1.0 / m.value() as f64).collect());
+        conv.simd = conv.simd_tables();
         conv
+    }
+
+    /// The IFMA tables if the CPU and the primes allow the IFMA path.
+    fn simd_tables(&self) -> Option<SimdTables> {
+        #[cfg(target_arch = "x86_64")]
+        {
+            let k = self.from.len() + self.inv_from.is_some() as usize;
+            let small = self
+                .from
+                .iter()
+                .chain(&self.to)
+                .all(|m| m.value() < 1 << 51);
+            // The lazy sums stay below 2 k p < 2^64 (p < 2^51) for k < 2^12.
+            if !small || k >= 1 << 12 || !crate::ring::ifma::available() {
+                return None;
+            }
+            Some(SimdTables {
+                hat_inv_shoup: self
+                    .from
+                    .iter()
+                    .zip(&self.hat_inv)
+                    .map(|(q, w)| crate::ring::ifma::shoup52(w.w, q.value()))
+                    .collect(),
+                row_shoup: self
+                    .to
+                    .iter()
+                    .zip(&self.hat_mod_to)
+                    .map(|(p, row)| {
+                        row.iter()
+                            .map(|&w| crate::ring::ifma::shoup52(w, p.value()))
+                            .collect()
+                    })
+                    .collect(),
+                steps: (2 * k).next_power_of_two().trailing_zeros(),
+            })
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            None
+        }
+    }
+
+    /// Whether `convert` takes the AVX-512 IFMA path.
+    pub fn uses_simd(&self) -> bool {
+        self.simd.is_some()
+    }
+
+    /// The same converter restricted to the scalar path (for tests and paired benchmarks).
+    pub fn scalar_only(&self) -> Self {
+        Self {
+            simd: None,
+            ..self.clone()
+        }
     }
 
     pub fn new(from: &[Modulus], to: &[Modulus]) -> Self {
@@ -77,14 +145,17 @@ impl BasisConverter {
         let terms_per_reduction = ((u128::MAX / (max_from * max_to)) as usize)
             .saturating_sub(1)
             .max(1);
-        Self {
+        let mut conv = Self {
             from: from.to_vec(),
             to: to.to_vec(),
             hat_inv,
             hat_mod_to,
             terms_per_reduction,
             inv_from: None,
-        }
+            simd: None,
+        };
+        conv.simd = conv.simd_tables();
+        conv
     }
 
     pub fn from_len(&self) -> usize {
@@ -112,6 +183,14 @@ impl BasisConverter {
         let from_len = self.from.len();
         // Terms per output: one per source prime, plus u for a centred conversion.
         let k = from_len + self.inv_from.is_some() as usize;
+        #[cfg(target_arch = "x86_64")]
+        if let Some(simd) = self.simd.as_ref().filter(|_| block.is_multiple_of(8)) {
+            per_block.into_par_iter().enumerate().for_each_init(
+                || vec![0u64; block * k],
+                |y, (b, mut outs)| self.convert_block_simd(simd, n, input, b * block, y, &mut outs),
+            );
+            return;
+        }
         per_block.into_par_iter().enumerate().for_each_init(
             || vec![0u64; block * k],
             |y, (b, mut outs)| {
@@ -218,6 +297,55 @@ impl BasisConverter {
             },
         );
     }
+
+    /// One block of `convert` on the IFMA path: y limb-major (k rows of `block` words), then one dot
+    /// product per output limb.
+    #[cfg(target_arch = "x86_64")]
+    #[expect(
+        unsafe_code,
+        reason = "calls the IFMA kernels; `simd` exists only if the CPU has IFMA"
+    )]
+    fn convert_block_simd(
+        &self,
+        simd: &SimdTables,
+        n: usize,
+        input: &[u64],
+        start: usize,
+        y: &mut [u64],
+        outs: &mut [&mut [u64]],
+    ) {
+        use crate::ring::ifma;
+        let block = outs.first().map_or(0, |o| o.len());
+        let from_len = self.from.len();
+        for (i, ((qi, w), &ws)) in self
+            .from
+            .iter()
+            .zip(&self.hat_inv)
+            .zip(&simd.hat_inv_shoup)
+            .enumerate()
+        {
+            let xi = &input[i * n + start..i * n + start + block];
+            // SAFETY: `simd` is built only when `ifma::available()`; lengths match and block % 8 == 0.
+            unsafe {
+                ifma::scale_block(xi, &mut y[i * block..(i + 1) * block], w.w, ws, qi.value())
+            };
+        }
+        if let Some(inv) = &self.inv_from {
+            let (ys, u) = y.split_at_mut(from_len * block);
+            // SAFETY: as above.
+            unsafe { ifma::round_quotient_block(ys, inv, &mut u[..block]) };
+        }
+        for (((pj, row), row_shoup), out) in self
+            .to
+            .iter()
+            .zip(&self.hat_mod_to)
+            .zip(&simd.row_shoup)
+            .zip(outs.iter_mut())
+        {
+            // SAFETY: as above; every y < 2^51 and 2 k p_j < 2^64 for p_j < 2^51 and k < 2^12.
+            unsafe { ifma::dot_block(y, row, row_shoup, pj.value(), simd.steps, out) };
+        }
+    }
 }
 
 #[cfg(test)]
@@ -225,6 +353,48 @@ mod tests {
     use super::*;
     use crate::ring::primes::ntt_primes;
     use proptest::prelude::*;
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(32))]
+        /// The IFMA path and the scalar path give the same residues, for plain and centred conversions,
+        /// block lengths with and without a tail (16, 48, 256 coefficients) and 1..=12 source primes.
+        /// (The centred rounding could differ only within ~2^-40 of a half, never hit by random inputs.)
+        #[test]
+        fn simd_and_scalar_conversions_agree(
+            seed in any::<u64>(),
+            from_len in 1usize..=12,
+            to_len in 1usize..=6,
+            n in prop::sample::select(vec![16usize, 48, 256]),
+            bits in prop::sample::select(vec![40u32, 50]),
+        ) {
+            let primes: Vec<Modulus> = ntt_primes(bits, 256, from_len + to_len, &[])
+                .unwrap()
+                .into_iter()
+                .map(Modulus::new)
+                .collect();
+            let (qs, ps) = primes.split_at(from_len);
+            let mut s = seed | 1;
+            let input: Vec<u64> = (0..from_len * n)
+                .map(|idx| {
+                    s ^= s << 13;
+                    s ^= s >> 7;
+                    s ^= s << 17;
+                    s % qs[idx / n].value()
+                })
+                .collect();
+            for conv in [BasisConverter::new(qs, ps), BasisConverter::new_centered(qs, ps)] {
+                if !conv.uses_simd() {
+                    // No IFMA on this CPU: nothing to compare (the scalar path has its own test).
+                    return Ok(());
+                }
+                let mut simd = vec![0u64; n * ps.len()];
+                conv.convert(n, &input, simd.chunks_mut(n).collect());
+                let mut scalar = vec![0u64; n * ps.len()];
+                conv.scalar_only().convert(n, &input, scalar.chunks_mut(n).collect());
+                prop_assert_eq!(simd, scalar);
+            }
+        }
+    }
 
     proptest! {
         #![proptest_config(ProptestConfig::with_cases(32))]

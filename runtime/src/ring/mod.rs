@@ -6,6 +6,8 @@ mod allocator;
 pub mod automorphism;
 pub mod basis;
 pub mod harvey;
+#[cfg(target_arch = "x86_64")]
+pub mod ifma;
 pub mod modulus;
 pub mod ntt;
 pub mod poly;

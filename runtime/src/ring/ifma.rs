@@ -1,0 +1,163 @@
+//! AVX-512 IFMA kernels of the basis conversion (52-bit multiply-add, 8 lanes).
+//!
+//! Every product y * w mod p (y < 2^52, w < p < 2^51) is a Shoup multiplication with beta = 2^52:
+//! with w' = floor(w 2^52 / p), t = floor(y w' / 2^52) (madd52hi), y w - t p lies in [0, 2p) and is read off
+//! the low 52 bits of y w and t p (two madd52lo). The k terms of an output are summed without reduction
+//! (below 2kp < 2^64) and brought into [0, p) at the end by subtracting p 2^t, t = T..0, wherever that does
+//! not wrap (an unsigned min). The scalar path in `basis.rs` computes the same residues; a proptest checks
+//! that both agree bit for bit.
+//!
+//! Unsafe: the intrinsics need the CPU features, which the caller checks at run time (`available`), and
+//! the loads and stores are unaligned accesses inside slices whose lengths are asserted before the loop.
+#![expect(
+    unsafe_code,
+    reason = "std::arch AVX-512 IFMA intrinsics behind a run-time feature check"
+)]
+
+use std::arch::x86_64::*;
+
+/// Whether this CPU has the features the kernels need (AVX-512 F, DQ and IFMA).
+pub fn available() -> bool {
+    is_x86_feature_detected!("avx512f")
+        && is_x86_feature_detected!("avx512dq")
+        && is_x86_feature_detected!("avx512ifma")
+}
+
+/// floor(w 2^52 / m): the 52-bit Shoup companion of w < m.
+pub fn shoup52(w: u64, m: u64) -> u64 {
+    (((w as u128) << 52) / m as u128) as u64
+}
+
+const MASK52: i64 = (1i64 << 52) - 1;
+
+/// y w mod p up to one p, i.e. in [0, 2p): Shoup with beta = 2^52.
+#[inline(always)]
+unsafe fn mul_shoup52_lazy(y: __m512i, w: __m512i, ws: __m512i, p: __m512i) -> __m512i {
+    let zero = _mm512_setzero_si512();
+    let t = _mm512_madd52hi_epu64(zero, y, ws);
+    let lo = _mm512_madd52lo_epu64(zero, y, w);
+    let tp = _mm512_madd52lo_epu64(zero, t, p);
+    _mm512_and_si512(_mm512_sub_epi64(lo, tp), _mm512_set1_epi64(MASK52))
+}
+
+/// x - m where that does not wrap, else x.
+#[inline(always)]
+unsafe fn sub_if_ge(x: __m512i, m: __m512i) -> __m512i {
+    _mm512_min_epu64(x, _mm512_sub_epi64(x, m))
+}
+
+/// y[c] = x[c] * w mod q for a block (x[c] < 2^52, result in [0, q)).
+///
+/// # Safety
+/// The CPU must have the features of `available`; `x` and `y` have the same length, a multiple of 8.
+#[target_feature(enable = "avx512f,avx512dq,avx512ifma")]
+pub unsafe fn scale_block(x: &[u64], y: &mut [u64], w: u64, ws: u64, q: u64) {
+    assert!(x.len() == y.len() && x.len().is_multiple_of(8));
+    let (wv, wsv, qv) = (
+        _mm512_set1_epi64(w as i64),
+        _mm512_set1_epi64(ws as i64),
+        _mm512_set1_epi64(q as i64),
+    );
+    for c in (0..x.len()).step_by(8) {
+        let xv = _mm512_loadu_epi64(x.as_ptr().add(c) as *const i64);
+        let r = sub_if_ge(mul_shoup52_lazy(xv, wv, wsv, qv), qv);
+        _mm512_storeu_epi64(y.as_mut_ptr().add(c) as *mut i64, r);
+    }
+}
+
+/// u[c] = round(sum_i y_i[c] / q_i) for a block laid out limb-major (`y` holds `inv.len()` rows of
+/// `u.len()` words). y_i < 2^52 converts to f64 exactly; the sum's rounding error is far below 1/2 except
+/// within ~2^-40 of a half, where the scalar path (the same f64 sum in another order) may round the other
+/// way: both are valid centred representatives there, and the property test avoids such inputs.
+///
+/// # Safety
+/// As `scale_block`; `y.len() == inv.len() * u.len()` and `u.len()` is a multiple of 8.
+#[target_feature(enable = "avx512f,avx512dq,avx512ifma")]
+pub unsafe fn round_quotient_block(y: &[u64], inv: &[f64], u: &mut [u64]) {
+    let block = u.len();
+    assert!(y.len() == inv.len() * block && block.is_multiple_of(8));
+    for c in (0..block).step_by(8) {
+        let mut acc = _mm512_setzero_pd();
+        for (i, &r) in inv.iter().enumerate() {
+            let yv = _mm512_loadu_epi64(y.as_ptr().add(i * block + c) as *const i64);
+            acc = _mm512_fmadd_pd(_mm512_cvtepu64_pd(yv), _mm512_set1_pd(r), acc);
+        }
+        let rounded =
+            _mm512_roundscale_pd::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(acc);
+        _mm512_storeu_epi64(
+            u.as_mut_ptr().add(c) as *mut i64,
+            _mm512_cvtpd_epu64(rounded),
+        );
+    }
+}
+
+/// out[c] = sum_i y_i[c] * w[i] mod p for a block: `y` holds `w.len()` rows of `out.len()` words
+/// (limb-major), each below 2^52; `w[i] < p < 2^51`, `ws[i] = shoup52(w[i], p)`; `steps` = T + 1 where
+/// 2 w.len() <= 2^(T+1) bounds the lazy sum by p 2^(T+1).
+///
+/// # Safety
+/// As `scale_block`; `y.len() == w.len() * out.len()`, `ws.len() == w.len()`, `out.len()` a multiple of 8,
+/// and 2 w.len() p < 2^64.
+#[target_feature(enable = "avx512f,avx512dq,avx512ifma")]
+pub unsafe fn dot_block(y: &[u64], w: &[u64], ws: &[u64], p: u64, steps: u32, out: &mut [u64]) {
+    let block = out.len();
+    let k = w.len();
+    assert!(y.len() == k * block && ws.len() == k && block.is_multiple_of(8));
+    let pv = _mm512_set1_epi64(p as i64);
+    // Four independent vectors per pass keep the multiply-add unit busy across the k-term chains.
+    let mut c = 0;
+    while c + 32 <= block {
+        let (mut a0, mut a1, mut a2, mut a3) = (
+            _mm512_setzero_si512(),
+            _mm512_setzero_si512(),
+            _mm512_setzero_si512(),
+            _mm512_setzero_si512(),
+        );
+        for i in 0..k {
+            let wv = _mm512_set1_epi64(*w.get_unchecked(i) as i64);
+            let wsv = _mm512_set1_epi64(*ws.get_unchecked(i) as i64);
+            let row = y.as_ptr().add(i * block + c) as *const i64;
+            a0 = _mm512_add_epi64(a0, mul_shoup52_lazy(_mm512_loadu_epi64(row), wv, wsv, pv));
+            a1 = _mm512_add_epi64(
+                a1,
+                mul_shoup52_lazy(_mm512_loadu_epi64(row.add(8)), wv, wsv, pv),
+            );
+            a2 = _mm512_add_epi64(
+                a2,
+                mul_shoup52_lazy(_mm512_loadu_epi64(row.add(16)), wv, wsv, pv),
+            );
+            a3 = _mm512_add_epi64(
+                a3,
+                mul_shoup52_lazy(_mm512_loadu_epi64(row.add(24)), wv, wsv, pv),
+            );
+        }
+        for (off, a) in [(0, a0), (8, a1), (16, a2), (24, a3)] {
+            let r = reduce_lazy_sum(a, p, steps);
+            _mm512_storeu_epi64(out.as_mut_ptr().add(c + off) as *mut i64, r);
+        }
+        c += 32;
+    }
+    while c < block {
+        let mut a = _mm512_setzero_si512();
+        for i in 0..k {
+            let wv = _mm512_set1_epi64(*w.get_unchecked(i) as i64);
+            let wsv = _mm512_set1_epi64(*ws.get_unchecked(i) as i64);
+            let row = y.as_ptr().add(i * block + c) as *const i64;
+            a = _mm512_add_epi64(a, mul_shoup52_lazy(_mm512_loadu_epi64(row), wv, wsv, pv));
+        }
+        _mm512_storeu_epi64(
+            out.as_mut_ptr().add(c) as *mut i64,
+            reduce_lazy_sum(a, p, steps),
+        );
+        c += 8;
+    }
+}
+
+/// a mod p for a < p 2^steps: subtract p 2^t for t = steps-1 down to 0 where it does not wrap.
+#[inline(always)]
+unsafe fn reduce_lazy_sum(mut a: __m512i, p: u64, steps: u32) -> __m512i {
+    for t in (0..steps).rev() {
+        a = sub_if_ge(a, _mm512_set1_epi64((p << t) as i64));
+    }
+    a
+}
