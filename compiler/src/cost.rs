@@ -164,3 +164,123 @@ pub fn plan_cost(plan: &Plan) -> PlanCost {
         rescales,
     }
 }
+
+/// Predicted cost of a lowering's unmanaged instructions (before `manage-scales`).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct LoweringCost {
+    pub seconds: f64,
+    pub rotations: usize,
+    pub ct_pt_mults: usize,
+    pub ct_ct_mults: usize,
+    /// Rescales the waterline rule will insert (see [`lowering_cost`]).
+    pub rescales: usize,
+    /// Multiplicative depth from the inputs to the deepest output.
+    pub depth: u32,
+    pub instructions: usize,
+    /// Bytes of the constants' values as the binary plan stores them (8 per real, 16 per complex).
+    pub constant_bytes: u64,
+}
+
+/// Bytes of the plaintext constants' values as the binary plan stores them.
+pub fn constant_bytes(constants: &[fhec_ir::plan::Constant]) -> u64 {
+    use fhec_ir::plan::ConstData;
+    constants
+        .iter()
+        .map(|c| match &c.data {
+            ConstData::Real(v) => v.len() as u64 * 8,
+            ConstData::Complex { re, im } => (re.len() + im.len()) as u64 * 8,
+            // Other encodings (sparse runs, being added to the format) at most their period.
+            #[allow(
+                unreachable_patterns,
+                reason = "other constant encodings are being added"
+            )]
+            other => other.len() as u64 * 8,
+        })
+        .sum()
+}
+
+/// Prices unmanaged instructions as `manage-scales` will schedule them: an instruction runs at
+/// `start_level` minus the products on the path to its input (every plaintext or ciphertext product
+/// costs a level), the 2nd and later rotations of a hoisting group at 0.4 of a rotation, and one
+/// rescale per product-derived value that is multiplied again, rotated as a hoisted input, or left
+/// at the end (the lazy waterline rule). Relinearisations follow ciphertext products (one each).
+pub fn lowering_cost(
+    instrs: &[fhec_ir::plan::Instr],
+    constants: &[fhec_ir::plan::Constant],
+    table: &CostTable,
+    start_level: u32,
+) -> LoweringCost {
+    use std::collections::{BTreeSet, HashMap};
+    let mut depth: HashMap<fhec_ir::plan::CtId, u32> = HashMap::new();
+    let mut pending: BTreeSet<fhec_ir::plan::CtId> = BTreeSet::new();
+    let mut rescaled: BTreeSet<fhec_ir::plan::CtId> = BTreeSet::new();
+    let mut seen_hoist = BTreeSet::new();
+    let mut cost = LoweringCost {
+        constant_bytes: constant_bytes(constants),
+        ..LoweringCost::default()
+    };
+    let level_at = |d: u32| start_level.saturating_sub(d);
+    for ins in instrs {
+        let ops = ins.op.operands();
+        let d_in = ops
+            .iter()
+            .map(|v| depth.get(v).copied().unwrap_or(0))
+            .max()
+            .unwrap_or(0);
+        let hoisted = match ins.op {
+            CtOp::Rotate { hoist: Some(h), .. } => !seen_hoist.insert(h),
+            _ => false,
+        };
+        let multiplies = matches!(
+            ins.op,
+            CtOp::MulPlain { .. } | CtOp::MulConst { .. } | CtOp::MulCt { .. }
+        );
+        let hoisted_input = matches!(ins.op, CtOp::Rotate { hoist: Some(_), .. });
+        if multiplies || hoisted_input {
+            for v in &ops {
+                if pending.contains(v) && rescaled.insert(*v) {
+                    cost.rescales += 1;
+                    cost.seconds +=
+                        table.op_seconds(&CtOp::Rescale { x: *v }, level_at(d_in), false);
+                }
+            }
+        }
+        cost.seconds += table.op_seconds(&ins.op, level_at(d_in), hoisted);
+        let d_out = d_in + u32::from(multiplies);
+        match ins.op {
+            CtOp::Input { .. } => {}
+            CtOp::Rotate { .. } | CtOp::Conjugate { .. } => cost.rotations += 1,
+            CtOp::MulPlain { .. } | CtOp::MulConst { .. } => cost.ct_pt_mults += 1,
+            CtOp::MulCt { .. } => {
+                cost.ct_ct_mults += 1;
+                cost.seconds +=
+                    table.op_seconds(&CtOp::Relinearize { x: ins.out }, level_at(d_in), false);
+            }
+            _ => {}
+        }
+        if !matches!(ins.op, CtOp::Input { .. }) {
+            cost.instructions += 1;
+        }
+        let pending_out = multiplies
+            || (!hoisted_input
+                && ops
+                    .iter()
+                    .any(|v| pending.contains(v) && !rescaled.contains(v)));
+        if pending_out {
+            pending.insert(ins.out);
+        }
+        depth.insert(ins.out, d_out);
+        cost.depth = cost.depth.max(d_out);
+    }
+    // Values still pending at the end that nothing used: the outputs, rescaled once each.
+    let used: BTreeSet<fhec_ir::plan::CtId> = instrs.iter().flat_map(|i| i.op.operands()).collect();
+    for v in pending
+        .iter()
+        .filter(|v| !used.contains(v) && !rescaled.contains(v))
+    {
+        let d = depth.get(v).copied().unwrap_or(0);
+        cost.rescales += 1;
+        cost.seconds += table.op_seconds(&CtOp::Rescale { x: *v }, level_at(d), false);
+    }
+    cost
+}

@@ -6,7 +6,7 @@ use serde::Serialize;
 use fhec_ir::plan::{simulate, Plan};
 use fhec_ir::{interpret_trace, NodeId, Tensor, ValueId};
 
-use crate::cost::plan_cost;
+use crate::cost::{constant_bytes, plan_cost};
 use crate::error::CompileError;
 use crate::state::{CompileState, ConvStrategy};
 
@@ -62,6 +62,9 @@ pub struct CompileReport {
     pub instructions: usize,
     pub constants: usize,
     pub constant_values: usize,
+    /// Bytes of the constants' values in the binary plan (8 per real value, 16 per complex one); the
+    /// rest of the plan (header JSON) is small next to it.
+    pub plan_bytes: u64,
     pub predicted_seconds: f64,
     pub predicted_peak_bytes: u64,
     pub predicted_output_max_abs_error: f64,
@@ -204,6 +207,7 @@ pub fn build_report(state: &CompileState, plan: &Plan) -> Result<CompileReport, 
         instructions: plan.instrs.len(),
         constants: plan.constants.len(),
         constant_values: plan.constants.iter().map(|c| c.data.len()).sum(),
+        plan_bytes: constant_bytes(&plan.constants),
         predicted_seconds: cost.seconds,
         predicted_peak_bytes: cost.peak_bytes,
         predicted_output_max_abs_error: out_err + noise,
@@ -247,8 +251,10 @@ impl CompileReport {
             mb(self.key_bytes)
         );
         s += &format!(
-            "constants: {} vectors, {} values\n",
-            self.constants, self.constant_values
+            "constants: {} vectors, {} values, {:.1} MiB in the plan\n",
+            self.constants,
+            self.constant_values,
+            mb(self.plan_bytes)
         );
         s += &format!(
             "predicted: {:.2} s single-threaded, peak memory {:.1} MiB\n",

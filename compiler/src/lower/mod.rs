@@ -3,6 +3,7 @@
 pub mod activation;
 pub mod builder;
 pub mod conv;
+pub mod hft;
 pub mod layout;
 pub mod linear;
 pub mod poly;

@@ -2,15 +2,21 @@
 //! predicted cost of both candidates for the report.
 //!
 //! Packed: the nonzero generalised diagonals of the convolution's matrix (one plaintext product each)
-//! and the BSGS rotations, from `lower::linear::matvec_counts`, at the input's fresh level.
-//! HFT (the paper's frequency-domain method, row-packed): per input row a forward row DFT
-//! (log2(W) Cooley-Tukey stages of 2 rotations and 3 plaintext products), the column DFT as complex
-//! linear combinations of row ciphertexts (H*H' scalar products per channel pair summed in the
-//! frequency domain), one inverse transform per output row and channel, and the stride masks.
+//! and the BSGS rotations, from `lower::linear::matvec_counts` (the packed lowering's own count; it
+//! exposes no emitting counter), at the input's fresh level.
+//! HFT: `lower::hft::lower_conv_hft` is run on a scratch builder, from the dense CHW packing (the
+//! packed lowering's and the encryptor's layout), and its instructions are priced by
+//! `cost::lowering_cost` (levels from the products before each instruction, hoisting, rescales).
 
-use crate::cost::CostTable;
+use fhec_ir::ckks_params::CkksParamsLiteral;
+use fhec_ir::plan::{CtOp, Plan, PLAN_FORMAT_VERSION};
+
+use crate::cost::{lowering_cost, CostTable, LoweringCost};
 use crate::error::CompileError;
+use crate::lower::builder::CircuitBuilder;
 use crate::lower::conv::{conv_matrix, ConvGeometry};
+use crate::lower::hft::lower_conv_hft;
+use crate::lower::layout::{ChannelPlace, GridLayout};
 use crate::lower::linear::{matvec_counts, pow2_at_least};
 use crate::pass::Pass;
 use crate::state::{CompileState, ConvChoice, ConvStrategy};
@@ -37,19 +43,95 @@ pub fn packed_seconds(
     Some(rot as f64 * t.rotate(level) + mul as f64 * t.rotate(level) / 40.0)
 }
 
-/// Predicted seconds of the HFT lowering (see the module doc for the operation counts).
-pub fn hft_seconds(g: &ConvGeometry, t: &CostTable, level: u32) -> f64 {
-    let width = pow2_at_least(g.in_w + g.k_w - 1) as f64;
-    let stages = width.log2();
-    let h_pad = (g.in_h + g.k_h - 1) as f64;
-    let (cin, cout, h) = (g.in_c as f64, g.out_c as f64, g.in_h as f64);
-    let rot = t.rotate(level);
-    let forward = cin * h * stages * (2.0 * rot + 3.0 * rot / 40.0);
-    let column = cin * h * h_pad * rot / 40.0
-        + cout * cin * h_pad * rot / 40.0
-        + cout * h_pad * h * rot / 40.0;
-    let inverse = cout * g.out_h() as f64 * stages * (2.0 * rot + 3.0 * rot / 40.0);
-    forward + column + inverse
+/// An empty plan for the given parameters: what a lowering is emitted into to count its cost.
+pub fn scratch_plan(params: &CkksParamsLiteral) -> Plan {
+    Plan {
+        format_version: PLAN_FORMAT_VERSION,
+        model_name: "scratch".into(),
+        model_fingerprint: String::new(),
+        source_model: None,
+        params: params.clone(),
+        bootstrap: None,
+        slots: 1usize << params.log_slots,
+        inputs: Vec::new(),
+        outputs: Vec::new(),
+        constants: Vec::new(),
+        instrs: Vec::new(),
+        rotations: Vec::new(),
+        needs_conjugation: false,
+        blocks: Vec::new(),
+        domains: Vec::new(),
+        nodes: Vec::new(),
+    }
+}
+
+/// The dense CHW packing of a [C, H, W] tensor: element (c, y, x) at slot (c*H + y)*W + x of as
+/// many ciphertexts as needed (whole channels per ciphertext), fresh `Input` ciphertexts of `b`.
+/// None if one channel does not fit a ciphertext.
+pub fn dense_chw_input(
+    b: &mut CircuitBuilder,
+    channels: usize,
+    height: usize,
+    width: usize,
+) -> Option<GridLayout> {
+    let slots = b.plan.slots;
+    let per_channel = height * width;
+    if per_channel == 0 || per_channel > slots {
+        return None;
+    }
+    let per_ct = slots / per_channel;
+    let n_ct = channels.div_ceil(per_ct);
+    let cts = (0..n_ct)
+        .map(|k| {
+            b.emit(CtOp::Input {
+                input: 0,
+                ct: k as u32,
+            })
+        })
+        .collect();
+    Some(GridLayout {
+        cts,
+        channels,
+        height,
+        width,
+        row_step: width,
+        col_step: 1,
+        places: (0..channels)
+            .map(|c| ChannelPlace {
+                ct: c / per_ct,
+                base: (c % per_ct) * per_channel,
+            })
+            .collect(),
+        replica_period: slots,
+    })
+}
+
+/// Predicted cost of the HFT lowering: `lower_conv_hft` emitted on a scratch builder from the dense
+/// CHW packing, priced at `level`. Err if the layer does not fit (the error names it).
+pub fn hft_cost(
+    g: &ConvGeometry,
+    weight: &fhec_ir::Tensor,
+    params: &CkksParamsLiteral,
+    level: u32,
+    bias: &[f64],
+    name: &str,
+) -> Result<LoweringCost, CompileError> {
+    let mut b = CircuitBuilder::new(scratch_plan(params));
+    let input =
+        dense_chw_input(&mut b, g.in_c, g.in_h, g.in_w).ok_or_else(|| CompileError::TooLarge {
+            node: name.to_string(),
+            elements: g.in_h * g.in_w,
+            slots: b.plan.slots,
+            what: "one input channel".into(),
+        })?;
+    lower_conv_hft(&mut b, &input, g, weight, bias, name)?;
+    let plan = b.finish();
+    Ok(lowering_cost(
+        &plan.instrs,
+        &plan.constants,
+        &CostTable::new(params),
+        level,
+    ))
 }
 
 impl Pass for SelectConv {
@@ -68,6 +150,7 @@ impl Pass for SelectConv {
             let node = state.graph.node(id)?;
             let Op::Conv {
                 weight,
+                bias,
                 strides,
                 pads,
                 dilations,
@@ -94,24 +177,37 @@ impl Pass for SelectConv {
                 dilation: *dilations,
             };
             let packed = packed_seconds(&g, weight, &t, level, slots);
-            let hft = hft_seconds(&g, &t, level);
+            let hft = hft_cost(&g, weight, &state.options.params, level, bias, &node.name);
             let chosen = match state.options.conv {
                 ConvStrategy::Hft => ConvStrategy::Hft,
                 ConvStrategy::Packed => ConvStrategy::Packed,
-                // HFT lowering is not in this build: auto takes packed when it fits.
+                // The lower pass does not emit HFT yet (the layout helper wires it): auto keeps packed.
                 ConvStrategy::Auto => ConvStrategy::Packed,
             };
-            let note = match packed {
-                Some(_) => String::new(),
-                None => "packed layout does not fit one ciphertext".to_string(),
-            };
+            let mut notes = Vec::new();
+            if packed.is_none() {
+                notes.push("packed layout does not fit one ciphertext".to_string());
+            }
+            match &hft {
+                Ok(c) => notes.push(format!(
+                    "hft: depth {}, {} rotations, {} ct-pt mults, {} rescales, {:.1} MiB of constants",
+                    c.depth,
+                    c.rotations,
+                    c.ct_pt_mults,
+                    c.rescales,
+                    c.constant_bytes as f64 / (1024.0 * 1024.0)
+                )),
+                Err(e) => notes.push(format!("hft does not fit: {e}")),
+            }
+            let note = notes.join("; ");
+            let hft = hft.ok().map(|c| c.seconds);
             let _ = ValueId::of(id);
             state.conv_choices.insert(
                 id,
                 ConvChoice {
                     node: node.name.clone(),
                     chosen,
-                    hft_seconds: Some(hft),
+                    hft_seconds: hft,
                     packed_seconds: packed,
                     note,
                 },
