@@ -193,7 +193,8 @@ pub fn merge_openfhe(ours: &[BenchRow], openfhe: &[BenchRow]) -> Vec<BenchRow> {
 
 /// Per-phase CPU time (ms, median of `reps`) of one rotation's key switch on one thread: where the time
 /// goes, for optimisation. Phases: INTT of c1, ModUp conversions, NTT of the extended digits, key inner
-/// product, ModDown (both halves), rescale of one ciphertext.
+/// product, ModDown (both halves), rescale of one ciphertext; last, the scalar key inner product (paired
+/// with the IFMA one).
 pub fn key_switch_profile(preset: &str, reps: usize) -> Result<Vec<(String, f64)>, RuntimeError> {
     use crate::ckks::keyswitch::{key_inner_product, mod_down};
     use crate::ring::automorphism::{galois_element_for_rotation, ntt_permutation};
@@ -237,6 +238,7 @@ pub fn key_switch_profile(preset: &str, reps: usize) -> Result<Vec<(String, f64)
             "inner_product",
             "moddown",
             "rescale",
+            "inner_product_scalar",
         ]
         .iter()
         .map(|s| (s.to_string(), Vec::new()))
@@ -287,6 +289,16 @@ pub fn key_switch_profile(preset: &str, reps: usize) -> Result<Vec<(String, f64)
             let t = ThreadTime::try_now().ok();
             crate::ckks::evaluator::rescale_poly(&params, &mut c);
             phases[5].1.push(ms(t));
+            // The scalar inner product in the same repetition, for a paired comparison.
+            let t = ThreadTime::try_now().ok();
+            let _ = crate::ckks::keyswitch::key_inner_product_with(
+                &params,
+                &dec,
+                &key,
+                Some(&perm),
+                false,
+            );
+            phases[6].1.push(ms(t));
         }
         Ok(phases
             .into_iter()

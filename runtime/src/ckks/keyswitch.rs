@@ -91,6 +91,17 @@ pub fn key_inner_product(
     key: &SwitchingKey,
     perm: Option<&[u32]>,
 ) -> (RnsPoly, RnsPoly) {
+    key_inner_product_with(params, dec, key, perm, true)
+}
+
+/// `key_inner_product`, on the scalar path only unless `simd` (for the paired tests and benchmarks).
+pub fn key_inner_product_with(
+    params: &Parameters,
+    dec: &Decomposition,
+    key: &SwitchingKey,
+    perm: Option<&[u32]>,
+    simd: bool,
+) -> (RnsPoly, RnsPoly) {
     let ring = params.ring();
     let n = params.n();
     let q_len = dec.level + 1;
@@ -108,6 +119,9 @@ pub fn key_inner_product(
         .for_each(|(i, (o0, o1))| {
             let m = ring.modulus(q_len, i);
             let ki = if i < q_len { i } else { key_q + (i - q_len) };
+            if simd && ip_limb_simd(dec, key, ki, i, n, m.value(), perm, o0, o1) {
+                return;
+            }
             // Digit and key residues are below this limb's prime: the sum stays below digits * q^2.
             let q = m.value() as u128;
             let fast = m.can_reduce_sum(digits as u128 * q * q);
@@ -157,6 +171,57 @@ pub fn key_inner_product(
             }
         });
     (out0, out1)
+}
+
+/// One limb of the key inner product on the AVX-512 IFMA path; false (nothing written) where the CPU or
+/// the sizes do not allow it.
+#[cfg(target_arch = "x86_64")]
+#[expect(
+    clippy::too_many_arguments,
+    reason = "one limb's slices and indices, called once"
+)]
+#[expect(
+    unsafe_code,
+    reason = "calls the IFMA kernel after checking the CPU and the bounds"
+)]
+fn ip_limb_simd(
+    dec: &Decomposition,
+    key: &SwitchingKey,
+    ki: usize,
+    i: usize,
+    n: usize,
+    p: u64,
+    perm: Option<&[u32]>,
+    o0: &mut [u64],
+    o1: &mut [u64],
+) -> bool {
+    use crate::ring::ifma;
+    let digits = dec.digits.len();
+    if !n.is_multiple_of(8) || !ifma::inner_product_fits(digits, p) || !ifma::available() {
+        return false;
+    }
+    let xs: Vec<&[u64]> = dec.digits.iter().map(|x| x.limb(i)).collect();
+    let bs: Vec<&[u64]> = key.b[..digits].iter().map(|b| b.limb(ki)).collect();
+    let as_: Vec<&[u64]> = key.a[..digits].iter().map(|a| a.limb(ki)).collect();
+    // SAFETY: the CPU has IFMA (checked above); the kernel asserts the lengths and the bound.
+    unsafe { ifma::inner_product_limb(&xs, &bs, &as_, perm, &ifma::FoldConsts::new(p), o0, o1) };
+    true
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+#[expect(clippy::too_many_arguments, reason = "mirrors the x86_64 signature")]
+fn ip_limb_simd(
+    _: &Decomposition,
+    _: &SwitchingKey,
+    _: usize,
+    _: usize,
+    _: usize,
+    _: u64,
+    _: Option<&[u32]>,
+    _: &mut [u64],
+    _: &mut [u64],
+) -> bool {
+    false
 }
 
 /// ModDown: (x - ModUp(x mod P)) / P, from Q_l P to Q_l (NTT form in and out).
@@ -262,4 +327,35 @@ pub fn lift_by_p(params: &Parameters, x: &mut RnsPoly, y: &RnsPoly) {
                 *a = m.add(*a, m.mul_shoup(b, p_mod_q[i], w));
             }
         });
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::ckks::sampling::uniform_poly;
+    use crate::ckks::KeyGenerator;
+    use crate::ring::automorphism::{galois_element_for_rotation, ntt_permutation};
+    use fhec_ir::ckks_params::AllowInsecure;
+
+    /// The IFMA and the scalar key inner products agree exactly, with and without the automorphism, at
+    /// the top level and at a lower one (fewer digits, truncated key limbs).
+    #[test]
+    fn simd_and_scalar_inner_products_agree() {
+        let params =
+            Parameters::preset("TEST_INSECURE_N11_L6", AllowInsecure::YesForTestsOnly).unwrap();
+        let mut kg = KeyGenerator::new(&params).unwrap();
+        let g = galois_element_for_rotation(3, params.n());
+        let key = kg.galois_key_up_to(g, 5);
+        let perm = ntt_permutation(params.eval_exponents(), g);
+        let mut rng = crate::ckks::sampling::os_seeded_rng().unwrap();
+        for level in [5, 2] {
+            let c = uniform_poly(params.ring(), &mut rng, level + 1, 0);
+            let dec = decompose(&params, &c);
+            for p in [None, Some(perm.as_slice())] {
+                let simd = key_inner_product_with(&params, &dec, &key, p, true);
+                let scalar = key_inner_product_with(&params, &dec, &key, p, false);
+                assert_eq!(simd, scalar, "level {level}, automorphism {}", p.is_some());
+            }
+        }
+    }
 }

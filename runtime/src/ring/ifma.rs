@@ -161,3 +161,107 @@ unsafe fn reduce_lazy_sum(mut a: __m512i, p: u64, steps: u32) -> __m512i {
     }
     a
 }
+
+/// Constants of `inner_product_limb` for one prime p: c = 2^52 mod p and the Shoup companions of c and 1.
+#[derive(Clone, Copy, Debug)]
+pub struct FoldConsts {
+    p: u64,
+    c: u64,
+    c_shoup: u64,
+    one_shoup: u64,
+}
+
+impl FoldConsts {
+    pub fn new(p: u64) -> Self {
+        let c = ((1u128 << 52) % p as u128) as u64;
+        Self {
+            p,
+            c,
+            c_shoup: shoup52(c, p),
+            one_shoup: shoup52(1, p),
+        }
+    }
+}
+
+/// hi 2^52 + lo mod p, for hi < 2^52 - 2^12 and any lo: both parts by a lazy Shoup product, then two
+/// conditional subtractions.
+#[inline(always)]
+unsafe fn fold(hi: __m512i, lo: __m512i, k: &FoldConsts) -> __m512i {
+    let pv = _mm512_set1_epi64(k.p as i64);
+    let hi = _mm512_add_epi64(hi, _mm512_srli_epi64::<52>(lo));
+    let lo = _mm512_and_si512(lo, _mm512_set1_epi64(MASK52));
+    let r = _mm512_add_epi64(
+        mul_shoup52_lazy(
+            hi,
+            _mm512_set1_epi64(k.c as i64),
+            _mm512_set1_epi64(k.c_shoup as i64),
+            pv,
+        ),
+        mul_shoup52_lazy(
+            lo,
+            _mm512_set1_epi64(1),
+            _mm512_set1_epi64(k.one_shoup as i64),
+            pv,
+        ),
+    );
+    let r = sub_if_ge(r, _mm512_set1_epi64((2 * k.p) as i64));
+    sub_if_ge(r, pv)
+}
+
+/// Whether `inner_product_limb` may sum `digits` products of residues below p unreduced: the high halves
+/// (plus the carries out of the low sums) must stay below 2^52 for `fold`, and p below 2^51.
+pub fn inner_product_fits(digits: usize, p: u64) -> bool {
+    let d = digits as u128;
+    p < 1 << 51 && d * ((p as u128 * p as u128) >> 52) + d < 1 << 52
+}
+
+/// One limb of the key inner product: o0 = sum_d x_d * b_d, o1 = sum_d x_d * a_d mod p, with x_d read
+/// through `perm` (x_d[perm[c]]) if given. Products are split into 52-bit halves (madd52lo/hi) and summed
+/// unreduced: with D digits the high sums stay below D 2^48, so one `fold` per output suffices.
+///
+/// # Safety
+/// As `scale_block`; all slices of length `o0.len()` (a multiple of 8; `perm` indexes below the digits'
+/// length), `inner_product_fits(digits, p)`, every residue below p.
+#[target_feature(enable = "avx512f,avx512dq,avx512ifma")]
+pub unsafe fn inner_product_limb(
+    xs: &[&[u64]],
+    bs: &[&[u64]],
+    as_: &[&[u64]],
+    perm: Option<&[u32]>,
+    k: &FoldConsts,
+    o0: &mut [u64],
+    o1: &mut [u64],
+) {
+    let n = o0.len();
+    let digits = xs.len();
+    assert!(
+        inner_product_fits(digits, k.p)
+            && bs.len() == digits
+            && as_.len() == digits
+            && o1.len() == n
+            && n.is_multiple_of(8)
+            && xs.iter().chain(bs).chain(as_).all(|s| s.len() == n)
+            && perm.is_none_or(|p| p.len() == n && p.iter().all(|&i| (i as usize) < n))
+    );
+    for c in (0..n).step_by(8) {
+        let zero = _mm512_setzero_si512();
+        let (mut lo0, mut hi0, mut lo1, mut hi1) = (zero, zero, zero, zero);
+        let idx = perm.map(|p| _mm256_loadu_si256(p.as_ptr().add(c) as *const __m256i));
+        for d in 0..digits {
+            let x = match idx {
+                Some(idx) => {
+                    _mm512_i32gather_epi64::<8>(idx, xs.get_unchecked(d).as_ptr() as *const i64)
+                }
+                None => _mm512_loadu_epi64(xs.get_unchecked(d).as_ptr().add(c) as *const i64),
+            };
+            let b = _mm512_loadu_epi64(bs.get_unchecked(d).as_ptr().add(c) as *const i64);
+            let a = _mm512_loadu_epi64(as_.get_unchecked(d).as_ptr().add(c) as *const i64);
+            lo0 = _mm512_madd52lo_epu64(lo0, x, b);
+            hi0 = _mm512_madd52hi_epu64(hi0, x, b);
+            lo1 = _mm512_madd52lo_epu64(lo1, x, a);
+            hi1 = _mm512_madd52hi_epu64(hi1, x, a);
+        }
+        _mm512_storeu_epi64(o0.as_mut_ptr().add(c) as *mut i64, fold(hi0, lo0, k));
+        _mm512_storeu_epi64(o1.as_mut_ptr().add(c) as *mut i64, fold(hi1, lo1, k));
+    }
+}
