@@ -14,8 +14,11 @@ use fhec_runtime::exec::files::{
     ciphertexts_from_bytes, ciphertexts_to_bytes, eval_keys_from_bytes, eval_keys_to_bytes,
     public_key_from_bytes, public_key_to_bytes, FileKind,
 };
+use fhec_runtime::exec::synthetic::{independent_chains, CHAIN_WIDTH};
+use fhec_runtime::exec::ExecStats;
 use fhec_runtime::exec::{
-    encrypt_inputs, generate_keys, ExecError, ExecOptions, PlanDecryptor, PlanExecutor,
+    encrypt_inputs, generate_keys, key_counts, ExecError, ExecOptions, KeyCounts, PlanDecryptor,
+    PlanExecutor, ProgressBar, Schedule,
 };
 
 const PRESET: &str = "TEST_INSECURE_N10_L4";
@@ -244,7 +247,7 @@ fn executor_matches_the_simulator() {
             cts,
             &ExecOptions {
                 keep_blocks: true,
-                progress: None,
+                ..ExecOptions::default()
             },
         )
         .unwrap();
@@ -276,6 +279,112 @@ fn executor_matches_the_simulator() {
     assert_eq!(out.stats.rotations, 2);
     assert_eq!(out.stats.hoisted_rotations, 2);
     assert_eq!(out.stats.instructions, plan.instrs.len());
+}
+
+/// Runs `plan` on `x` in order and with `Schedule::Parallel` of widths 2 and 4 from the same encrypted
+/// inputs; returns the decrypted outputs of each run, after checking that every run produced exactly the
+/// in-order ciphertexts and kept the live ciphertexts within the parallel bound.
+fn run_both_ways(plan: &Plan, x: &[f64]) -> Vec<(ExecStats, Vec<f64>)> {
+    let params = params_of(plan);
+    let keys = generate_keys(plan, &params, None).unwrap();
+    let cts = encrypt_inputs(plan, &params, &keys.public, &[x.to_vec()]).unwrap();
+    let dec = PlanDecryptor::new(&params, keys.secret).unwrap();
+    let exec = PlanExecutor::new(plan, &params, keys.eval).unwrap();
+    let schedules = [
+        Schedule::Sequential,
+        Schedule::Parallel { width: 2 },
+        Schedule::Parallel { width: 4 },
+    ];
+    let mut first: Option<Vec<Vec<fhec_runtime::ckks::Ciphertext>>> = None;
+    let mut out = Vec::new();
+    for schedule in schedules {
+        let run = exec
+            .run(
+                cts.clone(),
+                &ExecOptions {
+                    keep_blocks: true,
+                    schedule,
+                    ..ExecOptions::default()
+                },
+            )
+            .unwrap();
+        // Every CKKS operation is deterministic given its operands, so any order gives the same
+        // ciphertexts, bit for bit.
+        match &first {
+            None => first = Some(run.outputs.clone()),
+            Some(f) => assert!(f == &run.outputs, "{schedule:?} gave other ciphertexts"),
+        }
+        let st = &run.stats;
+        assert!(
+            st.peak_live_ciphertexts <= 2 * st.sequential_peak_live_ciphertexts + 4,
+            "{schedule:?}: {} live ciphertexts, in order {}",
+            st.peak_live_ciphertexts,
+            st.sequential_peak_live_ciphertexts
+        );
+        let got = dec
+            .decrypt_tensor(&plan.outputs[0], &run.outputs[0])
+            .unwrap();
+        out.push((run.stats, got));
+    }
+    out
+}
+
+#[test]
+fn parallel_and_sequential_runs_agree_on_independent_ciphertexts() {
+    let params = CkksParamsLiteral::preset(PRESET).unwrap();
+    let chains = 4;
+    let plan = independent_chains(params, chains, 2, "chains");
+    verify(&plan).unwrap();
+    let x: Vec<f64> = (0..chains * CHAIN_WIDTH)
+        .map(|i| 0.9 * (i as f64 * 0.37).cos())
+        .collect();
+    let sim = simulate(&plan, &[x.clone()]).unwrap();
+    let runs = run_both_ways(&plan, &x);
+    let (seq_stats, seq) = &runs[0];
+    assert_eq!(seq_stats.widest_batch, 1);
+    for (k, (stats, got)) in runs.iter().enumerate() {
+        // The same decryption of the same ciphertexts (checked bit for bit above): equal to 2^-40,
+        // i.e. exactly, and each within 2^-20 of the simulator (scale 2^40 at N = 2^10: fresh noise
+        // ~2^-30, two squarings and key switches add a few bits; values are O(1)).
+        let vs_seq = max_abs(got, seq);
+        let vs_sim = max_abs(got, &sim.outputs[0]);
+        assert!(
+            vs_seq <= 2f64.powi(-40),
+            "run {k}: {vs_seq:e} from the in-order run"
+        );
+        assert!(
+            vs_sim < 2f64.powi(-20),
+            "run {k}: {vs_sim:e} from the simulator"
+        );
+        if k > 0 {
+            // The chains are independent: the parallel schedule runs several instructions at once.
+            assert!(
+                stats.widest_batch >= 2,
+                "run {k}: widest batch {}",
+                stats.widest_batch
+            );
+        }
+        assert_eq!(stats.rotations, 3 * chains);
+        assert_eq!(stats.hoisted_rotations, 3 * chains);
+    }
+    assert!(seq.iter().any(|v| v.abs() > 1e-2), "trivial output {seq:?}");
+}
+
+#[test]
+fn parallel_schedule_runs_every_op_like_the_sequential_one() {
+    // The hand plan (hoisted rotations, conjugation, level drop, block marker) in all schedules.
+    let plan = small_plan("a");
+    let runs = run_both_ways(&plan, &input());
+    for (_, got) in &runs[1..] {
+        assert!(max_abs(got, &runs[0].1) <= 2f64.powi(-40));
+    }
+}
+
+fn max_abs(a: &[f64], b: &[f64]) -> f64 {
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f64::max)
 }
 
 #[test]
@@ -321,10 +430,26 @@ fn scale_divergence_is_caught() {
 fn only_the_plan_keys_are_made_and_missing_ones_fail() {
     let plan = small_plan("a");
     let params = params_of(&plan);
-    let keys = generate_keys(&plan, &params, None).unwrap();
+    let counts = key_counts(&plan, &params).unwrap();
+    let bar = ProgressBar::hidden();
+    let keys = generate_keys(&plan, &params, Some(&bar)).unwrap();
     // Rotations 1 and 3 plus conjugation.
     assert_eq!(keys.eval.galois_elements().count(), 3);
     assert!(keys.eval.has_relin());
+    // The count the report and the progress bar use: public, two rotations, conjugation,
+    // relinearisation; the bar advanced once per key made.
+    assert_eq!(
+        counts,
+        KeyCounts {
+            rotations: 2,
+            bootstrap_rotations: 0,
+            conjugation: true,
+            relinearization: true,
+            encapsulation: 0,
+        }
+    );
+    assert_eq!(counts.total(), 5);
+    assert_eq!(bar.position(), counts.total());
     // A plan that rotates by a step its keys lack.
     let mut other = plan.clone();
     if let CtOp::Rotate { steps, .. } = &mut other.instrs[2].op {

@@ -22,7 +22,8 @@ use fhec_runtime::bootstrap::{BootstrapCircuit, BootstrapPreset};
 use fhec_runtime::ckks::Parameters;
 use fhec_runtime::exec::files::{read_container, write_container, FileKind};
 use fhec_runtime::exec::{
-    bootstrap_declaration, encrypt_inputs, generate_keys, ExecOptions, PlanDecryptor, PlanExecutor,
+    bootstrap_declaration, encrypt_inputs, generate_keys, key_counts, ExecOptions, PlanDecryptor,
+    PlanExecutor, ProgressBar, Schedule,
 };
 
 /// x[1,8] -> (dense 8 -> tanh) x 3 -> dense 4: three tanh layers, far deeper than 2 levels.
@@ -84,8 +85,18 @@ fn bootstrapped_inference_matches_the_interpreter_and_the_simulator() {
     assert!(boots >= 1, "the plan does not bootstrap");
 
     let params = Parameters::new(&plan.params, AllowInsecure::YesForTestsOnly).unwrap();
-    let keys = generate_keys(plan, &params, None).unwrap();
+    let counts = key_counts(plan, &params).unwrap();
+    let bar = ProgressBar::hidden();
+    let keys = generate_keys(plan, &params, Some(&bar)).unwrap();
     assert!(keys.bootstrap.is_some());
+    // The count the keygen report and bar use covers every key made: the bootstrapping circuit's
+    // rotations, conjugation, relinearisation and the two encapsulation keys, and the bar reached it.
+    assert!(counts.bootstrap_rotations > 0, "{counts:?}");
+    assert!(counts.rotations - counts.bootstrap_rotations <= plan.rotations.len());
+    assert!(counts.conjugation && counts.relinearization);
+    assert_eq!(counts.encapsulation, 2);
+    assert_eq!(keys.eval.galois_elements().count(), counts.rotations + 1);
+    assert_eq!(bar.position(), counts.total());
     let decryptor = PlanDecryptor::new(&params, keys.secret).unwrap();
     let public = keys.public;
     // Without the encapsulation keys the server refuses the plan.
@@ -97,11 +108,23 @@ fn bootstrapped_inference_matches_the_interpreter_and_the_simulator() {
     for f in &test {
         let x = f[0].data.clone();
         let cts = encrypt_inputs(plan, &params, &public, std::slice::from_ref(&x)).unwrap();
-        let run = executor.run(cts, &ExecOptions::default()).unwrap();
+        let run = executor.run(cts.clone(), &ExecOptions::default()).unwrap();
         assert_eq!(
             run.stats.bootstraps, boots,
             "every Bootstrap instruction is counted"
         );
+        // The parallel schedule gives the same ciphertexts (every operation, bootstrapping included,
+        // is deterministic given its operands).
+        let parallel = executor
+            .run(
+                cts,
+                &ExecOptions {
+                    schedule: Schedule::Parallel { width: 2 },
+                    ..ExecOptions::default()
+                },
+            )
+            .unwrap();
+        assert!(parallel.outputs == run.outputs, "the parallel run differs");
         let got = decryptor
             .decrypt_tensor(&plan.outputs[0], &run.outputs[0])
             .unwrap();

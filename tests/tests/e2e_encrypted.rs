@@ -72,7 +72,7 @@ fn encrypted_inference_matches_the_interpreter_and_the_simulator() {
                 cts,
                 &ExecOptions {
                     keep_blocks: true,
-                    progress: None,
+                    ..ExecOptions::default()
                 },
             )
             .unwrap();

@@ -1,5 +1,6 @@
-//! `fhec infer MODEL.onnx --input FRAMES.npy --plaintext [--json] [--output NAME]`: runs the model
-//! frame by frame. With `--plaintext` this is the f64 reference interpreter.
+//! `fhec infer [MODEL.onnx|PLAN] [--input FRAMES.npy] [--plaintext] [--json] [--output NAME]`: runs the
+//! model frame by frame, encrypted (see `encrypted_infer`) or with `--plaintext` in the f64 reference
+//! interpreter. Without a model it runs the bundled small navigation model on its bundled test frames.
 
 use std::io::Write;
 use std::path::PathBuf;
@@ -8,16 +9,22 @@ use fhec_ir::npy::read_npy;
 use fhec_ir::{interpret, split_frames, Graph};
 use serde_json::json;
 
+use crate::encrypted_infer::{self, InferSettings, InferTarget, ScheduleArg};
 use crate::error::CliError;
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
-    /// The ONNX model.
-    model: PathBuf,
+    /// The ONNX model (compiled in process) or a plan from `fhec compile`. Default: the bundled
+    /// models/small/navigation.onnx (embedded in the binary).
+    model: Option<PathBuf>,
     /// Frames as a float32 .npy array, [B, C, H, W] for a batch or [C, H, W] for one frame (in general
-    /// [B, ...] or [...] of the model input's shape without its batch dimension).
+    /// [B, ...] or [...] of the model input's shape without its batch dimension). Default with the
+    /// bundled model: its 16 bundled test frames.
     #[arg(long)]
-    input: PathBuf,
+    input: Option<PathBuf>,
+    /// Run only the first N frames.
+    #[arg(long, value_name = "N")]
+    frames: Option<usize>,
     /// Run the plaintext reference interpreter (f64).
     #[arg(long)]
     plaintext: bool,
@@ -30,23 +37,48 @@ pub struct Args {
     /// Encrypted inference: accept a plan's TEST_INSECURE_* parameters (tests only).
     #[arg(long)]
     allow_insecure: bool,
+    /// Encrypted inference: run independent instructions at once, or one after another.
+    #[arg(long, value_enum, default_value_t = ScheduleArg::default())]
+    schedule: ScheduleArg,
 }
 
 pub fn run(args: Args) -> Result<(), CliError> {
+    let Some(model) = args.model.as_deref() else {
+        if args.input.is_some() {
+            return Err(CliError::Usage(
+                "--input needs a MODEL (or leave both out for the bundled model and frames)".into(),
+            ));
+        }
+        if args.plaintext {
+            return Err(CliError::Usage(
+                "--plaintext needs a MODEL (the bundled default runs encrypted)".into(),
+            ));
+        }
+        return encrypted_infer::run(InferTarget::Bundled, &settings(&args, None));
+    };
+    let Some(input) = args.input.as_deref() else {
+        return Err(CliError::Usage(format!(
+            "{}: --input FRAMES.npy is required with a model",
+            model.display()
+        )));
+    };
     if !args.plaintext {
-        return crate::encrypted_infer::run(
-            &args.model,
-            &args.input,
-            args.json,
-            args.allow_insecure,
-        );
+        let target = if model.extension().is_some_and(|e| e == "onnx") {
+            InferTarget::Model(model)
+        } else {
+            InferTarget::Plan(model)
+        };
+        return encrypted_infer::run(target, &settings(&args, Some(input)));
     }
-    let model_file = args.model.display().to_string();
-    let frames_file = args.input.display().to_string();
-    let graph = fhec_onnx::import_file(&args.model)?;
+    let model_file = model.display().to_string();
+    let frames_file = input.display().to_string();
+    let graph = fhec_onnx::import_file(model)?;
     let output_index = select_output(&graph, &model_file, args.output.as_deref())?;
-    let batch = read_npy(&args.input).map_err(|e| CliError::ir(&frames_file, e))?;
-    let frames = split_frames(&graph, &batch).map_err(|e| CliError::ir(&frames_file, e))?;
+    let batch = read_npy(input).map_err(|e| CliError::ir(&frames_file, e))?;
+    let mut frames = split_frames(&graph, &batch).map_err(|e| CliError::ir(&frames_file, e))?;
+    if let Some(n) = args.frames {
+        frames.truncate(n.max(1));
+    }
     let mut results = Vec::with_capacity(frames.len());
     for frame in &frames {
         let mut outputs = interpret(&graph, std::slice::from_ref(frame))
@@ -76,6 +108,16 @@ pub fn run(args: Args) -> Result<(), CliError> {
     };
     std::io::stdout().lock().write_all(text.as_bytes())?;
     Ok(())
+}
+
+fn settings<'a>(args: &Args, frames: Option<&'a std::path::Path>) -> InferSettings<'a> {
+    InferSettings {
+        frames,
+        max_frames: args.frames,
+        json: args.json,
+        allow_insecure: args.allow_insecure,
+        schedule: args.schedule.schedule(),
+    }
 }
 
 /// The index of the graph output named `name`, or of the first output.

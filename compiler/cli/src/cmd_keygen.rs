@@ -4,13 +4,12 @@
 
 use std::path::PathBuf;
 
-use fhec_runtime::exec::client::key_count;
 use fhec_runtime::exec::files::{
     eval_keys_with_bootstrap_to_bytes, public_key_to_bytes, secret_key_to_bytes,
 };
-use fhec_runtime::exec::{generate_keys, progress_bar};
+use fhec_runtime::exec::{generate_keys, key_counts, progress_bar};
 
-use crate::encrypted_infer::{exec_err, load_plan, plan_params, write_atomic};
+use crate::encrypted_infer::{exec_err, load_plan, plan_params, write_atomic, KeysReport};
 use crate::error::CliError;
 
 #[derive(Debug, clap::Args)]
@@ -34,7 +33,8 @@ pub fn run(args: Args) -> Result<(), CliError> {
             format!("creating {}: {e}", args.out.display()),
         ))
     })?;
-    let pb = progress_bar(key_count(&plan), "keygen", false);
+    let counts = KeysReport::from(&key_counts(&plan, &params).map_err(exec_err)?);
+    let pb = progress_bar(counts.total, "keygen", false);
     let keys = generate_keys(&plan, &params, Some(&pb)).map_err(exec_err)?;
     pb.finish_and_clear();
     // A bootstrapping plan's encapsulation keys go into eval.keys too: they are public evaluation material.
@@ -46,15 +46,11 @@ pub fn run(args: Args) -> Result<(), CliError> {
     write_atomic(&args.out.join("public.key"), &public)?;
     write_atomic(&args.out.join("secret.key"), &secret)?;
     println!(
-        "keys for plan {} (fingerprint {}) in {}: eval.keys {} bytes ({} rotation(s){}{}{}), public.key {} bytes, secret.key {} bytes (keep it on the client)",
+        "keys for plan {} (fingerprint {}) in {}: {counts}; eval.keys {} bytes, public.key {} bytes, secret.key {} bytes (keep it on the client)",
         args.plan.display(),
         plan.model_fingerprint,
         args.out.display(),
         eval.len(),
-        plan.rotations.len(),
-        if plan.needs_conjugation { ", conjugation" } else { "" },
-        if keys.eval.has_relin() { ", relinearisation" } else { "" },
-        if keys.bootstrap.is_some() { ", bootstrapping" } else { "" },
         public.len(),
         secret.len()
     );

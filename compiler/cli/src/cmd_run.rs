@@ -10,7 +10,7 @@ use fhec_runtime::exec::files::{
 use fhec_runtime::exec::{progress_bar, ExecOptions, PlanExecutor};
 
 use crate::encrypted_infer::{
-    exec_err, load_plan, peak_rss_bytes, plan_params, read_input, write_atomic,
+    exec_err, load_plan, peak_rss_bytes, plan_params, read_input, write_atomic, ScheduleArg,
 };
 use crate::error::CliError;
 
@@ -33,6 +33,9 @@ pub struct Args {
     /// Print the run's statistics as JSON (no progress bar).
     #[arg(long)]
     json: bool,
+    /// Run independent instructions at once, or one after another.
+    #[arg(long, value_enum, default_value_t = ScheduleArg::default())]
+    schedule: ScheduleArg,
 }
 
 pub fn run(args: Args) -> Result<(), CliError> {
@@ -65,6 +68,7 @@ pub fn run(args: Args) -> Result<(), CliError> {
             &ExecOptions {
                 keep_blocks: false,
                 progress: Some(pb.clone()),
+                schedule: args.schedule.schedule(),
             },
         )
         .map_err(exec_err)?;
@@ -82,6 +86,7 @@ pub fn run(args: Args) -> Result<(), CliError> {
             "bootstraps": s.bootstraps,
             "plaintexts_encoded": s.plaintexts_encoded,
             "peak_live_ciphertexts": s.peak_live_ciphertexts,
+            "schedule": format!("{:?}", args.schedule),
             "peak_rss_bytes": peak_rss_bytes(),
         });
         println!("{v}");

@@ -7,14 +7,14 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use fhec_compiler::{compile, fingerprint, CompileOptions, ConvStrategy, ReluMethod};
+use fhec_compiler::{compile, fingerprint, CompileError, CompileOptions, ConvStrategy, ReluMethod};
 use fhec_ir::ckks_params::{AllowInsecure, CkksParamsLiteral};
 use fhec_ir::plan::{binary, Plan};
 use fhec_ir::{Graph, Tensor};
 use fhec_runtime::ckks::Parameters;
 use fhec_runtime::exec::{
-    encrypt_inputs, generate_keys, progress_bar, ExecError, ExecOptions, PlanDecryptor,
-    PlanExecutor,
+    bootstrap_declaration, encrypt_inputs, generate_keys, key_counts, progress_bar, ExecError,
+    ExecOptions, KeyCounts, PlanDecryptor, PlanExecutor, Schedule,
 };
 use serde::Serialize;
 
@@ -135,9 +135,57 @@ struct ParamsReport {
     bootstraps: usize,
 }
 
+/// Every key the client made, by kind (`fhec keygen` prints the same).
+#[derive(Debug, Serialize)]
+pub struct KeysReport {
+    pub total: u64,
+    /// Rotation keys, the plan's and the bootstrapping circuit's.
+    pub rotations: usize,
+    pub bootstrap_rotations: usize,
+    pub conjugation: bool,
+    pub relinearization: bool,
+    pub encapsulation: usize,
+}
+
+impl From<&KeyCounts> for KeysReport {
+    fn from(c: &KeyCounts) -> Self {
+        Self {
+            total: c.total(),
+            rotations: c.rotations,
+            bootstrap_rotations: c.bootstrap_rotations,
+            conjugation: c.conjugation,
+            relinearization: c.relinearization,
+            encapsulation: c.encapsulation,
+        }
+    }
+}
+
+impl std::fmt::Display for KeysReport {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "{} keys: public, {} rotation ({} for bootstrapping)",
+            self.total, self.rotations, self.bootstrap_rotations
+        )?;
+        if self.conjugation {
+            write!(f, ", conjugation")?;
+        }
+        if self.relinearization {
+            write!(f, ", relinearisation")?;
+        }
+        if self.encapsulation > 0 {
+            write!(f, ", {} encapsulation", self.encapsulation)?;
+        }
+        Ok(())
+    }
+}
+
 #[derive(Debug, Serialize)]
 struct InferReport {
     plan: String,
+    /// How the executor scheduled instructions.
+    schedule: String,
+    keys: KeysReport,
     frames: usize,
     /// Per frame, every output's values flattened in output order.
     outputs: Vec<Vec<f64>>,
@@ -170,13 +218,117 @@ struct RunReport {
     max_alignment_rel: f64,
 }
 
-/// Compiles `model` with the default options (calibration.npy next to the model).
-fn compile_default(model: &Path) -> Result<(Plan, Graph), CliError> {
+/// The bootstrapping preset `infer MODEL.onnx` falls back to when the model is deeper than
+/// [`DEFAULT_PRESET`]'s levels (128-bit secure, see docs/bootstrapping.md).
+pub const BOOTSTRAP_PRESET: &str = "BOOT_N16_L10";
+
+/// The bundled default of `fhec infer` without a model: the small navigation policy (conv encoder,
+/// actor head, Gym surrogate), its calibration frames and its 16 held-out test frames, embedded in the
+/// binary so that it runs from a fresh clone anywhere.
+pub const BUNDLED_MODEL_NAME: &str = "models/small/navigation.onnx";
+static BUNDLED_MODEL: &[u8] = include_bytes!("../../../models/small/navigation.onnx");
+static BUNDLED_CALIBRATION: &[u8] = include_bytes!("../../../models/small/calibration.npy");
+static BUNDLED_FRAMES: &[u8] = include_bytes!("../../../models/small/test.npy");
+
+/// What `fhec infer` runs.
+#[derive(Clone, Copy, Debug)]
+pub enum InferTarget<'a> {
+    /// An ONNX model, compiled in process (calibration.npy next to it).
+    Model(&'a Path),
+    /// A plan from `fhec compile` (its recorded source model gives the reference).
+    Plan(&'a Path),
+    /// The bundled small navigation model.
+    Bundled,
+}
+
+/// How `fhec infer` runs, besides the target.
+#[derive(Clone, Debug)]
+pub struct InferSettings<'a> {
+    /// Frames (.npy); `None` for the bundled test frames.
+    pub frames: Option<&'a Path>,
+    /// Run only the first this many frames.
+    pub max_frames: Option<usize>,
+    pub json: bool,
+    pub allow_insecure: bool,
+    pub schedule: Schedule,
+}
+
+/// Which instructions run at once (`--schedule`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum)]
+pub enum ScheduleArg {
+    /// One instruction after another; the CKKS kernels use both cores over RNS limbs.
+    Sequential,
+    /// Independent instructions (the ciphertexts of a tensor, the halves of a sum) at once.
+    #[default]
+    Parallel,
+}
+
+impl ScheduleArg {
+    pub fn schedule(self) -> Schedule {
+        match self {
+            ScheduleArg::Sequential => Schedule::Sequential,
+            ScheduleArg::Parallel => Schedule::parallel(),
+        }
+    }
+}
+
+/// Compiles a model with `fhec compile`'s defaults: [`DEFAULT_PRESET`], or [`BOOTSTRAP_PRESET`] when
+/// the circuit is deeper than its levels. Returns the plan and the preset used.
+fn compile_model(
+    bytes: &[u8],
+    graph: &Graph,
+    calibration: &Tensor,
+    shown: &str,
+    source_model: Option<String>,
+) -> Result<(Plan, &'static str), CliError> {
+    let calibration: Vec<Vec<Tensor>> = fhec_ir::split_frames(graph, calibration)
+        .map_err(|e| CliError::ir(&format!("{shown} calibration frames"), e))?
+        .into_iter()
+        .map(|t| vec![t])
+        .collect();
+    let model_name = Path::new(shown)
+        .file_stem()
+        .map(|s| s.to_string_lossy().to_string())
+        .unwrap_or_default();
+    for preset in [DEFAULT_PRESET, BOOTSTRAP_PRESET] {
+        let (params, bootstrap) = if preset == BOOTSTRAP_PRESET {
+            let (literal, spec) = bootstrap_declaration(preset).map_err(exec_err)?;
+            (literal, Some(spec))
+        } else {
+            let literal = CkksParamsLiteral::preset(preset)
+                .map_err(|e| CliError::Usage(format!("preset {preset}: {e}")))?;
+            (literal, None)
+        };
+        let options = CompileOptions {
+            params_name: preset.into(),
+            params,
+            bootstrap,
+            precision_bits: 10,
+            conv: ConvStrategy::Auto,
+            relu: ReluMethod::Minimax,
+            range_margin: 1.25,
+            model_name: model_name.clone(),
+            // The same options text as `fhec compile` with its defaults (and --bootstrap-preset for the
+            // fallback), so both give the same fingerprint.
+            fingerprint: fingerprint(bytes, &format!("{preset} auto 10 minimax None 1.25")),
+            source_model: source_model.clone(),
+        };
+        match compile(graph.clone(), options, calibration.clone(), None, false) {
+            Ok(out) => return Ok((out.plan, preset)),
+            Err(CompileError::DepthExhausted { .. }) if preset == DEFAULT_PRESET => continue,
+            Err(e) => return Err(CliError::Usage(format!("{shown} (preset {preset}): {e}"))),
+        }
+    }
+    Err(CliError::Usage(format!(
+        "{shown}: no preset fits the circuit"
+    )))
+}
+
+/// Compiles `model` (calibration.npy next to it).
+fn compile_file(model: &Path) -> Result<(Plan, Graph), CliError> {
     let shown = model.display().to_string();
     let bytes = read_input(model, "model")?;
     let graph = fhec_onnx::import_file(model)?;
-    let params = CkksParamsLiteral::preset(DEFAULT_PRESET)
-        .map_err(|e| CliError::Usage(format!("preset {DEFAULT_PRESET}: {e}")))?;
     let cal_path = model
         .parent()
         .unwrap_or(Path::new("."))
@@ -187,73 +339,96 @@ fn compile_default(model: &Path) -> Result<(Plan, Graph), CliError> {
             cal_path.display()
         ))
     })?;
-    let calibration: Vec<Vec<Tensor>> = fhec_ir::split_frames(&graph, &cal)
-        .map_err(|e| CliError::ir(&cal_path.display().to_string(), e))?
-        .into_iter()
-        .map(|t| vec![t])
-        .collect();
-    let options = CompileOptions {
-        params_name: DEFAULT_PRESET.into(),
-        params,
-        bootstrap: None,
-        precision_bits: 10,
-        conv: ConvStrategy::Auto,
-        relu: ReluMethod::Minimax,
-        range_margin: 1.25,
-        model_name: model
-            .file_stem()
-            .map(|s| s.to_string_lossy().to_string())
-            .unwrap_or_default(),
-        // The same options text as `fhec compile` with its defaults, so both give the same fingerprint.
-        fingerprint: fingerprint(
-            &bytes,
-            &format!("{DEFAULT_PRESET} auto 10 minimax None 1.25"),
-        ),
-        source_model: Some(shown.clone()),
-    };
-    let out = compile(graph.clone(), options, calibration, None, false)
-        .map_err(|e| CliError::Usage(format!("{shown}: {e}")))?;
-    Ok((out.plan, graph))
+    let (plan, _) = compile_model(&bytes, &graph, &cal, &shown, Some(shown.clone()))?;
+    Ok((plan, graph))
+}
+
+/// The bundled model, compiled, and its reference graph.
+fn compile_bundled() -> Result<(Plan, Graph), CliError> {
+    let graph = fhec_onnx::import_bytes(BUNDLED_MODEL, BUNDLED_MODEL_NAME)?;
+    let cal = fhec_ir::npy::parse_npy(BUNDLED_CALIBRATION, "bundled calibration.npy")
+        .map_err(CliError::Npy)?;
+    let (plan, _) = compile_model(BUNDLED_MODEL, &graph, &cal, BUNDLED_MODEL_NAME, None)?;
+    Ok((plan, graph))
 }
 
 /// `fhec infer` without `--plaintext`.
-pub fn run(
-    model_or_plan: &Path,
-    frames_path: &Path,
-    json: bool,
-    allow_insecure: bool,
-) -> Result<(), CliError> {
+pub fn run(target: InferTarget<'_>, settings: &InferSettings<'_>) -> Result<(), CliError> {
     let start = Instant::now();
-    let is_onnx = model_or_plan.extension().is_some_and(|e| e == "onnx");
-    let (plan, graph) = if is_onnx {
-        compile_default(model_or_plan)?
-    } else {
-        let plan = load_plan(model_or_plan)?;
-        let model = plan
-            .source_model
-            .clone()
-            .map(PathBuf::from)
-            .ok_or_else(|| {
-                CliError::Usage(format!(
-                    "{}: the plan records no source model, which the reference outputs need",
-                    model_or_plan.display()
-                ))
-            })?;
-        let graph = fhec_onnx::import_file(&model)?;
-        (plan, graph)
+    let json = settings.json;
+    let (plan, graph, shown) = match target {
+        InferTarget::Model(model) => {
+            let (plan, graph) = compile_file(model)?;
+            (plan, graph, model.display().to_string())
+        }
+        InferTarget::Bundled => {
+            let (plan, graph) = compile_bundled()?;
+            (plan, graph, format!("{BUNDLED_MODEL_NAME} (bundled)"))
+        }
+        InferTarget::Plan(path) => {
+            let plan = load_plan(path)?;
+            let model = plan
+                .source_model
+                .clone()
+                .map(PathBuf::from)
+                .ok_or_else(|| {
+                    CliError::Usage(format!(
+                        "{}: the plan records no source model, which the reference outputs need",
+                        path.display()
+                    ))
+                })?;
+            let graph = fhec_onnx::import_file(&model)?;
+            (plan, graph, path.display().to_string())
+        }
     };
-    let params = plan_params(&plan, allow_insecure)?;
-    let frames_file = frames_path.display().to_string();
-    let batch = fhec_ir::npy::read_npy(frames_path).map_err(CliError::Npy)?;
-    let frames =
+    let params = plan_params(&plan, settings.allow_insecure)?;
+    let (batch, frames_file) = match settings.frames {
+        Some(path) => (
+            fhec_ir::npy::read_npy(path).map_err(CliError::Npy)?,
+            path.display().to_string(),
+        ),
+        None => (
+            fhec_ir::npy::parse_npy(BUNDLED_FRAMES, "bundled test.npy").map_err(CliError::Npy)?,
+            "models/small/test.npy (bundled)".to_string(),
+        ),
+    };
+    let mut frames =
         fhec_ir::split_frames(&graph, &batch).map_err(|e| CliError::ir(&frames_file, e))?;
+    if let Some(n) = settings.max_frames {
+        frames.truncate(n.max(1));
+    }
+
+    // Progress lines on stderr for the human report (bars only show on a terminal).
+    let status = |line: String| {
+        if !json {
+            eprintln!("{line}");
+        }
+    };
+    let plan_bootstraps = plan
+        .instrs
+        .iter()
+        .filter(|i| matches!(i.op, fhec_ir::plan::CtOp::Bootstrap { .. }))
+        .count();
+    status(format!(
+        "{shown}: plan of {} instructions, N = 2^{}, {} bootstrap(s) per frame ({:.1} s); {} frame(s) from {frames_file}",
+        plan.instrs.len(),
+        plan.params.log_n,
+        plan_bootstraps,
+        start.elapsed().as_secs_f64(),
+        frames.len()
+    ));
 
     // Client: keys. The server gets only the evaluation keys (moved into the executor).
     let keygen_start = Instant::now();
-    let pb = progress_bar(fhec_runtime::exec::client::key_count(&plan), "keygen", json);
+    let counts = key_counts(&plan, &params).map_err(exec_err)?;
+    let pb = progress_bar(counts.total(), "keygen", json);
     let keys = generate_keys(&plan, &params, Some(&pb)).map_err(exec_err)?;
     pb.finish_and_clear();
     let keygen_seconds = keygen_start.elapsed().as_secs_f64();
+    status(format!(
+        "keygen: {} in {keygen_seconds:.1} s",
+        KeysReport::from(&counts)
+    ));
     let public = keys.public;
     let decryptor = PlanDecryptor::new(&params, keys.secret).map_err(exec_err)?;
     let executor = PlanExecutor::with_bootstrap(&plan, &params, keys.eval, keys.bootstrap)
@@ -280,10 +455,19 @@ pub fn run(
                 &ExecOptions {
                     keep_blocks: true,
                     progress: Some(pb.clone()),
+                    schedule: settings.schedule,
                 },
             )
             .map_err(exec_err)?;
         pb.finish_and_clear();
+        status(format!(
+            "frame {}/{}: {:.1} s on the server ({} bootstraps, peak {} live ciphertexts)",
+            k + 1,
+            frames.len(),
+            out.stats.seconds,
+            out.stats.bootstraps,
+            out.stats.peak_live_ciphertexts
+        ));
         run_seconds += out.stats.seconds;
         bootstraps = out.stats.bootstraps;
         let st = &out.stats;
@@ -302,7 +486,7 @@ pub fn run(
         }
         outputs.push(got);
         let trace = fhec_ir::interpret_trace(&graph, std::slice::from_ref(frame))
-            .map_err(|e| CliError::ir(&model_or_plan.display().to_string(), e))?;
+            .map_err(|e| CliError::ir(&shown, e))?;
         let mut want = Vec::new();
         for o in graph.outputs() {
             want.extend(
@@ -338,7 +522,9 @@ pub fn run(
         .fold(0.0, f64::max);
     let security = params.security();
     let report = InferReport {
-        plan: model_or_plan.display().to_string(),
+        plan: shown.clone(),
+        schedule: format!("{:?}", settings.schedule),
+        keys: KeysReport::from(&counts),
         frames: frames.len(),
         r2: crate::cmd_simulate::r2_score(&outputs, &reference),
         outputs,
@@ -394,6 +580,7 @@ fn human_report(r: &InferReport) -> String {
         },
         r.params.bootstraps
     );
+    s.push_str(&format!("{}; schedule {}\n", r.keys, r.schedule));
     s.push_str(&format!(
         "{:<20} {:>12} {:>10}\n",
         "block", "MAE", "seconds"

@@ -1,7 +1,7 @@
 //! The client side of a plan: key generation (only the keys the plan uses), input packing and encryption
 //! with the public key, and decryption of outputs and block markers with the secret key.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 
 use fhec_ir::plan::simulate::{decode_runs, encode_layout};
 use fhec_ir::plan::{CtOp, Plan, TensorSignature};
@@ -11,7 +11,9 @@ use num_complex::Complex64;
 use fhec_ir::ckks_params::CkksParamsLiteral;
 use fhec_ir::plan::BootstrapSpec;
 
-use crate::bootstrap::{BootstrapCircuit, BootstrapPreset, BootstrappingKeys, SparseSwitchKey};
+use crate::bootstrap::{
+    BootstrapCircuit, BootstrapKeyGenerator, BootstrapPreset, BootstrappingKeys, SparseSwitchKey,
+};
 use crate::ckks::{
     Ciphertext, Decryptor, Encoder, Encryptor, EvaluationKeys, KeyGenerator, Parameters, PublicKey,
     SecretKey, SwitchingKey,
@@ -105,81 +107,170 @@ pub fn needs_relinearization(plan: &Plan) -> bool {
         .any(|i| matches!(i.op, CtOp::Relinearize { .. } | CtOp::MulCt { .. }))
 }
 
-/// Number of switching keys `generate_keys` makes for `plan` (for progress bars).
-pub fn key_count(plan: &Plan) -> u64 {
-    1 + plan.rotations.len() as u64
-        + u64::from(plan.needs_conjugation)
-        + u64::from(needs_relinearization(plan))
+/// Every key `generate_keys` makes for a plan, by kind (for the keygen report and progress bars).
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct KeyCounts {
+    /// Distinct rotation (Galois) keys, the plan's and the bootstrapping circuit's together.
+    pub rotations: usize,
+    /// Of those, the ones only the bootstrapping circuit needs.
+    pub bootstrap_rotations: usize,
+    pub conjugation: bool,
+    pub relinearization: bool,
+    /// The two sparse-secret encapsulation keys of a bootstrapping plan (0 or 2).
+    pub encapsulation: usize,
+}
+
+impl KeyCounts {
+    /// All keys, the public key included.
+    pub fn total(&self) -> u64 {
+        1 + self.rotations as u64
+            + u64::from(self.conjugation)
+            + u64::from(self.relinearization)
+            + self.encapsulation as u64
+    }
+}
+
+/// What one plan's key generation makes: the Galois elements of its rotations, and for a bootstrapping
+/// plan the circuit (whose keys `crate::bootstrap` generates: conjugation, relinearisation, the
+/// encapsulation keys).
+struct KeyPlan {
+    /// Rotation Galois elements (the plan's and the circuit's), without the identity and conjugation.
+    rotation_elements: Vec<u64>,
+    bootstrap_rotations: usize,
+    circuit: Option<BootstrapCircuit>,
+    conjugation: bool,
+    relinearization: bool,
+}
+
+impl KeyPlan {
+    fn new(plan: &Plan, params: &Parameters) -> Result<Self, ExecError> {
+        let n = params.n();
+        let elements = |steps: &[i64]| -> BTreeSet<u64> {
+            steps
+                .iter()
+                .map(|&k| galois_element_for_rotation(k, n))
+                .filter(|&g| g != 1)
+                .collect()
+        };
+        let plan_elements = elements(&plan.rotations);
+        let first_bootstrap = plan
+            .instrs
+            .iter()
+            .position(|i| matches!(i.op, CtOp::Bootstrap { .. }));
+        let circuit = match first_bootstrap {
+            None => None,
+            Some(index) => {
+                let preset =
+                    bootstrap_preset_of(&plan.params).ok_or(ExecError::BootstrapUnsupported {
+                        index,
+                        node: ": the plan's parameters are no bootstrapping preset".into(),
+                    })?;
+                Some(BootstrapCircuit::new(params, &preset.boot)?)
+            }
+        };
+        let circuit_elements = circuit
+            .as_ref()
+            .map(|c| elements(&c.rotations()))
+            .unwrap_or_default();
+        let bootstrap_rotations = circuit_elements.difference(&plan_elements).count();
+        let all: BTreeSet<u64> = plan_elements.union(&circuit_elements).copied().collect();
+        let conjugation_element = galois_element_for_conjugation(n);
+        let bootstrapping = circuit.is_some();
+        Ok(Self {
+            rotation_elements: all
+                .into_iter()
+                .filter(|&g| g != conjugation_element)
+                .collect(),
+            bootstrap_rotations,
+            circuit,
+            conjugation: plan.needs_conjugation || bootstrapping,
+            relinearization: needs_relinearization(plan) || bootstrapping,
+        })
+    }
+
+    fn counts(&self) -> KeyCounts {
+        KeyCounts {
+            rotations: self.rotation_elements.len(),
+            bootstrap_rotations: self.bootstrap_rotations,
+            conjugation: self.conjugation,
+            relinearization: self.relinearization,
+            encapsulation: if self.circuit.is_some() { 2 } else { 0 },
+        }
+    }
+}
+
+/// Every key `generate_keys` makes for `plan`, by kind.
+pub fn key_counts(plan: &Plan, params: &Parameters) -> Result<KeyCounts, ExecError> {
+    Ok(KeyPlan::new(plan, params)?.counts())
 }
 
 /// Generates a fresh secret key, the public key, and exactly the evaluation keys the plan uses: the
 /// relinearisation key if it multiplies ciphertexts, one Galois key per rotation step, and the
-/// conjugation key if it conjugates. `progress` advances once per key.
+/// conjugation key if it conjugates; for a bootstrapping plan also the circuit's rotation keys,
+/// conjugation, relinearisation and the two encapsulation keys. `progress` advances once per key
+/// (`key_counts(..).total()` in all).
 pub fn generate_keys(
     plan: &Plan,
     params: &Parameters,
     progress: Option<&ProgressBar>,
 ) -> Result<PlanKeys, ExecError> {
-    let first_bootstrap = plan
-        .instrs
-        .iter()
-        .position(|i| matches!(i.op, CtOp::Bootstrap { .. }));
-    if let Some(index) = first_bootstrap {
-        let preset = bootstrap_preset_of(&plan.params).ok_or(ExecError::BootstrapUnsupported {
-            index,
-            node: ": the plan's parameters are no bootstrapping preset".into(),
-        })?;
-        let circuit = BootstrapCircuit::new(params, &preset.boot)?;
-        let mut keygen = KeyGenerator::new(params)?;
-        let public = keygen.public_key();
-        let keys = crate::bootstrap::generate_keys(
-            &circuit,
-            &mut keygen,
-            &plan.rotations,
-            progress.is_some(),
-        )?;
+    let key_plan = KeyPlan::new(plan, params)?;
+    let tick = |k: u64| {
+        if let Some(pb) = progress {
+            pb.inc(k);
+        }
+    };
+    let mut keygen = KeyGenerator::new(params)?;
+    let public = keygen.public_key();
+    tick(1);
+    let mut galois = BTreeMap::new();
+    for &g in &key_plan.rotation_elements {
+        galois.insert(g, keygen.galois_key(g));
+        tick(1);
+    }
+    if let Some(circuit) = &key_plan.circuit {
+        // The bootstrapping module makes conjugation, relinearisation and the encapsulation keys (the
+        // rotation keys are all made above, so that the bar counts each of them).
+        if let Some(pb) = progress {
+            pb.set_message("conjugation, relinearisation, encapsulation keys");
+        }
         let BootstrappingKeys {
             eval,
             to_sparse,
             from_sparse,
-        } = keys;
+        } = BootstrapKeyGenerator::new(&mut keygen)?.generate(
+            &[],
+            circuit.boot_params().ephemeral_hamming_weight,
+            circuit.boot_params().ephemeral_prime_bits,
+            false,
+        )?;
+        tick(4);
+        if let Some(pb) = progress {
+            pb.set_message("");
+        }
+        galois.extend(eval.galois);
         return Ok(PlanKeys {
             secret: keygen.into_secret_key(),
             public,
-            eval,
+            eval: EvaluationKeys {
+                fingerprint: eval.fingerprint,
+                relin: eval.relin,
+                galois,
+            },
             bootstrap: Some(EncapsulationKeys {
                 to_sparse,
                 from_sparse,
             }),
         });
     }
-    let tick = || {
-        if let Some(pb) = progress {
-            pb.inc(1);
-        }
-    };
-    let mut keygen = KeyGenerator::new(params)?;
-    let public = keygen.public_key();
-    tick();
-    let n = params.n();
-    let mut galois = BTreeMap::new();
-    let mut elements: Vec<u64> = plan
-        .rotations
-        .iter()
-        .map(|&k| galois_element_for_rotation(k, n))
-        .collect();
-    if plan.needs_conjugation {
-        elements.push(galois_element_for_conjugation(n));
+    if key_plan.conjugation {
+        let g = galois_element_for_conjugation(params.n());
+        galois.insert(g, keygen.galois_key(g));
+        tick(1);
     }
-    for g in elements {
-        if g != 1 && !galois.contains_key(&g) {
-            galois.insert(g, keygen.galois_key(g));
-        }
-        tick();
-    }
-    let relin = if needs_relinearization(plan) {
+    let relin = if key_plan.relinearization {
         let k = keygen.relin_key();
-        tick();
+        tick(1);
         Some(k)
     } else {
         None

@@ -7,7 +7,7 @@
 //! plan's stated scale. Between such products the true scale drifts from the nominal one by at most the
 //! primes' deviation from their bit sizes, which bounds the per-step check below.
 
-use std::collections::{BTreeMap, HashMap};
+use std::collections::{BTreeSet, HashMap, HashSet};
 use std::time::Instant;
 
 use fhec_ir::plan::{CtId, CtOp, Instr, Plan, PtId};
@@ -19,6 +19,7 @@ use crate::bootstrap::{BootstrapCircuit, Bootstrapper};
 use crate::ckks::{Ciphertext, Encoder, EvaluationKeys, Evaluator, Parameters, Plaintext};
 use crate::error::RuntimeError;
 use crate::exec::client::{bootstrap_preset_of, EncapsulationKeys};
+use crate::exec::dataflow::Dataflow;
 use crate::exec::error::ExecError;
 
 /// Relative tolerance on log2(scale) for values whose scale the executor sets exactly (products with a
@@ -27,6 +28,11 @@ pub const LOG_SCALE_REL_TOLERANCE: f64 = 1e-6;
 
 /// Plaintexts encoded ahead, in parallel, when a run of independent plaintext operations comes up.
 const ENCODE_WINDOW: usize = 16;
+
+/// How far past the oldest instruction not yet run a parallel batch looks for ready instructions (far
+/// enough to reach the next ciphertext's activation while one runs; the live-ciphertext limit bounds
+/// what this can materialise).
+const LOOKAHEAD: usize = 4096;
 
 /// What the run produced, all still encrypted.
 #[derive(Debug)]
@@ -56,9 +62,95 @@ pub struct ExecStats {
     pub max_alignment_rel: f64,
     /// Largest number of ciphertexts alive at once (values plus hoisted results).
     pub peak_live_ciphertexts: usize,
+    /// The same for the plan run in order (the bound the parallel schedule keeps within a factor 2).
+    pub sequential_peak_live_ciphertexts: usize,
+    /// Most instructions computed at once (1 in order).
+    pub widest_batch: usize,
     /// Plaintexts encoded, and the largest number cached at once.
     pub plaintexts_encoded: usize,
     pub peak_cached_plaintexts: usize,
+}
+
+impl ExecStats {
+    fn add(&mut self, c: &StepCounts) {
+        self.rotations += c.rotations;
+        self.hoisted_rotations += c.hoisted_rotations;
+        self.bootstraps += c.bootstraps;
+        self.scale_alignments += c.scale_alignments;
+        self.max_alignment_rel = self.max_alignment_rel.max(c.max_alignment_rel);
+    }
+}
+
+/// The counters one instruction contributes.
+#[derive(Debug, Default)]
+struct StepCounts {
+    rotations: usize,
+    hoisted_rotations: usize,
+    bootstraps: usize,
+    scale_alignments: usize,
+    max_alignment_rel: f64,
+}
+
+/// One instruction's result, before it is stored.
+#[derive(Debug)]
+struct Step {
+    index: usize,
+    result: Ciphertext,
+    /// Results of the hoist group's later rotations, by instruction.
+    hoisted: Vec<(usize, Ciphertext)>,
+    counts: StepCounts,
+}
+
+/// The mutable state of one run.
+#[derive(Debug)]
+struct RunState {
+    values: HashMap<CtId, Ciphertext>,
+    hoisted: HashMap<usize, Ciphertext>,
+    cache: HashMap<PtKey, Plaintext>,
+    done: Vec<bool>,
+    /// Per value, reads by instructions not yet run.
+    remaining_uses: HashMap<CtId, usize>,
+    /// Values the plan has freed that instructions not yet run still read.
+    free_due: HashSet<CtId>,
+    /// Per constant, uses not yet run (its cached plaintexts go at zero).
+    constant_remaining: HashMap<PtId, usize>,
+    /// The oldest instruction not yet run.
+    next: usize,
+}
+
+impl RunState {
+    /// Marks instruction `index` as run: counts down its operands' and constant's uses and frees what
+    /// the plan frees once nothing still reads it.
+    fn retire(&mut self, plan: &Plan, index: usize) {
+        let ins = &plan.instrs[index];
+        self.done[index] = true;
+        for v in ins.op.operands() {
+            if let Some(n) = self.remaining_uses.get_mut(&v) {
+                *n = n.saturating_sub(1);
+                if *n == 0 && self.free_due.remove(&v) {
+                    self.values.remove(&v);
+                }
+            }
+        }
+        for v in &ins.free_after {
+            if self.remaining_uses.get(v).copied().unwrap_or(0) == 0 {
+                self.values.remove(v);
+            } else {
+                self.free_due.insert(*v);
+            }
+        }
+        if let Some(c) = ins.op.constant() {
+            if let Some(n) = self.constant_remaining.get_mut(&c) {
+                *n = n.saturating_sub(1);
+                if *n == 0 {
+                    self.cache.retain(|(k, _, _), _| *k != c);
+                }
+            }
+        }
+        while self.next < self.done.len() && self.done[self.next] {
+            self.next += 1;
+        }
+    }
 }
 
 /// How to run.
@@ -66,8 +158,30 @@ pub struct ExecStats {
 pub struct ExecOptions {
     /// Keep a copy of each block marker's ciphertexts (for per-block error reports).
     pub keep_blocks: bool,
-    /// Advanced by one per instruction.
+    /// Advanced by one per instruction; its message names a bootstrap while one runs.
     pub progress: Option<ProgressBar>,
+    pub schedule: Schedule,
+}
+
+/// Which instructions run at the same time. The CKKS kernels use rayon over RNS limbs either way.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Schedule {
+    /// One instruction after another, in plan order.
+    #[default]
+    Sequential,
+    /// Up to `width` independent instructions at once (rayon), with the live ciphertexts held under
+    /// twice the in-order peak. The results are the same ciphertexts as in order: every operation is
+    /// deterministic given its operands.
+    Parallel { width: usize },
+}
+
+impl Schedule {
+    /// `Parallel` as wide as the rayon pool.
+    pub fn parallel() -> Self {
+        Schedule::Parallel {
+            width: rayon::current_num_threads(),
+        }
+    }
 }
 
 /// Executes one plan. Holds the evaluator (evaluation keys only: nothing here can decrypt).
@@ -82,6 +196,8 @@ pub struct PlanExecutor<'p> {
     /// Scale of the factor of each plaintext/constant product (by instruction index), from
     /// [`exact_product_scales`].
     product_scales: HashMap<usize, f64>,
+    /// Which instructions wait for which (for parallel batches and out-of-order freeing).
+    flow: Dataflow,
 }
 
 /// What evaluates: an evaluator, or a bootstrapper (which holds the evaluator over the same keys).
@@ -174,6 +290,7 @@ impl<'p> PlanExecutor<'p> {
             encoder: Encoder::new(params),
             drift_budget: 64.0 * drift,
             product_scales: exact_product_scales(plan, params),
+            flow: Dataflow::new(plan),
         })
     }
 
@@ -224,12 +341,19 @@ impl<'p> PlanExecutor<'p> {
     }
 
     /// Runs the plan on `inputs[i][j]`, the ciphertext of `plan.inputs[i].cts[j]`.
+    ///
+    /// Instructions run in batches: each batch holds the oldest instruction not yet run (so the run
+    /// always advances, and with `Schedule::Sequential` it is exactly the plan order) plus, with
+    /// `Schedule::Parallel`, later instructions whose operands exist, up to the width, while the live
+    /// ciphertexts stay under twice the in-order peak. A batch's instructions run at once with rayon;
+    /// the CKKS kernels inside them share the same pool (rayon over RNS limbs).
     pub fn run(
         &self,
         inputs: Vec<Vec<Ciphertext>>,
         options: &ExecOptions,
     ) -> Result<ExecOutput, ExecError> {
         let plan = self.plan;
+        let flow = &self.flow;
         let start = Instant::now();
         if inputs.len() != plan.inputs.len()
             || inputs
@@ -251,18 +375,17 @@ impl<'p> PlanExecutor<'p> {
             .into_iter()
             .map(|v| v.into_iter().map(Some).collect())
             .collect();
+        let width = match options.schedule {
+            Schedule::Parallel { width } if flow.single_assignment => width.max(1),
+            _ => 1,
+        };
+        let live_limit = 2 * flow.sequential_peak.max(1);
+        let total_bootstraps = plan
+            .instrs
+            .iter()
+            .filter(|i| matches!(i.op, CtOp::Bootstrap { .. }))
+            .count();
 
-        // Pre-pass: hoist groups (group -> instructions), last use of each constant, block values.
-        let mut hoist_members: BTreeMap<u32, Vec<usize>> = BTreeMap::new();
-        let mut constant_last_use: HashMap<PtId, usize> = HashMap::new();
-        for (index, ins) in plan.instrs.iter().enumerate() {
-            if let CtOp::Rotate { hoist: Some(g), .. } = ins.op {
-                hoist_members.entry(g).or_default().push(index);
-            }
-            if let Some(c) = ins.op.constant() {
-                constant_last_use.insert(c, index);
-            }
-        }
         let mut block_of_value: HashMap<CtId, Vec<(usize, usize)>> = HashMap::new();
         for (b, marker) in plan.blocks.iter().enumerate() {
             for (k, ct) in marker.tensor.cts.iter().enumerate() {
@@ -276,231 +399,94 @@ impl<'p> PlanExecutor<'p> {
             .collect();
         let mut block_done_at: Vec<f64> = vec![0.0; plan.blocks.len()];
 
-        let mut values: HashMap<CtId, Ciphertext> = HashMap::new();
-        let mut hoisted: HashMap<usize, Ciphertext> = HashMap::new();
-        let mut cache: HashMap<PtKey, Plaintext> = HashMap::new();
+        let mut state = RunState {
+            values: HashMap::new(),
+            hoisted: HashMap::new(),
+            cache: HashMap::new(),
+            done: vec![false; plan.instrs.len()],
+            remaining_uses: flow.uses.clone(),
+            free_due: HashSet::new(),
+            constant_remaining: flow.constant_uses.clone(),
+            next: 0,
+        };
         let mut stats = ExecStats::default();
 
-        for (index, ins) in plan.instrs.iter().enumerate() {
-            let op = ins.op.name();
-            let node = || node_label(plan, ins);
-            let wrap = |source: RuntimeError| ExecError::Instr {
-                index,
-                op,
-                node: node_label(plan, ins),
-                source,
-            };
-            let get = |v: CtId| {
-                values.get(&v).ok_or_else(|| ExecError::Malformed {
-                    index,
-                    op,
-                    what: format!("value {v} is used before it is defined or after it was freed"),
-                })
-            };
-            // Plaintext operations coming up: encode their constants together, in parallel.
-            if let CtOp::MulPlain { .. } | CtOp::AddPlain { .. } = ins.op {
-                let wanted: Vec<PtKey> = plan.instrs[index..]
+        while state.next < plan.instrs.len() {
+            let batch = self.select_batch(&state, width, live_limit);
+            self.encode_ahead(&batch, &mut state, &mut stats)?;
+            let boots = batch
+                .iter()
+                .filter(|&&i| matches!(plan.instrs[i].op, CtOp::Bootstrap { .. }))
+                .count();
+            if let (Some(pb), true) = (&options.progress, boots > 0) {
+                pb.set_message(format!(
+                    "bootstrapping ({} of {total_bootstraps})",
+                    stats.bootstraps + boots
+                ));
+            }
+            // Moves (inputs, hoisted results) need mutable access and no work; the rest computes.
+            let mut steps: Vec<Step> = Vec::with_capacity(batch.len());
+            let mut compute = Vec::with_capacity(batch.len());
+            for &index in &batch {
+                if flow.is_move(plan, index) {
+                    steps.push(self.move_value(index, &mut inputs, &mut state)?);
+                } else {
+                    compute.push(index);
+                }
+            }
+            stats.widest_batch = stats.widest_batch.max(compute.len());
+            let computed: Vec<Result<Step, ExecError>> = if compute.len() <= 1 {
+                compute
                     .iter()
-                    .enumerate()
-                    .take(ENCODE_WINDOW)
-                    .filter_map(|(k, later)| self.plain_key(index + k, later, &values))
-                    .filter(|k| !cache.contains_key(k))
-                    .collect::<std::collections::BTreeSet<_>>()
-                    .into_iter()
-                    .collect();
-                let encoded = wanted
+                    .map(|&i| self.step(i, &state.values, &state.cache))
+                    .collect()
+            } else {
+                compute
                     .par_iter()
-                    .map(|&(c, level, bits)| {
-                        Ok((
-                            (c, level, bits),
-                            self.encode_constant(c, level, f64::from_bits(bits))?,
-                        ))
-                    })
-                    .collect::<Result<Vec<_>, RuntimeError>>()
-                    .map_err(wrap)?;
-                stats.plaintexts_encoded += encoded.len();
-                cache.extend(encoded);
-                stats.peak_cached_plaintexts = stats.peak_cached_plaintexts.max(cache.len());
-            }
-            let result: Ciphertext = match ins.op {
-                CtOp::Input { input, ct } => inputs
-                    .get_mut(input as usize)
-                    .and_then(|v| v.get_mut(ct as usize))
-                    .and_then(Option::take)
-                    .ok_or_else(|| ExecError::Malformed {
-                        index,
-                        op,
-                        what: format!(
-                            "input {input} ciphertext {ct} does not exist or is used twice"
-                        ),
-                    })?,
-                CtOp::Rotate { x, steps, hoist } => {
-                    stats.rotations += 1;
-                    if let Some(r) = hoisted.remove(&index) {
-                        stats.hoisted_rotations += 1;
-                        r
-                    } else {
-                        let members: Vec<usize> = hoist
-                            .and_then(|g| hoist_members.get(&g))
-                            .map(|m| {
-                                m.iter()
-                                    .copied()
-                                    .filter(|&j| {
-                                        j > index
-                                            && matches!(plan.instrs[j].op,
-                                                CtOp::Rotate { x: y, .. } if y == x)
-                                    })
-                                    .collect()
-                            })
-                            .unwrap_or_default();
-                        let xv = get(x)?;
-                        if members.is_empty() {
-                            self.eval().rotate(xv, steps).map_err(wrap)?
-                        } else {
-                            let mut ks = vec![steps];
-                            for &j in &members {
-                                if let CtOp::Rotate { steps: s, .. } = plan.instrs[j].op {
-                                    ks.push(s);
-                                }
-                            }
-                            let mut rs = self.eval().rotate_hoisted(xv, &ks).map_err(wrap)?;
-                            let first = rs.remove(0);
-                            for (&j, r) in members.iter().zip(rs) {
-                                hoisted.insert(j, r);
-                            }
-                            stats.hoisted_rotations += 1;
-                            first
-                        }
-                    }
-                }
-                CtOp::Conjugate { x } => self.eval().conjugate(get(x)?).map_err(wrap)?,
-                CtOp::Add { a, b } | CtOp::Sub { a, b } => {
-                    let (av, bv) = (get(a)?, get(b)?);
-                    let aligned;
-                    let bv = if av.scale() != bv.scale() && av.level() == bv.level() {
-                        // Nominally equal scales whose true values drifted apart: relabel b (its value
-                        // changes by the ratio, at most the drift budget).
-                        let rel = (av.scale() / bv.scale() - 1.0).abs();
-                        if rel > 1e-12 {
-                            stats.scale_alignments += 1;
-                            stats.max_alignment_rel = stats.max_alignment_rel.max(rel);
-                        }
-                        let mut b2 = bv.clone();
-                        self.eval().set_scale(&mut b2, av.scale()).map_err(wrap)?;
-                        aligned = b2;
-                        &aligned
-                    } else {
-                        bv
-                    };
-                    if matches!(ins.op, CtOp::Add { .. }) {
-                        self.eval().add(av, bv).map_err(wrap)?
-                    } else {
-                        self.eval().sub(av, bv).map_err(wrap)?
-                    }
-                }
-                CtOp::Neg { x } => self.eval().neg(get(x)?).map_err(wrap)?,
-                CtOp::AddPlain { x, c } | CtOp::MulPlain { x, c, .. } => {
-                    let key = self.plain_key(index, ins, &values).ok_or_else(|| {
-                        ExecError::Malformed {
-                            index,
-                            op,
-                            what: format!("operand of constant {c} is undefined"),
-                        }
-                    })?;
-                    let pt = match cache.get(&key) {
-                        Some(pt) => pt,
-                        None => {
-                            let pt = self
-                                .encode_constant(c, key.1, f64::from_bits(key.2))
-                                .map_err(wrap)?;
-                            stats.plaintexts_encoded += 1;
-                            cache.entry(key).or_insert(pt)
-                        }
-                    };
-                    let mut r = get(x)?.clone();
-                    if matches!(ins.op, CtOp::AddPlain { .. }) {
-                        self.eval().add_plain_assign(&mut r, pt).map_err(wrap)?;
-                    } else {
-                        self.eval().mul_plain_assign(&mut r, pt).map_err(wrap)?;
-                    }
-                    r
-                }
-                CtOp::AddConst { x, value } => {
-                    let mut r = get(x)?.clone();
-                    self.eval()
-                        .add_const_assign(&mut r, Complex64::new(value, 0.0))
-                        .map_err(wrap)?;
-                    r
-                }
-                CtOp::MulConst {
-                    x,
-                    value,
-                    pt_log_scale,
-                } => {
-                    let xv = get(x)?;
-                    let scale = self.product_scale(index, ins, xv.scale(), pt_log_scale);
-                    self.eval()
-                        .mul_const_with_scale(xv, Complex64::new(value, 0.0), scale)
-                        .map_err(wrap)?
-                }
-                CtOp::MulCt { a, b } => self.eval().mul_no_relin(get(a)?, get(b)?).map_err(wrap)?,
-                CtOp::Relinearize { x } => {
-                    let mut r = get(x)?.clone();
-                    self.eval().relinearize_assign(&mut r).map_err(wrap)?;
-                    r
-                }
-                CtOp::Rescale { x } => self.eval().rescale(get(x)?).map_err(wrap)?,
-                CtOp::DropLevel { x, levels } => {
-                    let xv = get(x)?;
-                    let to = xv.level().checked_sub(levels as usize).ok_or_else(|| {
-                        wrap(RuntimeError::LevelTooLow {
-                            op: "drop_level",
-                            level: xv.level(),
-                            needed: levels as usize,
-                        })
-                    })?;
-                    self.eval().drop_level(xv, to).map_err(wrap)?
-                }
-                CtOp::Bootstrap { x } => match &self.engine {
-                    Engine::Bootstrapping(b) => {
-                        // Out at the circuit's output level and the default scale, which is what the
-                        // compiler states for a bootstrap (and what `exact_product_scales` assumes);
-                        // the check below holds it to that.
-                        let refreshed = b.bootstrap(get(x)?).map_err(wrap)?;
-                        stats.bootstraps += 1;
-                        refreshed
-                    }
-                    Engine::Plain(_) => {
-                        return Err(ExecError::BootstrapUnsupported {
-                            index,
-                            node: node(),
-                        })
-                    }
-                },
+                    .map(|&i| self.step(i, &state.values, &state.cache))
+                    .collect()
             };
-            self.check(index, ins, &result)?;
-            if let Some(slots) = block_of_value.get(&ins.out) {
-                let now = start.elapsed().as_secs_f64();
-                for &(b, k) in slots {
-                    if options.keep_blocks {
-                        blocks[b][k] = Some(result.clone());
-                    }
-                    block_done_at[b] = now;
+            for step in computed {
+                steps.push(step?);
+            }
+            steps.sort_by_key(|s| s.index);
+            if boots > 0 {
+                if let Some(pb) = &options.progress {
+                    pb.set_message("");
                 }
             }
-            values.insert(ins.out, result);
+
+            // Commit: store every result first (the batch's results all exist at once), then free.
+            let now = start.elapsed().as_secs_f64();
+            let mut executed = Vec::with_capacity(steps.len());
+            for step in steps {
+                let ins = &plan.instrs[step.index];
+                stats.add(&step.counts);
+                if let Some(slots) = block_of_value.get(&ins.out) {
+                    for &(b, k) in slots {
+                        if options.keep_blocks {
+                            blocks[b][k] = Some(step.result.clone());
+                        }
+                        block_done_at[b] = now;
+                    }
+                }
+                state.values.insert(ins.out, step.result);
+                state.hoisted.extend(step.hoisted);
+                executed.push(step.index);
+            }
             stats.peak_live_ciphertexts = stats
                 .peak_live_ciphertexts
-                .max(values.len() + hoisted.len());
-            for v in &ins.free_after {
-                values.remove(v);
+                .max(state.values.len() + state.hoisted.len());
+            for index in executed {
+                state.retire(plan, index);
+                if let Some(pb) = &options.progress {
+                    pb.inc(1);
+                }
             }
-            cache.retain(|(c, _, _), _| constant_last_use.get(c).is_some_and(|&last| last > index));
-            if let Some(pb) = &options.progress {
-                pb.inc(1);
-            }
+            stats.peak_cached_plaintexts = stats.peak_cached_plaintexts.max(state.cache.len());
         }
 
+        let values = &state.values;
         let take = |what: String, value: CtId| {
             values
                 .get(&value)
@@ -547,11 +533,294 @@ impl<'p> PlanExecutor<'p> {
         }
         stats.block_seconds = block_seconds;
         stats.instructions = plan.instrs.len();
+        stats.sequential_peak_live_ciphertexts = flow.sequential_peak;
         stats.seconds = start.elapsed().as_secs_f64();
         Ok(ExecOutput {
             outputs,
             blocks,
             stats,
+        })
+    }
+
+    /// The next batch: the oldest instruction not yet run, then (for `width` > 1) later ready ones in
+    /// plan order within the look-ahead, up to `width` computing instructions and while the live
+    /// ciphertexts plus the batch stay under `live_limit`. Moves ride along without counting.
+    fn select_batch(&self, state: &RunState, width: usize, live_limit: usize) -> Vec<usize> {
+        let plan = self.plan;
+        let flow = &self.flow;
+        let first = state.next;
+        let mut batch = vec![first];
+        if width <= 1 {
+            return batch;
+        }
+        let mut computing = usize::from(!flow.is_move(plan, first));
+        let live = state.values.len() + state.hoisted.len();
+        let end = (first + LOOKAHEAD).min(plan.instrs.len());
+        for j in first + 1..end {
+            if computing >= width || live + batch.len() >= live_limit {
+                break;
+            }
+            if state.done[j] || !flow.deps[j].iter().all(|&d| state.done[d]) {
+                continue;
+            }
+            batch.push(j);
+            if !flow.is_move(plan, j) {
+                computing += 1;
+            }
+        }
+        batch
+    }
+
+    /// Encodes, together and in parallel, the plaintexts the batch needs that are not cached, with those
+    /// of the next `ENCODE_WINDOW` instructions whose operands exist (BSGS diagonals come in runs).
+    fn encode_ahead(
+        &self,
+        batch: &[usize],
+        state: &mut RunState,
+        stats: &mut ExecStats,
+    ) -> Result<(), ExecError> {
+        let plan = self.plan;
+        let missing = batch.iter().find(|&&i| {
+            self.plain_key(i, &plan.instrs[i], &state.values)
+                .is_some_and(|k| !state.cache.contains_key(&k))
+        });
+        let Some(&first_missing) = missing else {
+            return Ok(());
+        };
+        let window_end = (state.next + ENCODE_WINDOW).min(plan.instrs.len());
+        let wanted: BTreeSet<PtKey> = batch
+            .iter()
+            .copied()
+            .chain(state.next..window_end)
+            .filter(|&j| !state.done[j])
+            .filter_map(|j| self.plain_key(j, &plan.instrs[j], &state.values))
+            .filter(|k| !state.cache.contains_key(k))
+            .collect();
+        let ins = &plan.instrs[first_missing];
+        let encoded = wanted
+            .into_par_iter()
+            .map(|(c, level, bits)| {
+                Ok((
+                    (c, level, bits),
+                    self.encode_constant(c, level, f64::from_bits(bits))?,
+                ))
+            })
+            .collect::<Result<Vec<_>, RuntimeError>>()
+            .map_err(|source| ExecError::Instr {
+                index: first_missing,
+                op: ins.op.name(),
+                node: node_label(plan, ins),
+                source,
+            })?;
+        stats.plaintexts_encoded += encoded.len();
+        state.cache.extend(encoded);
+        stats.peak_cached_plaintexts = stats.peak_cached_plaintexts.max(state.cache.len());
+        Ok(())
+    }
+
+    /// An instruction that only moves a ciphertext: an input, or a rotation its hoist leader computed.
+    fn move_value(
+        &self,
+        index: usize,
+        inputs: &mut [Vec<Option<Ciphertext>>],
+        state: &mut RunState,
+    ) -> Result<Step, ExecError> {
+        let ins = &self.plan.instrs[index];
+        let op = ins.op.name();
+        let mut counts = StepCounts::default();
+        let result = match ins.op {
+            CtOp::Input { input, ct } => inputs
+                .get_mut(input as usize)
+                .and_then(|v| v.get_mut(ct as usize))
+                .and_then(Option::take)
+                .ok_or_else(|| ExecError::Malformed {
+                    index,
+                    op,
+                    what: format!("input {input} ciphertext {ct} does not exist or is used twice"),
+                })?,
+            _ => {
+                counts.rotations += 1;
+                counts.hoisted_rotations += 1;
+                state
+                    .hoisted
+                    .remove(&index)
+                    .ok_or_else(|| ExecError::Malformed {
+                        index,
+                        op,
+                        what: "the hoisted rotation's group leader produced no result for it"
+                            .into(),
+                    })?
+            }
+        };
+        self.check(index, ins, &result)?;
+        Ok(Step {
+            index,
+            result,
+            hoisted: Vec::new(),
+            counts,
+        })
+    }
+
+    /// Computes instruction `index` from the stored values (read only, so that independent instructions
+    /// can compute at once) and checks the result against the plan.
+    fn step(
+        &self,
+        index: usize,
+        values: &HashMap<CtId, Ciphertext>,
+        cache: &HashMap<PtKey, Plaintext>,
+    ) -> Result<Step, ExecError> {
+        let plan = self.plan;
+        let ins = &plan.instrs[index];
+        let op = ins.op.name();
+        let wrap = |source: RuntimeError| ExecError::Instr {
+            index,
+            op,
+            node: node_label(plan, ins),
+            source,
+        };
+        let get = |v: CtId| {
+            values.get(&v).ok_or_else(|| ExecError::Malformed {
+                index,
+                op,
+                what: format!("value {v} is used before it is defined or after it was freed"),
+            })
+        };
+        let mut counts = StepCounts::default();
+        let mut hoisted = Vec::new();
+        let result: Ciphertext = match ins.op {
+            CtOp::Input { .. } => {
+                return Err(ExecError::Malformed {
+                    index,
+                    op,
+                    what: "an input is moved, not computed".into(),
+                })
+            }
+            CtOp::Rotate { x, steps, .. } => {
+                counts.rotations += 1;
+                let xv = get(x)?;
+                let members = &self.flow.followers[index];
+                if members.is_empty() {
+                    self.eval().rotate(xv, steps).map_err(wrap)?
+                } else {
+                    let mut ks = vec![steps];
+                    for &j in members {
+                        if let CtOp::Rotate { steps: s, .. } = plan.instrs[j].op {
+                            ks.push(s);
+                        }
+                    }
+                    let mut rs = self.eval().rotate_hoisted(xv, &ks).map_err(wrap)?;
+                    let first = rs.remove(0);
+                    hoisted = members.iter().copied().zip(rs).collect();
+                    counts.hoisted_rotations += 1;
+                    first
+                }
+            }
+            CtOp::Conjugate { x } => self.eval().conjugate(get(x)?).map_err(wrap)?,
+            CtOp::Add { a, b } | CtOp::Sub { a, b } => {
+                let (av, bv) = (get(a)?, get(b)?);
+                let aligned;
+                let bv = if av.scale() != bv.scale() && av.level() == bv.level() {
+                    // Nominally equal scales whose true values drifted apart: relabel b (its value
+                    // changes by the ratio, at most the drift budget).
+                    let rel = (av.scale() / bv.scale() - 1.0).abs();
+                    if rel > 1e-12 {
+                        counts.scale_alignments += 1;
+                        counts.max_alignment_rel = counts.max_alignment_rel.max(rel);
+                    }
+                    let mut b2 = bv.clone();
+                    self.eval().set_scale(&mut b2, av.scale()).map_err(wrap)?;
+                    aligned = b2;
+                    &aligned
+                } else {
+                    bv
+                };
+                if matches!(ins.op, CtOp::Add { .. }) {
+                    self.eval().add(av, bv).map_err(wrap)?
+                } else {
+                    self.eval().sub(av, bv).map_err(wrap)?
+                }
+            }
+            CtOp::Neg { x } => self.eval().neg(get(x)?).map_err(wrap)?,
+            CtOp::AddPlain { x, c } | CtOp::MulPlain { x, c, .. } => {
+                let key =
+                    self.plain_key(index, ins, values)
+                        .ok_or_else(|| ExecError::Malformed {
+                            index,
+                            op,
+                            what: format!("operand of constant {c} is undefined"),
+                        })?;
+                let pt = cache.get(&key).ok_or_else(|| ExecError::Malformed {
+                    index,
+                    op,
+                    what: format!("constant {c} was not encoded before its use"),
+                })?;
+                let mut r = get(x)?.clone();
+                if matches!(ins.op, CtOp::AddPlain { .. }) {
+                    self.eval().add_plain_assign(&mut r, pt).map_err(wrap)?;
+                } else {
+                    self.eval().mul_plain_assign(&mut r, pt).map_err(wrap)?;
+                }
+                r
+            }
+            CtOp::AddConst { x, value } => {
+                let mut r = get(x)?.clone();
+                self.eval()
+                    .add_const_assign(&mut r, Complex64::new(value, 0.0))
+                    .map_err(wrap)?;
+                r
+            }
+            CtOp::MulConst {
+                x,
+                value,
+                pt_log_scale,
+            } => {
+                let xv = get(x)?;
+                let scale = self.product_scale(index, ins, xv.scale(), pt_log_scale);
+                self.eval()
+                    .mul_const_with_scale(xv, Complex64::new(value, 0.0), scale)
+                    .map_err(wrap)?
+            }
+            CtOp::MulCt { a, b } => self.eval().mul_no_relin(get(a)?, get(b)?).map_err(wrap)?,
+            CtOp::Relinearize { x } => {
+                let mut r = get(x)?.clone();
+                self.eval().relinearize_assign(&mut r).map_err(wrap)?;
+                r
+            }
+            CtOp::Rescale { x } => self.eval().rescale(get(x)?).map_err(wrap)?,
+            CtOp::DropLevel { x, levels } => {
+                let xv = get(x)?;
+                let to = xv.level().checked_sub(levels as usize).ok_or_else(|| {
+                    wrap(RuntimeError::LevelTooLow {
+                        op: "drop_level",
+                        level: xv.level(),
+                        needed: levels as usize,
+                    })
+                })?;
+                self.eval().drop_level(xv, to).map_err(wrap)?
+            }
+            CtOp::Bootstrap { x } => match &self.engine {
+                Engine::Bootstrapping(b) => {
+                    // Out at the circuit's output level and the default scale, which is what the
+                    // compiler states for a bootstrap (and what `exact_product_scales` assumes);
+                    // the check below holds it to that.
+                    let refreshed = b.bootstrap(get(x)?).map_err(wrap)?;
+                    counts.bootstraps += 1;
+                    refreshed
+                }
+                Engine::Plain(_) => {
+                    return Err(ExecError::BootstrapUnsupported {
+                        index,
+                        node: node_label(plan, ins),
+                    })
+                }
+            },
+        };
+        self.check(index, ins, &result)?;
+        Ok(Step {
+            index,
+            result,
+            hoisted,
+            counts,
         })
     }
 

@@ -5,17 +5,20 @@
 //! - [`client`]: the drone. Key generation for exactly the keys a plan needs, input packing and
 //!   encryption with the public key, decryption of outputs and block markers with the secret key.
 //! - [`files`]: key and ciphertext files bound to the plan's fingerprint.
+//! - [`synthetic`]: a plan of independent ciphertext chains for tests and the schedule benchmark.
 
 pub mod client;
+mod dataflow;
 pub mod error;
 pub mod executor;
 pub mod files;
 pub mod progress;
+pub mod synthetic;
 
 pub use client::{
-    bootstrap_declaration, bootstrap_preset_of, encrypt_inputs, generate_keys, EncapsulationKeys,
-    PlanDecryptor, PlanKeys,
+    bootstrap_declaration, bootstrap_preset_of, encrypt_inputs, generate_keys, key_counts,
+    EncapsulationKeys, KeyCounts, PlanDecryptor, PlanKeys,
 };
 pub use error::ExecError;
-pub use executor::{ExecOptions, ExecOutput, ExecStats, PlanExecutor};
+pub use executor::{ExecOptions, ExecOutput, ExecStats, PlanExecutor, Schedule};
 pub use progress::{progress_bar, ProgressBar};

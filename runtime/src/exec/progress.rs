@@ -16,7 +16,7 @@ pub fn progress_bar(len: u64, what: &str, quiet: bool) -> ProgressBar {
     };
     let pb = ProgressBar::with_draw_target(Some(len), target);
     if let Ok(style) =
-        ProgressStyle::with_template("{prefix:>12} [{bar:40}] {pos}/{len} {elapsed_precise}")
+        ProgressStyle::with_template("{prefix:>12} [{bar:40}] {pos}/{len} {elapsed_precise} {msg}")
     {
         pb.set_style(style.progress_chars("=> "));
     }

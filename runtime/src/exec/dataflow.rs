@@ -1,0 +1,119 @@
+//! The dependency structure of a plan, for running independent instructions at the same time.
+//!
+//! A plan is a straight-line SSA program, so instruction `i` can run as soon as the instructions that
+//! define its operands have run. Two refinements: a rotation in a hoist group waits for the group's first
+//! rotation of the same value (which computes all of them with one key-switch decomposition), and a
+//! value is freed only once the plan frees it (`free_after`) *and* every instruction that reads it has
+//! run (out of order, a later reader can finish before an earlier one).
+
+use std::collections::{HashMap, HashSet};
+
+use fhec_ir::plan::{CtId, CtOp, Plan, PtId};
+
+/// Per-plan dependency facts, computed once by the executor.
+#[derive(Debug)]
+pub(crate) struct Dataflow {
+    /// Per instruction, the earlier instructions it waits for.
+    pub deps: Vec<Vec<usize>>,
+    /// Per instruction, the later rotations of its hoist group it evaluates with it (empty unless it
+    /// leads a group).
+    pub followers: Vec<Vec<usize>>,
+    /// Whether the instruction is a hoisted rotation whose result its group's leader computes.
+    pub is_follower: Vec<bool>,
+    /// Per value, how many operand slots of instructions read it.
+    pub uses: HashMap<CtId, usize>,
+    /// Per constant, how many instructions encode it.
+    pub constant_uses: HashMap<PtId, usize>,
+    /// The most ciphertexts alive at once (values plus hoisted results) when the plan runs in order.
+    pub sequential_peak: usize,
+    /// Every value is defined once. Out-of-order execution is sound only then; otherwise the executor
+    /// runs the plan in order.
+    pub single_assignment: bool,
+}
+
+impl Dataflow {
+    pub fn new(plan: &Plan) -> Self {
+        let n = plan.instrs.len();
+        let mut deps = vec![Vec::new(); n];
+        let mut followers = vec![Vec::new(); n];
+        let mut is_follower = vec![false; n];
+        let mut uses: HashMap<CtId, usize> = HashMap::new();
+        let mut constant_uses: HashMap<PtId, usize> = HashMap::new();
+        let mut def: HashMap<CtId, usize> = HashMap::new();
+        let mut leader_of: HashMap<(u32, CtId), usize> = HashMap::new();
+        let mut single_assignment = true;
+        for (index, ins) in plan.instrs.iter().enumerate() {
+            // Operands defined later (or never) get no dependency: the run then reports the plan as
+            // malformed at this instruction, exactly as in order.
+            let mut d: Vec<usize> = ins
+                .op
+                .operands()
+                .into_iter()
+                .filter_map(|v| def.get(&v).copied())
+                .collect();
+            if let CtOp::Rotate {
+                x, hoist: Some(g), ..
+            } = ins.op
+            {
+                match leader_of.get(&(g, x)) {
+                    Some(&leader) => {
+                        followers[leader].push(index);
+                        is_follower[index] = true;
+                        d.push(leader);
+                    }
+                    None => {
+                        leader_of.insert((g, x), index);
+                    }
+                }
+            }
+            d.sort_unstable();
+            d.dedup();
+            deps[index] = d;
+            for v in ins.op.operands() {
+                *uses.entry(v).or_default() += 1;
+            }
+            if let Some(c) = ins.op.constant() {
+                *constant_uses.entry(c).or_default() += 1;
+            }
+            if def.insert(ins.out, index).is_some() {
+                single_assignment = false;
+            }
+        }
+        let sequential_peak = sequential_peak(plan, &followers, &is_follower);
+        Self {
+            deps,
+            followers,
+            is_follower,
+            uses,
+            constant_uses,
+            sequential_peak,
+            single_assignment,
+        }
+    }
+
+    /// Instructions that only move a ciphertext (an input, or a rotation its hoist leader computed):
+    /// they cost nothing and do not count against the batch width.
+    pub fn is_move(&self, plan: &Plan, index: usize) -> bool {
+        self.is_follower[index] || matches!(plan.instrs[index].op, CtOp::Input { .. })
+    }
+}
+
+/// Live ciphertexts of the in-order run, counted as the executor counts them: after each instruction's
+/// result is stored and before its `free_after` values are dropped.
+fn sequential_peak(plan: &Plan, followers: &[Vec<usize>], is_follower: &[bool]) -> usize {
+    let mut live: HashSet<CtId> = HashSet::new();
+    let mut hoisted = 0usize;
+    let mut peak = 0;
+    for (index, ins) in plan.instrs.iter().enumerate() {
+        if is_follower[index] {
+            hoisted = hoisted.saturating_sub(1);
+        }
+        hoisted += followers[index].len();
+        live.insert(ins.out);
+        peak = peak.max(live.len() + hoisted);
+        for v in &ins.free_after {
+            live.remove(v);
+        }
+    }
+    peak
+}
