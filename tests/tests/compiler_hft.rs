@@ -86,6 +86,8 @@ enum Input {
     Dense,
     /// Already a grid with pitch `row_step`, one channel per block (the mask folds).
     Grid { row_step: usize },
+    /// Columns 2 apart, rows at an odd step: not a grid the lowering can adopt, gathered per element.
+    Gapped,
 }
 
 /// Emits the conv on a fresh plan whose input has `kind` layout, with garbage on every slot the
@@ -120,6 +122,25 @@ fn check_conv(g: &ConvGeometry, log_slots: u32, kind: Input, seed: u64) -> GridL
                     .map(|c| ChannelPlace {
                         ct: c / per,
                         base: (c % per) * block + g.pads[0] * row_step + g.pads[1],
+                    })
+                    .collect(),
+                replica_period: slots,
+            }
+        }
+        Input::Gapped => {
+            let row_step = 2 * g.in_w + 1;
+            let ct = b.emit(CtOp::Input { input: 0, ct: 0 });
+            GridLayout {
+                cts: vec![ct],
+                channels: g.in_c,
+                height: g.in_h,
+                width: g.in_w,
+                row_step,
+                col_step: 2,
+                places: (0..g.in_c)
+                    .map(|c| ChannelPlace {
+                        ct: 0,
+                        base: c * g.in_h * row_step,
                     })
                     .collect(),
                 replica_period: slots,
@@ -222,6 +243,7 @@ fn hft_conv_matches_direct_convolution() {
             },
             30 + k as u64,
         );
+        check_conv(&g, ls, Input::Gapped, 40 + k as u64);
     }
 }
 
@@ -463,4 +485,48 @@ fn hft_cost_counts_the_emitted_instructions() {
     let low = t.rotate(8 - predicted.depth) * 0.4 * predicted.rotations as f64;
     let high = t.rotate(8) * (predicted.instructions + predicted.rescales) as f64;
     assert!(predicted.seconds > low && predicted.seconds < high);
+}
+
+/// Per convolution of a bundled model, the select-conv figures at N16_L30 (2^15 slots).
+fn conv_choices(model: &str) -> Vec<fhec_compiler::state::ConvChoice> {
+    let path = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../models")
+        .join(model)
+        .join("navigation.onnx");
+    let graph = fhec_onnx::import_file(&path).unwrap();
+    let opts = fhec_compiler::testutil::options("N16_L30", 10).unwrap();
+    let passes = ["fold-batchnorm", "fold-affine", "select-conv"];
+    let (state, _) =
+        fhec_compiler::run_pipeline(graph, opts, Vec::new(), Some(&passes), false).unwrap();
+    let choices: Vec<_> = state.conv_choices.values().cloned().collect();
+    for c in &choices {
+        println!(
+            "{model} {}: hft {:?} s, packed {:?} s; {}",
+            c.node, c.hft_seconds, c.packed_seconds, c.note
+        );
+    }
+    choices
+}
+
+#[test]
+fn full_model_conv1_cost_figures() {
+    // The full DRL-Nav conv1 (1x50x150 -> 32x22x72, 8x8, stride 2): the packed lowering's flat layout
+    // (pow2(50,688) output slots) does not fit a 2^15-slot ciphertext, so only HFT has a figure; HFT
+    // maps it to 64 x 256 grids, two per ciphertext, 16 output ciphertexts.
+    let choices = conv_choices("full");
+    let conv1 = &choices[0];
+    let hft = conv1.hft_seconds.expect("conv1 fits the HFT lowering");
+    assert!(conv1.packed_seconds.is_none(), "{conv1:?}");
+    // 16 inverse transforms of 5 levels with 6-7 rotations each dominate: tens of seconds at 2^16.
+    assert!(hft > 10.0 && hft < 1000.0, "{hft}");
+}
+
+#[test]
+fn small_model_conv_cost_figures() {
+    // Where both fit, both figures are reported and positive.
+    for c in conv_choices("small") {
+        if let (Some(h), Some(p)) = (c.hft_seconds, c.packed_seconds) {
+            assert!(h > 0.0 && p > 0.0, "{c:?}");
+        }
+    }
 }

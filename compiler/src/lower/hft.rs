@@ -342,26 +342,55 @@ fn too_large(name: &str, grid: &GridGeometry, what: &str) -> CompileError {
 /// The gather of one destination ciphertext: per input ciphertext, the shifts and 0/1 masks.
 type Gather = BTreeMap<usize, SlotTransform>;
 
+/// Most mask values a gather may hold (distinct shifts x slots): 2^25, half a GiB of transient
+/// vectors. A dense CHW input needs one shift per (channel, row); an input whose columns are gapped
+/// in a way the grid cannot adopt needs one per element, which this bound refuses.
+pub const GATHER_MAX_VALUES: usize = 1 << 25;
+
 /// The gathers placing input channel c at block c % per_ct of grid ciphertext c / per_ct.
-fn gathers(input: &GridLayout, g: &ConvGeometry, grid: &GridGeometry) -> Vec<Gather> {
+fn gathers(
+    input: &GridLayout,
+    g: &ConvGeometry,
+    grid: &GridGeometry,
+    name: &str,
+) -> Result<Vec<Gather>, CompileError> {
     let per = grid.per_ct();
     let n_ct = input.channels.div_ceil(per);
     let slots = grid.slots;
-    let mut out: Vec<Gather> = vec![BTreeMap::new(); n_ct];
+    let mut moves = Vec::with_capacity(input.numel());
+    let mut shifts = BTreeSet::new();
     for c in 0..input.channels {
         for y in 0..input.height {
             for x in 0..input.width {
                 let (src_ct, src) = input.slot(c, y, x);
                 let dst = (c % per) * grid.block() + grid.pos(y + g.pads[0], x + g.pads[1]);
                 let k = (src as i64 - dst as i64).rem_euclid(slots as i64);
-                out[c / per]
-                    .entry(src_ct)
-                    .or_insert_with(|| SlotTransform::new(slots))
-                    .add_entry(k, slots, dst, C64::real(1.0));
+                shifts.insert((c / per, src_ct, k));
+                moves.push((c / per, src_ct, k, dst));
             }
         }
     }
-    out
+    if shifts.len().saturating_mul(slots) > GATHER_MAX_VALUES {
+        return Err(CompileError::Unsupported {
+            node: name.to_string(),
+            op: "Conv",
+            reason: format!(
+                "the HFT lowering would gather the input by {} distinct masked rotations (its layout, \
+                 row step {} and column step {}, is not a row grid); use --conv packed for this layer",
+                shifts.len(),
+                input.row_step,
+                input.col_step
+            ),
+        });
+    }
+    let mut out: Vec<Gather> = vec![BTreeMap::new(); n_ct];
+    for (dest, src_ct, k, dst) in moves {
+        out[dest]
+            .entry(src_ct)
+            .or_insert_with(|| SlotTransform::new(slots))
+            .add_entry(k, slots, dst, C64::real(1.0));
+    }
+    Ok(out)
 }
 
 /// True if every destination is one shifted, masked copy of one input ciphertext (foldable).
@@ -389,9 +418,10 @@ fn choose_grid(
             col_step: cs,
             row_step: rs,
         };
-        let gs = gathers(input, g, &own);
-        if all_foldable(&gs) {
-            return Ok((own, gs));
+        if let Ok(gs) = gathers(input, g, &own, name) {
+            if all_foldable(&gs) {
+                return Ok((own, gs));
+            }
         }
     }
     let dense = GridGeometry {
@@ -404,7 +434,7 @@ fn choose_grid(
     if dense.block() > slots {
         return Err(too_large(name, &dense, "the padded input channel"));
     }
-    let gs = gathers(input, g, &dense);
+    let gs = gathers(input, g, &dense, name)?;
     Ok((dense, gs))
 }
 
