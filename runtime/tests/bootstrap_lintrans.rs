@@ -3,7 +3,7 @@
 #![allow(clippy::unwrap_used)] // tests may unwrap
 
 use fhec_ir::ckks_params::AllowInsecure;
-use fhec_runtime::bootstrap::{precision_bits, LinearTransform};
+use fhec_runtime::bootstrap::{precision_bits, GiantSteps, LinearTransform};
 use fhec_runtime::ckks::{Decryptor, Encoder, Encryptor, Evaluator, KeyGenerator, Parameters};
 use num_complex::Complex64;
 
@@ -61,5 +61,76 @@ fn bsgs_transform_matches_the_plain_product() {
         // Scale 2^40 with fresh noise ~2^-27 per slot and 7 terms: 20 bits leaves margin; a wrong rotation or
         // diagonal gives errors of order 1 (0 bits).
         assert!(bits > 20.0, "slots {slots}: {bits:.1} bits");
+    }
+}
+
+/// Both giant-step schemes (direct giant rotations, and Horner's scheme with only rot_{±g}) at several
+/// giant steps give the plain product, and the Horner plans need at most the two giant keys.
+#[test]
+fn horner_and_direct_giant_steps_match_the_plain_product() {
+    let params =
+        Parameters::preset("TEST_INSECURE_N10_L4", AllowInsecure::YesForTestsOnly).unwrap();
+    let encoder = Encoder::new(&params);
+    let slots = 64;
+    // A DFT-like band of offsets -9..9 plus a far one, so that both signs of giant indices occur.
+    let offsets: Vec<i64> = (-9i64..=9).chain([30]).collect();
+    let diags = offsets.iter().enumerate().map(|(i, &k)| {
+        (
+            k,
+            pseudo_random(slots, 40 + i as u64)
+                .iter()
+                .map(|x| x * 0.1)
+                .collect(),
+        )
+    });
+    let t = LinearTransform::from_diagonals(slots, diags).unwrap();
+    let plans: Vec<_> = [2usize, 4, 8]
+        .iter()
+        .flat_map(|&g| {
+            [GiantSteps::Direct, GiantSteps::Horner]
+                .into_iter()
+                .map(move |s| (g, s))
+        })
+        .map(|(g, s)| t.bsgs_plan_with(g, s))
+        .collect();
+    let mut rotations: Vec<i64> = plans.iter().flat_map(|p| p.rotations()).collect();
+    rotations.sort_unstable();
+    rotations.dedup();
+    let mut keygen = KeyGenerator::new(&params).unwrap();
+    let pk = keygen.public_key();
+    let eval = Evaluator::new(&params, keygen.evaluation_keys(&rotations, false)).unwrap();
+    let mut enc = Encryptor::new(&params, pk).unwrap();
+    let dec = Decryptor::new(keygen.into_secret_key()).unwrap();
+    let x = pseudo_random(slots, 7);
+    let level = params.max_level();
+    let ct = enc
+        .encrypt(
+            &encoder
+                .encode_complex(&x, slots, level, params.default_scale())
+                .unwrap(),
+        )
+        .unwrap();
+    let want = t.apply_plain(&x);
+    for plan in &plans {
+        if plan.scheme() == GiantSteps::Horner {
+            assert!(
+                plan.giant_rotations().len() <= 2,
+                "{:?}",
+                plan.giant_rotations()
+            );
+        }
+        let out = plan
+            .apply(&eval, &encoder, &ct, params.default_scale())
+            .unwrap();
+        let got = encoder.decode_complex(&dec.decrypt(&out).unwrap()).unwrap();
+        let bits = precision_bits(&got, &want);
+        // As above: 20 terms of fresh noise ~2^-27 leave 20 bits with margin; any misplaced diagonal or
+        // rotation gives an error of order 0.1 per slot (about 3 bits).
+        assert!(
+            bits > 20.0,
+            "g {} {:?}: {bits:.1} bits",
+            plan.giant_step(),
+            plan.scheme()
+        );
     }
 }

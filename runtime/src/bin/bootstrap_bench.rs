@@ -1,12 +1,14 @@
 //! Prints the bootstrapping benchmark rows as JSON (our side of `fhec bench bootstrap --json`).
 //!
 //! Run: `cargo run --release -p fhec-runtime --bin bootstrap_bench -- [--preset BOOT_N16_L10]
-//!       [--threads 1,2] [--reps 3] [--plan]`
+//!       [--threads 1,2] [--reps 3] [--plan] [--profile]`
+//! `--profile` runs one bootstrap on the first thread count and prints the per-operation profile.
 //! `--plan` prints the circuit (depth, rotations, diagonals, key size) without generating keys. Test-only
 //! presets (`TEST_INSECURE_*`) are accepted here because a benchmark never protects data.
 
 use fhec_ir::ckks_params::AllowInsecure;
-use fhec_runtime::bootstrap::bench::bootstrap_ours;
+use fhec_runtime::bootstrap::bench::{bootstrap_ours, bootstrap_profile};
+use fhec_runtime::bootstrap::profile::totals;
 use fhec_runtime::bootstrap::{BootstrapCircuit, BootstrapPreset};
 use fhec_runtime::ckks::Parameters;
 
@@ -15,10 +17,12 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mut threads = vec![1usize, 2];
     let mut reps = 3usize;
     let mut plan_only = false;
+    let mut profile = false;
     let mut args = std::env::args().skip(1);
     while let Some(flag) = args.next() {
         match flag.as_str() {
             "--plan" => plan_only = true,
+            "--profile" => profile = true,
             "--preset" => preset = args.next().ok_or("--preset needs a value")?,
             "--threads" => {
                 threads = args
@@ -56,6 +60,29 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             circuit.evalmod().max_error(20_000).log2(),
         );
         println!("rotations: {rotations:?}");
+        return Ok(());
+    }
+    if profile {
+        let t = threads.first().copied().unwrap_or(1);
+        let (phases, entries, bits) = bootstrap_profile(&preset, t, allow, true)?;
+        println!("{preset}, {t} thread(s), precision {bits:.2} bits");
+        for (name, s) in &phases {
+            println!("phase {name:<18} {:>9.1} ms", s * 1e3);
+        }
+        println!(
+            "{:<16} {:<44} {:>5} {:>6} {:>10}",
+            "phase", "op", "level", "count", "ms"
+        );
+        for e in &entries {
+            println!(
+                "{:<16} {:<44} {:>5} {:>6} {:>10.1}",
+                e.phase, e.op, e.level, e.count, e.ms
+            );
+        }
+        println!("totals per phase and op:");
+        for (phase, op, count, ms) in totals(&entries) {
+            println!("{phase:<16} {op:<44} {count:>6} {ms:>10.1}");
+        }
         return Ok(());
     }
     let rows = bootstrap_ours(&preset, &threads, reps, allow, true)?;

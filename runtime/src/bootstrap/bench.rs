@@ -8,11 +8,12 @@ use num_complex::Complex64;
 use rand_core::RngCore;
 use serde::{Deserialize, Serialize};
 
+use crate::bootstrap::profile::ProfileEntry;
 use crate::bootstrap::{
     generate_keys, precision_bits, BootstrapCircuit, BootstrapPreset, Bootstrapper,
 };
 use crate::ckks::sampling::os_seeded_rng;
-use crate::ckks::{Decryptor, Encoder, Encryptor, KeyGenerator, Parameters};
+use crate::ckks::{Ciphertext, Decryptor, Encoder, Encryptor, KeyGenerator, Parameters};
 use crate::error::RuntimeError;
 use fhec_ir::ckks_params::AllowInsecure;
 
@@ -71,6 +72,80 @@ fn pool(threads: usize) -> Result<rayon::ThreadPool, RuntimeError> {
         })
 }
 
+/// Keys, a bootstrapper and one encrypted input of uniform reals in [-1, 1] at level 0.
+struct Setup {
+    params: Parameters,
+    levels: usize,
+    keygen_s: f64,
+    key_bytes: u64,
+    boot: Bootstrapper,
+    encoder: Encoder,
+    dec: Decryptor,
+    x: Vec<Complex64>,
+    ct: Ciphertext,
+}
+
+impl Setup {
+    fn new(
+        preset_name: &str,
+        threads: usize,
+        allow: AllowInsecure,
+        progress: bool,
+    ) -> Result<Self, RuntimeError> {
+        let preset = BootstrapPreset::named(preset_name)?;
+        let params = Parameters::new(&preset.literal, allow)?;
+        let circuit = BootstrapCircuit::new(&params, &preset.boot)?;
+        let levels = circuit.output_level();
+        let start = Instant::now();
+        let mut keygen = KeyGenerator::new(&params)?;
+        let pk = keygen.public_key();
+        let keys =
+            pool(threads)?.install(|| generate_keys(&circuit, &mut keygen, &[], progress))?;
+        let keygen_s = start.elapsed().as_secs_f64();
+        let key_bytes = keys.size_bytes(&params) as u64;
+        let boot = Bootstrapper::new(circuit, keys)?;
+        let encoder = Encoder::new(&params);
+        let mut enc = Encryptor::new(&params, pk)?;
+        let dec = Decryptor::new(keygen.into_secret_key())?;
+        let slots = 1usize << preset.boot.log_slots;
+        let mut rng = os_seeded_rng()?;
+        let x: Vec<Complex64> = (0..slots)
+            .map(|_| {
+                Complex64::new(
+                    (rng.next_u64() >> 11) as f64 / (1u64 << 52) as f64 - 1.0,
+                    0.0,
+                )
+            })
+            .collect();
+        let ct = enc.encrypt(&encoder.encode_complex(&x, slots, 0, params.default_scale())?)?;
+        Ok(Self {
+            params,
+            levels,
+            keygen_s,
+            key_bytes,
+            boot,
+            encoder,
+            dec,
+            x,
+            ct,
+        })
+    }
+}
+
+/// One profiled bootstrap on `threads` threads: the phase times, the per-operation profile and the
+/// precision in bits.
+pub fn bootstrap_profile(
+    preset_name: &str,
+    threads: usize,
+    allow: AllowInsecure,
+    progress: bool,
+) -> Result<(crate::bootstrap::PhaseTimes, Vec<ProfileEntry>, f64), RuntimeError> {
+    let s = Setup::new(preset_name, threads, allow, progress)?;
+    let (out, phases, entries) = pool(threads)?.install(|| s.boot.bootstrap_profiled(&s.ct))?;
+    let got = s.encoder.decode_complex(&s.dec.decrypt(&out)?)?;
+    Ok((phases, entries, precision_bits(&got, &s.x)))
+}
+
 /// Runs the benchmark for a preset (see `BootstrapPreset::named`). Key generation shows a progress bar
 /// when `progress`.
 pub fn bootstrap_ours(
@@ -80,33 +155,18 @@ pub fn bootstrap_ours(
     allow: AllowInsecure,
     progress: bool,
 ) -> Result<Vec<BootstrapRow>, RuntimeError> {
-    let preset = BootstrapPreset::named(preset_name)?;
-    let params = Parameters::new(&preset.literal, allow)?;
-    let circuit = BootstrapCircuit::new(&params, &preset.boot)?;
-    let levels = circuit.output_level();
-    let start = Instant::now();
     let max_threads = threads.iter().copied().max().unwrap_or(1);
-    let mut keygen = KeyGenerator::new(&params)?;
-    let pk = keygen.public_key();
-    let keys =
-        pool(max_threads)?.install(|| generate_keys(&circuit, &mut keygen, &[], progress))?;
-    let keygen_s = start.elapsed().as_secs_f64();
-    let key_bytes = keys.size_bytes(&params) as u64;
-    let boot = Bootstrapper::new(circuit, keys)?;
-    let encoder = Encoder::new(&params);
-    let mut enc = Encryptor::new(&params, pk)?;
-    let dec = Decryptor::new(keygen.into_secret_key())?;
-    let slots = 1usize << preset.boot.log_slots;
-    let mut rng = os_seeded_rng()?;
-    let x: Vec<Complex64> = (0..slots)
-        .map(|_| {
-            Complex64::new(
-                (rng.next_u64() >> 11) as f64 / (1u64 << 52) as f64 - 1.0,
-                0.0,
-            )
-        })
-        .collect();
-    let ct = enc.encrypt(&encoder.encode_complex(&x, slots, 0, params.default_scale())?)?;
+    let Setup {
+        params,
+        levels,
+        keygen_s,
+        key_bytes,
+        boot,
+        encoder,
+        dec,
+        x,
+        ct,
+    } = Setup::new(preset_name, max_threads, allow, progress)?;
     let mut rows = Vec::new();
     for &t in threads {
         let mut times: Vec<(f64, f64, crate::bootstrap::PhaseTimes)> = Vec::new();

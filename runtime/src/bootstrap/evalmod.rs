@@ -19,6 +19,7 @@ use std::collections::BTreeMap;
 
 use num_complex::Complex64;
 
+use crate::bootstrap::profile;
 use crate::ckks::{Ciphertext, Evaluator};
 use crate::error::RuntimeError;
 
@@ -149,7 +150,8 @@ impl EvalModPoly {
         let target = eval.params().q()[top] as f64;
         let mut y = eval_recursive(eval, &mut powers, &self.coeffs, self.baby, top, target)?;
         for _ in 0..self.double_angles {
-            let mut sq = eval.mul(&y, &y)?;
+            let mut sq =
+                profile::timed("product + relinearisation", y.level, 1, || eval.mul(&y, &y))?;
             eval.mul_integer_assign(&mut sq, 2)?;
             eval.rescale_assign(&mut sq)?;
             eval.add_const_assign(&mut sq, Complex64::new(-1.0, 0.0))?;
@@ -160,9 +162,12 @@ impl EvalModPoly {
             // product's scale before the rescale.
             let mut sixth = eval.mul_const_real(&y, 1.0 / 6.0)?;
             eval.rescale_assign(&mut sixth)?;
-            let mut sq = eval.mul(&y, &y)?;
+            let mut sq =
+                profile::timed("product + relinearisation", y.level, 1, || eval.mul(&y, &y))?;
             eval.rescale_assign(&mut sq)?;
-            let mut cube = eval.mul(&sixth, &sq)?;
+            let mut cube = profile::timed("product + relinearisation", sixth.level, 1, || {
+                eval.mul(&sixth, &sq)
+            })?;
             let low = eval.drop_level(&y, cube.level)?;
             let low =
                 eval.mul_const_with_scale(&low, Complex64::new(1.0, 0.0), cube.scale / low.scale)?;
@@ -269,7 +274,9 @@ impl<'a> Powers<'a> {
         let level = ta.level.min(tb.level);
         let ta = eval.drop_level(&ta, level)?;
         let tb = eval.drop_level(&tb, level)?;
-        let mut prod = eval.mul(&ta, &tb)?;
+        let mut prod = profile::timed("product + relinearisation", ta.level, 1, || {
+            eval.mul(&ta, &tb)
+        })?;
         eval.mul_integer_assign(&mut prod, 2)?;
         if a == b {
             // T_2a = 2 T_a^2 - 1.
@@ -332,7 +339,9 @@ fn eval_recursive(
             let l = level + 1;
             let tm = eval.drop_level(&tm, l)?;
             let qct = eval_recursive(eval, powers, &qc, baby, l, scale * q(l) / tm.scale)?;
-            let mut prod = eval.mul(&qct, &tm)?;
+            let mut prod = profile::timed("product + relinearisation", qct.level, 1, || {
+                eval.mul(&qct, &tm)
+            })?;
             eval.rescale_assign(&mut prod)?;
             eval.set_scale(&mut prod, scale)?;
             let rct = eval_recursive(eval, powers, &rc, baby, level, scale)?;

@@ -11,9 +11,12 @@
 
 use std::collections::BTreeMap;
 
+use rayon::prelude::*;
+
 use num_complex::Complex64;
 
-use crate::ckks::{Ciphertext, Encoder, Evaluator};
+use crate::bootstrap::profile;
+use crate::ckks::{Ciphertext, Encoder, Evaluator, Plaintext};
 use crate::error::RuntimeError;
 
 /// A linear map on `slots` complex slots, as its nonzero diagonals (offset in [0, slots) -> diagonal).
@@ -130,53 +133,96 @@ impl LinearTransform {
         out
     }
 
-    /// The baby-step giant-step plan with the giant step that needs the fewest rotations.
+    /// The baby-step giant-step plan of least estimated cost over giant steps g (powers of two) and both
+    /// giant-step schemes (see `GiantSteps`): key switches weighted by their measured cost, plus a small
+    /// weight per distinct rotation key (each key is 170 MiB at N = 2^16, so fewer keys is worth a little
+    /// time).
     pub fn bsgs_plan(&self) -> BsgsPlan {
-        let mut best: Option<BsgsPlan> = None;
+        let mut best: Option<(f64, BsgsPlan)> = None;
         let mut g = 1usize;
         while g <= self.slots {
-            let plan = BsgsPlan::new(self, g);
-            if best
-                .as_ref()
-                .is_none_or(|b| plan.rotation_count() < b.rotation_count())
-            {
-                best = Some(plan);
+            for scheme in [GiantSteps::Direct, GiantSteps::Horner] {
+                let plan = BsgsPlan::new(self, g, scheme);
+                let cost = plan.estimated_cost();
+                if best.as_ref().is_none_or(|(c, _)| cost < *c) {
+                    best = Some((cost, plan));
+                }
             }
             g <<= 1;
         }
-        best.unwrap_or_else(|| BsgsPlan::new(self, 1))
+        best.map_or_else(|| BsgsPlan::new(self, 1, GiantSteps::Direct), |(_, p)| p)
+    }
+
+    /// The plan with giant step `g` (clamped to a power of two in [1, slots]) and the given scheme.
+    pub fn bsgs_plan_with(&self, g: usize, scheme: GiantSteps) -> BsgsPlan {
+        let g = g
+            .clamp(1, self.slots.max(1))
+            .next_power_of_two()
+            .min(self.slots.max(1));
+        BsgsPlan::new(self, g, scheme)
     }
 }
 
-/// How a transform is evaluated: giant step g, and per giant offset j*g the baby offsets i with their
-/// diagonals pre-rotated by -j*g.
+/// Relative costs for choosing a BSGS plan, from the per-operation profile at N = 2^16
+/// (docs/bootstrapping.md): a hoisted baby rotation (key inner product, two ModDowns, automorphism) is 1;
+/// a giant rotation adds its own decomposition (ModUp): 1.9; a rotation key held in memory: 0.25.
+const BABY_COST: f64 = 1.0;
+const GIANT_COST: f64 = 1.9;
+const KEY_COST: f64 = 0.25;
+
+/// How the giant steps of a BSGS plan are applied.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum GiantSteps {
+    /// sum_j rot_{jg}(inner_j): one rotation and one key per nonzero giant offset j g.
+    Direct,
+    /// Horner's scheme on signed giant indices: inner_0 + rot_g(inner_1 + rot_g(inner_2 + ...)) plus the
+    /// same with rot_{-g} for negative indices. One rotation per giant index up to the largest (the same
+    /// count as `Direct` when every index occurs, as in the DFT factors) but only the two keys rot_{±g}.
+    Horner,
+}
+
+/// How a transform is evaluated: giant step g, and per signed giant index j the baby offsets i (0 <= i < g,
+/// offset k = j g + i modulo the slots) with their diagonals pre-rotated by -j g.
 #[derive(Clone, Debug)]
 pub struct BsgsPlan {
     slots: usize,
     giant_step: usize,
-    groups: BTreeMap<usize, Vec<(usize, Vec<Complex64>)>>,
+    scheme: GiantSteps,
+    groups: BTreeMap<i64, Vec<(usize, Vec<Complex64>)>>,
 }
 
 impl BsgsPlan {
-    fn new(t: &LinearTransform, g: usize) -> Self {
+    fn new(t: &LinearTransform, g: usize, scheme: GiantSteps) -> Self {
         let m = t.slots;
-        let mut groups: BTreeMap<usize, Vec<(usize, Vec<Complex64>)>> = BTreeMap::new();
+        let mut groups: BTreeMap<i64, Vec<(usize, Vec<Complex64>)>> = BTreeMap::new();
         for (&k, d) in &t.diags {
-            let i = k % g;
-            let jg = k - i;
+            // Signed offset in (-m/2, m/2] so that the DFT factors' ±h offsets stay near 0.
+            let signed = if k > m / 2 {
+                k as i64 - m as i64
+            } else {
+                k as i64
+            };
+            let j = signed.div_euclid(g as i64);
+            let i = signed.rem_euclid(g as i64) as usize;
+            let shift = (j.rem_euclid(m as i64)) as usize * g % m;
             // rot_{-jg}(d)[s] = d[s - jg].
-            let rotated: Vec<Complex64> = (0..m).map(|s| d[(s + m - jg) % m]).collect();
-            groups.entry(jg).or_default().push((i, rotated));
+            let rotated: Vec<Complex64> = (0..m).map(|s| d[(s + m - shift) % m]).collect();
+            groups.entry(j).or_default().push((i, rotated));
         }
         Self {
             slots: m,
             giant_step: g,
+            scheme,
             groups,
         }
     }
 
     pub fn giant_step(&self) -> usize {
         self.giant_step
+    }
+
+    pub fn scheme(&self) -> GiantSteps {
+        self.scheme
     }
 
     /// The distinct nonzero baby offsets.
@@ -192,9 +238,57 @@ impl BsgsPlan {
         v
     }
 
-    /// The nonzero giant offsets.
+    /// Left rotation by `k` slots as an offset in [0, slots).
+    fn left(&self, k: i64) -> usize {
+        k.rem_euclid(self.slots as i64) as usize
+    }
+
+    /// The distinct nonzero giant rotations a key is needed for (as left rotations in [0, slots)).
     pub fn giant_rotations(&self) -> Vec<usize> {
-        self.groups.keys().copied().filter(|&j| j != 0).collect()
+        let g = self.giant_step as i64;
+        let mut v: Vec<usize> = match self.scheme {
+            GiantSteps::Direct => self.groups.keys().map(|&j| self.left(j * g)).collect(),
+            GiantSteps::Horner => {
+                let (lo, hi) = self.giant_range();
+                let mut v = Vec::new();
+                if hi > 0 {
+                    v.push(self.left(g));
+                }
+                if lo < 0 {
+                    v.push(self.left(-g));
+                }
+                v
+            }
+        };
+        v.retain(|&k| k != 0);
+        v.sort_unstable();
+        v.dedup();
+        v
+    }
+
+    /// The smallest and largest giant index (0 included).
+    fn giant_range(&self) -> (i64, i64) {
+        let lo = self.groups.keys().next().copied().unwrap_or(0).min(0);
+        let hi = self.groups.keys().next_back().copied().unwrap_or(0).max(0);
+        (lo, hi)
+    }
+
+    /// Giant-step key switches per evaluation.
+    pub fn giant_count(&self) -> usize {
+        match self.scheme {
+            GiantSteps::Direct => self
+                .groups
+                .keys()
+                .filter(|&&j| self.left(j * self.giant_step as i64) != 0)
+                .count(),
+            GiantSteps::Horner => {
+                if self.left(self.giant_step as i64) == 0 {
+                    return 0;
+                }
+                let (lo, hi) = self.giant_range();
+                (hi - lo) as usize
+            }
+        }
     }
 
     /// Every rotation (left, in slots) this plan needs a Galois key for.
@@ -212,7 +306,13 @@ impl BsgsPlan {
 
     /// Key switches per evaluation (hoisted baby steps count once each).
     pub fn rotation_count(&self) -> usize {
-        self.baby_rotations().len() + self.giant_rotations().len()
+        self.baby_rotations().len() + self.giant_count()
+    }
+
+    fn estimated_cost(&self) -> f64 {
+        self.baby_rotations().len() as f64 * BABY_COST
+            + self.giant_count() as f64 * GIANT_COST
+            + self.rotations().len() as f64 * KEY_COST
     }
 
     /// Number of plaintext diagonals.
@@ -222,7 +322,8 @@ impl BsgsPlan {
 
     /// Evaluates the transform on `ct` (whose slot count must be this plan's), consuming one level. The
     /// diagonals are encoded at the scale that makes the output scale exactly `target_scale` after the
-    /// rescale. Diagonals are encoded when used, not stored, to keep the working set small.
+    /// rescale. Diagonals are encoded when used (one giant group at a time), not stored, to keep the
+    /// working set small.
     pub fn apply(
         &self,
         eval: &Evaluator,
@@ -247,44 +348,87 @@ impl BsgsPlan {
         }
         let q_top = eval.params().q()[level] as f64;
         let pt_scale = target_scale * q_top / ct.scale;
-        let ring = eval.params().ring();
         let babies = self.baby_rotations();
         let mut shifts: Vec<i64> = vec![0];
         shifts.extend(babies.iter().map(|&i| i as i64));
-        let rotated = eval.rotate_hoisted(ct, &shifts)?;
+        let rotated = profile::timed(
+            "baby rotations (hoisted key switches)",
+            level,
+            babies.len(),
+            || eval.rotate_hoisted(ct, &shifts),
+        )?;
         let baby_of: BTreeMap<usize, &Ciphertext> = shifts
             .iter()
             .map(|&i| i as usize)
             .zip(rotated.iter())
             .collect();
-        let mut total: Option<Ciphertext> = None;
-        for (&jg, group) in &self.groups {
-            let mut inner: Option<Ciphertext> = None;
+        // inner_j = sum_i rot_{-jg}(diag) ⊙ rot_i(x), one giant group at a time.
+        let inner = |j: i64| -> Result<Option<Ciphertext>, RuntimeError> {
+            let Some(group) = self.groups.get(&j) else {
+                return Ok(None);
+            };
+            let mut terms = Vec::with_capacity(group.len());
             for (i, diag) in group {
-                let pt = encoder.encode_complex(diag, self.slots, level, pt_scale)?;
-                let x = baby_of.get(i).ok_or(RuntimeError::Internal {
+                let pt = profile::timed("diagonal encoding", level, 1, || {
+                    encoder.encode_complex(diag, self.slots, level, pt_scale)
+                })?;
+                let x = *baby_of.get(i).ok_or(RuntimeError::Internal {
                     what: "BSGS baby rotation missing from the hoisted set",
                 })?;
-                match inner.as_mut() {
-                    None => inner = Some(eval.mul_plain(x, &pt)?),
-                    // acc += x * pt in one pass (no temporary ciphertext): same level, slots and, since
-                    // every term has scale x.scale * pt_scale, same scale.
-                    Some(acc) => {
-                        for (a, b) in acc.polys.iter_mut().zip(&x.polys) {
-                            ring.mul_add_assign(a, b, &pt.poly);
-                        }
-                    }
+                terms.push((x, pt));
+            }
+            profile::timed("plaintext multiply-add", level, terms.len(), || {
+                multiply_accumulate(eval, &terms)
+            })
+            .map(Some)
+        };
+        let g = self.giant_step as i64;
+        let rotate = |c: &Ciphertext, k: i64| {
+            profile::timed("giant rotation (key switch)", level, 1, || {
+                eval.rotate(c, k)
+            })
+        };
+        let add_into = |acc: &mut Option<Ciphertext>, c: Option<Ciphertext>| match (acc.as_mut(), c)
+        {
+            (_, None) => Ok(()),
+            (None, Some(c)) => {
+                *acc = Some(c);
+                Ok(())
+            }
+            (Some(a), Some(c)) => eval.add_assign(a, &c),
+        };
+        let mut total: Option<Ciphertext> = None;
+        match self.scheme {
+            GiantSteps::Direct => {
+                for &j in self.groups.keys() {
+                    let Some(sum) = inner(j)? else { continue };
+                    let k = self.left(j * g);
+                    let sum = if k == 0 { sum } else { rotate(&sum, k as i64)? };
+                    add_into(&mut total, Some(sum))?;
                 }
             }
-            let Some(inner) = inner else { continue };
-            let inner = if jg == 0 {
-                inner
-            } else {
-                eval.rotate(&inner, jg as i64)?
-            };
-            match total.as_mut() {
-                None => total = Some(inner),
-                Some(acc) => eval.add_assign(acc, &inner)?,
+            GiantSteps::Horner => {
+                let (lo, hi) = self.giant_range();
+                add_into(&mut total, inner(0)?)?;
+                // Positive indices hi..1 with rot_g, negative ones lo..-1 with rot_{-g} (as the left rotation
+                // slots - g, the key `rotations` lists), each from the
+                // outermost inwards: acc <- rot(acc) + inner_j, and one last rotation into the total.
+                let chains: [(Vec<i64>, i64); 2] = [
+                    ((1..=hi).rev().collect(), self.left(g) as i64),
+                    ((lo..=-1).collect(), self.left(-g) as i64),
+                ];
+                for (indices, step) in chains {
+                    let mut acc: Option<Ciphertext> = None;
+                    for j in indices {
+                        if let Some(a) = acc.take() {
+                            acc = Some(rotate(&a, step)?);
+                        }
+                        add_into(&mut acc, inner(j)?)?;
+                    }
+                    if let Some(a) = acc {
+                        add_into(&mut total, Some(rotate(&a, step)?))?;
+                    }
+                }
             }
         }
         let mut out = match total {
@@ -296,4 +440,71 @@ impl BsgsPlan {
         eval.set_scale(&mut out, target_scale)?;
         Ok(out)
     }
+}
+
+/// sum_t x_t ⊙ pt_t over ciphertexts at one level and scale and plaintexts at one scale: products summed in
+/// u128 and reduced once per coefficient (a full reduction per product cost as much as the product).
+fn multiply_accumulate(
+    eval: &Evaluator,
+    terms: &[(&Ciphertext, Plaintext)],
+) -> Result<Ciphertext, RuntimeError> {
+    let (first, first_pt) = terms.first().ok_or(RuntimeError::Internal {
+        what: "BSGS giant group without diagonals",
+    })?;
+    if terms.len() == 1 {
+        return eval.mul_plain(first, first_pt);
+    }
+    let ring = eval.params().ring();
+    let n = eval.params().n();
+    let q_len = first.level + 1;
+    for (x, pt) in terms {
+        let same = x.level == first.level
+            && x.slots == first.slots
+            && x.fingerprint == first.fingerprint
+            && x.polys.len() == first.polys.len()
+            && pt.level == first.level
+            && pt.scale == first_pt.scale
+            && x.scale == first.scale;
+        if !same {
+            return Err(RuntimeError::Internal {
+                what: "BSGS terms of one giant group differ in level, slots, scale or parameters",
+            });
+        }
+    }
+    let mut out = Ciphertext {
+        polys: vec![ring.zero(q_len, 0, crate::ring::Form::Ntt); first.polys.len()],
+        level: first.level,
+        scale: first.scale * first_pt.scale,
+        slots: first.slots,
+        fingerprint: first.fingerprint,
+    };
+    // Residues are below q < 2^61, so each product is below 2^122: 32 of them plus a reduced carry fit in
+    // a u128.
+    const CHUNK: usize = 32;
+    for (p, out_poly) in out.polys.iter_mut().enumerate() {
+        out_poly
+            .data_mut()
+            .par_chunks_mut(n)
+            .enumerate()
+            .for_each(|(limb, o)| {
+                let m = ring.modulus(q_len, limb);
+                let mut acc = vec![0u128; n];
+                for chunk in terms.chunks(CHUNK) {
+                    for (x, pt) in chunk {
+                        let xs = x.polys[p].limb(limb);
+                        let ps = pt.poly.limb(limb);
+                        for ((a, &xv), &pv) in acc.iter_mut().zip(xs).zip(ps) {
+                            *a += xv as u128 * pv as u128;
+                        }
+                    }
+                    for a in acc.iter_mut() {
+                        *a = m.reduce_u128(*a) as u128;
+                    }
+                }
+                for (o, &a) in o.iter_mut().zip(&acc) {
+                    *o = a as u64;
+                }
+            });
+    }
+    Ok(out)
 }

@@ -16,6 +16,7 @@ pub mod evalmod;
 pub mod keys;
 pub mod lintrans;
 pub mod params;
+pub mod profile;
 
 use num_complex::Complex64;
 
@@ -28,7 +29,7 @@ use crate::ring::{Form, RingContext, RnsPoly};
 pub use dft::SlotLayout;
 pub use evalmod::EvalModPoly;
 pub use keys::{BootstrapKeyGenerator, BootstrappingKeys, SparseSwitchKey};
-pub use lintrans::{BsgsPlan, LinearTransform};
+pub use lintrans::{BsgsPlan, GiantSteps, LinearTransform};
 pub use params::{BootstrapParams, BootstrapPreset};
 
 /// The key-independent part of bootstrapping: the DFT plans, the EvalMod polynomial and the rotations they
@@ -204,12 +205,15 @@ impl Bootstrapper {
         &self,
         ct: &Ciphertext,
     ) -> Result<(Ciphertext, PhaseTimes), RuntimeError> {
-        let mut phases = Vec::with_capacity(4);
+        let mut phases = Vec::with_capacity(5);
         let mut clock = std::time::Instant::now();
-        let mut lap = |name: &'static str, phases: &mut PhaseTimes| {
+        // Closes the running phase under `name` and names the next one for the profile.
+        let mut lap = |name: &'static str, next: &'static str, phases: &mut PhaseTimes| {
             phases.push((name, clock.elapsed().as_secs_f64()));
             clock = std::time::Instant::now();
+            profile::set_phase(next);
         };
+        profile::set_phase("mod_raise");
         let params = &self.circuit.params;
         let layout = self.circuit.layout;
         if ct.slots != layout.slots {
@@ -233,22 +237,32 @@ impl Bootstrapper {
         let label = params.q()[0] as f64 * self.circuit.boot.k_range * gap as f64;
         self.eval.set_scale(&mut x, label)?;
         for k in self.circuit.trace_rotations() {
-            let r = self.eval.rotate(&x, k)?;
+            let r = profile::timed("trace rotation (key switch)", x.level, 1, || {
+                self.eval.rotate(&x, k)
+            })?;
             self.eval.add_assign(&mut x, &r)?;
         }
         x.slots = layout.view();
-        lap("mod_raise", &mut phases);
+        lap("mod_raise", "coeffs_to_slots", &mut phases);
         for plan in &self.circuit.c2s {
             let target = params.q()[x.level - 1] as f64;
             x = plan.apply(&self.eval, &self.encoder, &x, target)?;
         }
-        lap("coeffs_to_slots", &mut phases);
-        let conj = self.eval.conjugate(&x)?;
+        let evalmod_phase = if layout.is_full() {
+            "eval_mod_real"
+        } else {
+            "eval_mod"
+        };
+        lap("coeffs_to_slots", evalmod_phase, &mut phases);
+        let conj = profile::timed("conjugation (key switch)", x.level, 1, || {
+            self.eval.conjugate(&x)
+        })?;
         let y = if layout.is_full() {
             let re = self.eval.add(&x, &conj)?;
             let mut im = self.eval.sub(&x, &conj)?;
             self.mul_by_i(&mut im, true)?;
             let re = self.circuit.evalmod.eval(&self.eval, &re)?;
+            lap("eval_mod_real", "eval_mod_imag", &mut phases);
             let mut im = self.circuit.evalmod.eval(&self.eval, &im)?;
             self.mul_by_i(&mut im, false)?;
             self.eval.add(&re, &im)?
@@ -256,7 +270,12 @@ impl Bootstrapper {
             let y = self.eval.add(&x, &conj)?;
             self.circuit.evalmod.eval(&self.eval, &y)?
         };
-        lap("eval_mod", &mut phases);
+        let name = if layout.is_full() {
+            "eval_mod_imag"
+        } else {
+            evalmod_phase
+        };
+        lap(name, "slots_to_coeffs", &mut phases);
         let mut z = y;
         let last = self.circuit.s2c.len() - 1;
         let reference = params.default_scale();
@@ -271,16 +290,34 @@ impl Bootstrapper {
         }
         self.eval.set_scale(&mut z, reference)?;
         z.slots = layout.slots;
-        lap("slots_to_coeffs", &mut phases);
+        lap("slots_to_coeffs", "", &mut phases);
         Ok((z, phases))
+    }
+
+    /// `bootstrap_timed`, also returning the per-operation profile (key switches, encodings, products per
+    /// phase and level, with their wall times).
+    pub fn bootstrap_profiled(
+        &self,
+        ct: &Ciphertext,
+    ) -> Result<(Ciphertext, PhaseTimes, Vec<profile::ProfileEntry>), RuntimeError> {
+        profile::start();
+        let result = self.bootstrap_timed(ct);
+        let order: Vec<&str> = result
+            .as_ref()
+            .map(|(_, p)| p.iter().map(|(name, _)| *name).collect())
+            .unwrap_or_default();
+        let entries = profile::finish(&order);
+        let (out, phases) = result?;
+        Ok((out, phases, entries))
     }
 
     /// Encapsulation, ModRaise to the top level, and the switch back to the dense secret.
     fn mod_raise(&self, ct: &Ciphertext) -> Result<Ciphertext, RuntimeError> {
         let params = &self.circuit.params;
-        let (c0, c1) =
+        let (c0, c1) = profile::timed("encapsulation (key switch mod q_0 p')", 0, 1, || {
             self.to_sparse
-                .switch(&self.encapsulation_ring, &ct.polys[0], &ct.polys[1])?;
+                .switch(&self.encapsulation_ring, &ct.polys[0], &ct.polys[1])
+        })?;
         let top = params.max_level();
         let raise = |p: &RnsPoly| -> RnsPoly {
             let plan = &params.ring().q_plans()[0];
@@ -291,10 +328,11 @@ impl Bootstrapper {
             params.ring().to_ntt(&mut r);
             r
         };
-        let mut r0 = raise(&c0);
-        let r1 = raise(&c1);
-        let dec = decompose(params, &r1);
-        let (d0, d1) = switch_key(params, &dec, &self.from_sparse, None);
+        let (mut r0, r1) = profile::timed("ModRaise", top, 1, || (raise(&c0), raise(&c1)));
+        let (d0, d1) = profile::timed("back to the dense secret (key switch)", top, 1, || {
+            let dec = decompose(params, &r1);
+            switch_key(params, &dec, &self.from_sparse, None)
+        });
         params.ring().add_assign(&mut r0, &d0);
         Ok(Ciphertext {
             polys: vec![r0, d1],
