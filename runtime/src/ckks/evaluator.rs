@@ -421,6 +421,8 @@ impl Evaluator {
         let ring = self.params.ring();
         ring.add_assign(&mut a.polys[0], &d0);
         ring.add_assign(&mut a.polys[1], &d1);
+        crate::ring::scratch::give(d0.into_data());
+        crate::ring::scratch::give(d1.into_data());
         Ok(())
     }
 

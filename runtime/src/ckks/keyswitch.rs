@@ -8,7 +8,7 @@ use rayon::prelude::*;
 use crate::ckks::keys::SwitchingKey;
 use crate::ckks::params::Parameters;
 use crate::error::RuntimeError;
-use crate::ring::{Form, RnsPoly};
+use crate::ring::{scratch, Form, RnsPoly};
 
 /// Coefficients per block of the key inner product (two u128 accumulators of this size stay in L1).
 const IP_BLOCK: usize = 512;
@@ -20,6 +20,34 @@ pub struct Decomposition {
     pub(crate) digits: Vec<RnsPoly>,
 }
 
+impl Drop for Decomposition {
+    fn drop(&mut self) {
+        // The digits are the largest temporaries of a key switch: keep their buffers for the next one.
+        for d in self.digits.drain(..) {
+            scratch::give(d.into_data());
+        }
+    }
+}
+
+/// A copy of `c` in a pooled buffer.
+fn pooled_copy(c: &RnsPoly) -> RnsPoly {
+    let mut data = scratch::take(c.data().len());
+    data.copy_from_slice(c.data());
+    pooled(c.n(), c.q_len(), c.p_len(), c.form(), data)
+}
+
+/// An RnsPoly over a pooled buffer of the right size (contents unspecified: the caller overwrites all).
+fn pooled(n: usize, q_len: usize, p_len: usize, form: Form, data: Vec<u64>) -> RnsPoly {
+    debug_assert_eq!(data.len(), n * (q_len + p_len));
+    RnsPoly::from_limbs(n, q_len, p_len, form, data)
+        .unwrap_or_else(|_| RnsPoly::zero(n, q_len, p_len, form))
+}
+
+/// An RnsPoly over a pooled buffer, contents unspecified.
+fn pooled_uninit(n: usize, q_len: usize, p_len: usize, form: Form) -> RnsPoly {
+    pooled(n, q_len, p_len, form, scratch::take(n * (q_len + p_len)))
+}
+
 /// ModUp: splits `c` (NTT form over q_0..q_l) into its digits and extends each to Q_l P.
 pub fn decompose(params: &Parameters, c: &RnsPoly) -> Decomposition {
     let ring = params.ring();
@@ -28,13 +56,14 @@ pub fn decompose(params: &Parameters, c: &RnsPoly) -> Decomposition {
     let level = q_len - 1;
     let p_len = params.p().len();
     let alpha = params.alpha();
-    let mut coeff = c.clone();
+    let mut coeff = pooled_copy(c);
     ring.to_coeff(&mut coeff);
     let digits = (0..params.digits_at(level))
         .map(|d| {
             let lo = d * alpha;
             let hi = ((d + 1) * alpha).min(q_len);
-            let mut ext = RnsPoly::zero(n, q_len, p_len, Form::Ntt);
+            // Every limb is written below: the digit's own ones copied, the others converted.
+            let mut ext = pooled_uninit(n, q_len, p_len, Form::Ntt);
             // The digit's own limbs are the input's limbs, already in NTT form.
             ext.data_mut()[lo * n..hi * n].copy_from_slice(&c.data()[lo * n..hi * n]);
             let outs: Vec<&mut [u64]> = ext
@@ -57,6 +86,7 @@ pub fn decompose(params: &Parameters, c: &RnsPoly) -> Decomposition {
             ext
         })
         .collect();
+    scratch::give(coeff.into_data());
     Decomposition { level, digits }
 }
 
@@ -109,8 +139,9 @@ pub fn key_inner_product_with(
     // The key may be level-truncated: its p limbs follow its own q limbs.
     let key_q = key.max_level() + 1;
     debug_assert!(dec.level <= key.max_level() && dec.digits.len() <= key.digits());
-    let mut out0 = RnsPoly::zero(n, q_len, p_len, Form::Ntt);
-    let mut out1 = RnsPoly::zero(n, q_len, p_len, Form::Ntt);
+    // Both outputs are written in full (every limb, every coefficient).
+    let mut out0 = pooled_uninit(n, q_len, p_len, Form::Ntt);
+    let mut out1 = pooled_uninit(n, q_len, p_len, Form::Ntt);
     let digits = dec.digits.len();
     out0.data_mut()
         .par_chunks_mut(n)
@@ -224,36 +255,41 @@ fn ip_limb_simd(
     false
 }
 
-/// ModDown: (x - ModUp(x mod P)) / P, from Q_l P to Q_l (NTT form in and out).
-pub fn mod_down(params: &Parameters, mut x: RnsPoly) -> RnsPoly {
+/// ModDown: (x - ModUp(x mod P)) / P, from Q_l P to Q_l (NTT form in and out). The result lives in the
+/// conversion's buffer; x's buffer goes back to the pool.
+pub fn mod_down(params: &Parameters, x: RnsPoly) -> RnsPoly {
     let ring = params.ring();
     let n = params.n();
     let q_len = x.q_len();
-    let mut p_coeff = x.p_part().to_vec();
+    let mut p_coeff = scratch::take(x.p_part().len());
+    p_coeff.copy_from_slice(x.p_part());
     p_coeff
         .par_chunks_mut(n)
         .zip(ring.p_plans())
         .for_each(|(limb, plan)| plan.inverse(limb));
-    let mut conv = RnsPoly::zero(n, q_len, 0, Form::Coeff);
+    // Written in full by the conversion.
+    let mut conv = pooled_uninit(n, q_len, 0, Form::Coeff);
     params
         .moddown(q_len - 1)
         .convert(n, &p_coeff, conv.data_mut().chunks_mut(n).collect());
-    x.truncate_q(q_len);
+    scratch::give(p_coeff);
     let p_inv = params.p_inv_mod_q();
-    x.data_mut()
+    conv.data_mut()
         .par_chunks_mut(n)
-        .zip(conv.data_mut().par_chunks_mut(n))
+        .zip(x.data()[..q_len * n].par_chunks(n))
         .enumerate()
-        .for_each(|(i, (xi, ci))| {
+        .for_each(|(i, (ci, xi))| {
             let plan = ring.plan(q_len, i);
             plan.forward(ci);
             let m = plan.modulus();
             let w = p_inv[i];
-            for (a, &b) in xi.iter_mut().zip(ci.iter()) {
-                *a = m.mul_shoup(m.sub(*a, b), w.w, w.shoup);
+            for (c, &a) in ci.iter_mut().zip(xi) {
+                *c = m.mul_shoup(m.sub(a, *c), w.w, w.shoup);
             }
         });
-    x
+    conv.set_form(Form::Ntt);
+    scratch::give(x.into_data());
+    conv
 }
 
 /// Key-switches `c` (NTT form at level l) with `key`, after the automorphism `perm` if given: returns
@@ -273,16 +309,17 @@ pub fn switch_key(
 /// inner product plus P times the part to keep (see `lift_by_p`). Saves the separate rescale's transforms.
 /// The conversion is the centred (HPS) one, so this is a rounding division: a fast conversion's u P q_l
 /// error would otherwise stay, undivided, at the final scale (measured: 14.8 instead of 20 bits at 2^16).
-pub fn mod_down_rescale(params: &Parameters, mut x: RnsPoly) -> Option<RnsPoly> {
+pub fn mod_down_rescale(params: &Parameters, x: RnsPoly) -> Option<RnsPoly> {
     let ring = params.ring();
     let n = params.n();
     let q_len = x.q_len();
     let level = q_len - 1;
     let (conv, inv) = params.moddown_rescale(level)?;
     // Special limbs in the converter's order: P first, then q_level.
-    let mut special = Vec::with_capacity(n * (params.p().len() + 1));
-    special.extend_from_slice(x.p_part());
-    special.extend_from_slice(x.limb(level));
+    let mut special = scratch::take(n * (params.p().len() + 1));
+    let p_words = x.p_part().len();
+    special[..p_words].copy_from_slice(x.p_part());
+    special[p_words..].copy_from_slice(x.limb(level));
     special.par_chunks_mut(n).enumerate().for_each(|(j, limb)| {
         let plan = if j < params.p().len() {
             &ring.p_plans()[j]
@@ -291,23 +328,26 @@ pub fn mod_down_rescale(params: &Parameters, mut x: RnsPoly) -> Option<RnsPoly> 
         };
         plan.inverse(limb);
     });
-    let mut out = RnsPoly::zero(n, level, 0, Form::Coeff);
+    // Written in full by the conversion; then holds the result.
+    let mut out = pooled_uninit(n, level, 0, Form::Coeff);
     conv.convert(n, &special, out.data_mut().chunks_mut(n).collect());
-    x.truncate_q(level);
-    x.data_mut()
+    scratch::give(special);
+    out.data_mut()
         .par_chunks_mut(n)
-        .zip(out.data_mut().par_chunks_mut(n))
+        .zip(x.data()[..level * n].par_chunks(n))
         .enumerate()
-        .for_each(|(i, (xi, ci))| {
+        .for_each(|(i, (ci, xi))| {
             let plan = ring.plan(level, i);
             plan.forward(ci);
             let m = plan.modulus();
             let w = inv[i];
-            for (a, &b) in xi.iter_mut().zip(ci.iter()) {
-                *a = m.mul_shoup(m.sub(*a, b), w.w, w.shoup);
+            for (c, &a) in ci.iter_mut().zip(xi) {
+                *c = m.mul_shoup(m.sub(a, *c), w.w, w.shoup);
             }
         });
-    Some(x)
+    out.set_form(Form::Ntt);
+    scratch::give(x.into_data());
+    Some(out)
 }
 
 /// x += P * y on the q limbs of x (y over the same q limbs; P = 0 on the p limbs).

@@ -12,6 +12,7 @@ pub mod modulus;
 pub mod ntt;
 pub mod poly;
 pub mod primes;
+pub mod scratch;
 
 pub use basis::BasisConverter;
 pub use modulus::{Modulus, ShoupConst};

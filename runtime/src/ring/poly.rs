@@ -75,6 +75,10 @@ impl RnsPoly {
     pub fn set_form(&mut self, form: Form) {
         self.form = form;
     }
+    /// The buffer, limb after limb (e.g. to hand it back to `ring::scratch`).
+    pub fn into_data(self) -> Vec<u64> {
+        self.data
+    }
     pub fn data(&self) -> &[u64] {
         &self.data
     }
