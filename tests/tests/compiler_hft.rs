@@ -88,6 +88,10 @@ enum Input {
     Grid { row_step: usize },
     /// Columns 2 apart, rows at an odd step: not a grid the lowering can adopt, gathered per element.
     Gapped,
+    /// A strided lowering's multiplexed output: rows 2*pitch apart, columns 2 apart, four channels
+    /// per block in the lanes (0, 1, pitch, pitch + 1) the stride leaves free; gathered by one masked
+    /// rotation per channel onto the same lattice.
+    Lanes { pitch: usize },
 }
 
 /// Emits the conv on a fresh plan whose input has `kind` layout, with garbage on every slot the
@@ -122,6 +126,39 @@ fn check_conv(g: &ConvGeometry, log_slots: u32, kind: Input, seed: u64) -> GridL
                     .map(|c| ChannelPlace {
                         ct: c / per,
                         base: (c % per) * block + g.pads[0] * row_step + g.pads[1],
+                    })
+                    .collect(),
+                replica_period: slots,
+            }
+        }
+        Input::Lanes { pitch } => {
+            let row_step = 2 * pitch;
+            let ly = (g.in_h + g.pads[0] + g.pads[2]).next_power_of_two();
+            let block = ly * row_step;
+            let lanes = [0, 1, pitch, pitch + 1];
+            let n_ct = g.in_c.div_ceil(4 * (slots / block));
+            let cts = (0..n_ct)
+                .map(|k| {
+                    b.emit(CtOp::Input {
+                        input: 0,
+                        ct: k as u32,
+                    })
+                })
+                .collect();
+            GridLayout {
+                cts,
+                channels: g.in_c,
+                height: g.in_h,
+                width: g.in_w,
+                row_step,
+                col_step: 2,
+                places: (0..g.in_c)
+                    .map(|c| {
+                        let blk = c / 4;
+                        ChannelPlace {
+                            ct: blk / (slots / block),
+                            base: (blk % (slots / block)) * block + lanes[c % 4],
+                        }
                     })
                     .collect(),
                 replica_period: slots,
@@ -244,6 +281,9 @@ fn hft_conv_matches_direct_convolution() {
             30 + k as u64,
         );
         check_conv(&g, ls, Input::Gapped, 40 + k as u64);
+        // Lanes hold rows of 2 * W slots: the source grid's pitch is at least that.
+        let lane_pitch = (2 * (w + pads[1] + pads[3])).next_power_of_two();
+        check_conv(&g, ls, Input::Lanes { pitch: lane_pitch }, 50 + k as u64);
     }
 }
 
@@ -455,7 +495,9 @@ fn hft_cost_counts_the_emitted_instructions() {
     let p = params(12);
     let w = Tensor::new(vec![3, 2, 3, 3], pseudo_random(4, 54)).unwrap();
     let bias = pseudo_random(5, 3);
-    let predicted = hft_cost(&g, &w, &p, 8, &bias, "c").unwrap();
+    let (predicted, outputs) = hft_cost(&g, &w, &p, 8, &bias, "c").unwrap();
+    // 3 output channels in 16 x 32 grids, 8 per 2^12-slot ciphertext: one output ciphertext.
+    assert_eq!(outputs, 1);
     // The same lowering emitted here, counted by hand.
     let mut b = CircuitBuilder::new(scratch_plan(&p));
     let input = dense_chw_input(&mut b, 2, 10, 15).unwrap();

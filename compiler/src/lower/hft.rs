@@ -399,8 +399,18 @@ fn all_foldable(gs: &[Gather]) -> bool {
         .all(|g| g.len() == 1 && g.values().all(|t| t.diags.len() == 1))
 }
 
-/// Chooses the grid: the input's own lattice when it is already a grid that folds (no gather
-/// level), else a dense grid of pitch lx.
+/// Masked rotations of a gather.
+fn gather_groups(gs: &[Gather]) -> usize {
+    gs.iter()
+        .flat_map(|g| g.values())
+        .map(|t| t.diags.len())
+        .sum()
+}
+
+/// Chooses the grid: the input's own lattice when it is already a grid (its steps are powers of two
+/// and a padded row fits between rows): folded when each block is one shifted copy, else gathered by
+/// one masked rotation per channel; otherwise a dense grid of pitch lx, whichever needs fewer
+/// masked rotations.
 fn choose_grid(
     input: &GridLayout,
     g: &ConvGeometry,
@@ -410,6 +420,7 @@ fn choose_grid(
     let lx = (g.in_w + g.pads[1] + g.pads[3]).next_power_of_two();
     let ly = (g.in_h + g.pads[0] + g.pads[2]).next_power_of_two();
     let (rs, cs) = (input.row_step, input.col_step);
+    let mut own_choice = None;
     if rs.is_power_of_two() && cs.is_power_of_two() && lx * cs <= rs && ly * rs <= slots {
         let own = GridGeometry {
             slots,
@@ -419,9 +430,10 @@ fn choose_grid(
             row_step: rs,
         };
         if let Ok(gs) = gathers(input, g, &own, name) {
-            if all_foldable(&gs) {
+            if all_foldable(&gs) || gather_groups(&gs) <= input.channels {
                 return Ok((own, gs));
             }
+            own_choice = Some((own, gs));
         }
     }
     let dense = GridGeometry {
@@ -432,10 +444,14 @@ fn choose_grid(
         row_step: lx,
     };
     if dense.block() > slots {
-        return Err(too_large(name, &dense, "the padded input channel"));
+        return own_choice.ok_or_else(|| too_large(name, &dense, "the padded input channel"));
     }
-    let gs = gathers(input, g, &dense, name)?;
-    Ok((dense, gs))
+    match (gathers(input, g, &dense, name), own_choice) {
+        (Ok(gs), Some(own)) if gather_groups(&own.1) < gather_groups(&gs) => Ok(own),
+        (Ok(gs), _) => Ok((dense, gs)),
+        (Err(_), Some(own)) => Ok(own),
+        (Err(e), None) => Err(e),
+    }
 }
 
 /// The 2-D DFT (f64, direct per tap: the kernels are sparse) of the flipped kernel of (o, c) on the

@@ -107,7 +107,8 @@ pub fn dense_chw_input(
 }
 
 /// Predicted cost of the HFT lowering: `lower_conv_hft` emitted on a scratch builder from the dense
-/// CHW packing, priced at `level`. Err if the layer does not fit (the error names it).
+/// CHW packing, priced at `level`, and the number of output ciphertexts. Err if the layer does not
+/// fit (the error names it).
 pub fn hft_cost(
     g: &ConvGeometry,
     weight: &fhec_ir::Tensor,
@@ -115,7 +116,7 @@ pub fn hft_cost(
     level: u32,
     bias: &[f64],
     name: &str,
-) -> Result<LoweringCost, CompileError> {
+) -> Result<(LoweringCost, usize), CompileError> {
     let mut b = CircuitBuilder::new(scratch_plan(params));
     let input =
         dense_chw_input(&mut b, g.in_c, g.in_h, g.in_w).ok_or_else(|| CompileError::TooLarge {
@@ -124,14 +125,15 @@ pub fn hft_cost(
             slots: b.plan.slots,
             what: "one input channel".into(),
         })?;
-    lower_conv_hft(&mut b, &input, g, weight, bias, name)?;
+    let out = lower_conv_hft(&mut b, &input, g, weight, bias, name)?;
     let plan = b.finish();
-    Ok(lowering_cost(
+    let cost = lowering_cost(
         &plan.instrs,
         &plan.constants,
         &CostTable::new(params),
         level,
-    ))
+    );
+    Ok((cost, out.cts.len()))
 }
 
 impl Pass for SelectConv {
@@ -189,18 +191,36 @@ impl Pass for SelectConv {
                 notes.push("packed layout does not fit one ciphertext".to_string());
             }
             match &hft {
-                Ok(c) => notes.push(format!(
-                    "hft: depth {}, {} rotations, {} ct-pt mults, {} rescales, {:.1} MiB of constants",
-                    c.depth,
-                    c.rotations,
-                    c.ct_pt_mults,
-                    c.rescales,
-                    c.constant_bytes as f64 / (1024.0 * 1024.0)
-                )),
+                Ok((c, outs)) => {
+                    notes.push(format!(
+                        "hft: depth {} of {} levels, {} rotations, {} ct-pt mults, {} rescales, \
+                         {} output ciphertexts, {:.1} MiB of constants",
+                        c.depth,
+                        level,
+                        c.rotations,
+                        c.ct_pt_mults,
+                        c.rescales,
+                        outs,
+                        c.constant_bytes as f64 / (1024.0 * 1024.0)
+                    ));
+                    // The levels a lowering consumes are paid later by bootstraps: each output
+                    // ciphertext needs depth / output_level of one (packed: one level).
+                    if let Some(boot) = &state.options.bootstrap {
+                        let per_level = t.bootstrap_seconds / f64::from(boot.output_level.max(1));
+                        notes.push(format!(
+                            "with levels at the bootstrap's price: hft {:.1} s{}",
+                            c.seconds + per_level * f64::from(c.depth) * *outs as f64,
+                            packed.map_or(String::new(), |p| format!(
+                                ", packed {:.1} s",
+                                p + per_level
+                            ))
+                        ));
+                    }
+                }
                 Err(e) => notes.push(format!("hft does not fit: {e}")),
             }
             let note = notes.join("; ");
-            let hft = hft.ok().map(|c| c.seconds);
+            let hft = hft.ok().map(|(c, _)| c.seconds);
             let _ = ValueId::of(id);
             state.conv_choices.insert(
                 id,
