@@ -193,8 +193,8 @@ pub fn merge_openfhe(ours: &[BenchRow], openfhe: &[BenchRow]) -> Vec<BenchRow> {
 
 /// Per-phase CPU time (ms, median of `reps`) of one rotation's key switch on one thread: where the time
 /// goes, for optimisation. Phases: INTT of c1, ModUp conversions, NTT of the extended digits, key inner
-/// product, ModDown (both halves), rescale of one ciphertext; last, the scalar key inner product (paired
-/// with the IFMA one).
+/// product, ModDown (both halves), rescale of one ciphertext; then the scalar key inner product (paired
+/// with the IFMA one), and mul_relin_rescale's tensor product and fused ModDown+rescale (both halves).
 pub fn key_switch_profile(preset: &str, reps: usize) -> Result<Vec<(String, f64)>, RuntimeError> {
     use crate::ckks::keyswitch::{key_inner_product, mod_down};
     use crate::ring::automorphism::{galois_element_for_rotation, ntt_permutation};
@@ -219,6 +219,7 @@ pub fn key_switch_profile(preset: &str, reps: usize) -> Result<Vec<(String, f64)
         params.default_scale(),
     )?;
     let ct = encryptor.encrypt(&pt)?;
+    let eval = Evaluator::new(&params, kg.evaluation_keys(&[], false))?;
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(1)
         .build()
@@ -239,6 +240,8 @@ pub fn key_switch_profile(preset: &str, reps: usize) -> Result<Vec<(String, f64)
             "moddown",
             "rescale",
             "inner_product_scalar",
+            "tensor",
+            "moddown_rescale",
         ]
         .iter()
         .map(|s| (s.to_string(), Vec::new()))
@@ -299,6 +302,17 @@ pub fn key_switch_profile(preset: &str, reps: usize) -> Result<Vec<(String, f64)
                 false,
             );
             phases[6].1.push(ms(t));
+            // mul_relin_rescale's own phases: the tensor product, and ModDown fused with the rescale.
+            let t = ThreadTime::try_now().ok();
+            let _ = eval.mul_no_relin(&ct, &ct)?;
+            phases[7].1.push(ms(t));
+            let (a0, a1) = key_inner_product(&params, &dec, &key, None);
+            let t = ThreadTime::try_now().ok();
+            let _ = (
+                crate::ckks::keyswitch::mod_down_rescale(&params, a0),
+                crate::ckks::keyswitch::mod_down_rescale(&params, a1),
+            );
+            phases[8].1.push(ms(t));
         }
         Ok(phases
             .into_iter()

@@ -361,9 +361,18 @@ impl Evaluator {
         let ring = self.params.ring();
         let n = self.params.n();
         let q_len = a.level + 1;
-        let mut d0 = ring.zero(q_len, 0, Form::Ntt);
-        let mut d1 = ring.zero(q_len, 0, Form::Ntt);
-        let mut d2 = ring.zero(q_len, 0, Form::Ntt);
+        // Pooled buffers, written in full below.
+        let pooled = || {
+            RnsPoly::from_limbs(
+                n,
+                q_len,
+                0,
+                Form::Ntt,
+                crate::ring::scratch::take(n * q_len),
+            )
+            .unwrap_or_else(|_| ring.zero(q_len, 0, Form::Ntt))
+        };
+        let (mut d0, mut d1, mut d2) = (pooled(), pooled(), pooled());
         let (a0, a1, b0, b1) = (&a.polys[0], &a.polys[1], &b.polys[0], &b.polys[1]);
         d0.data_mut()
             .par_chunks_mut(n)
@@ -373,6 +382,9 @@ impl Evaluator {
             .for_each(|(i, ((o0, o1), o2))| {
                 let m = ring.modulus(q_len, i);
                 let (x0, x1, y0, y1) = (a0.limb(i), a1.limb(i), b0.limb(i), b1.limb(i));
+                if tensor_limb_simd([x0, x1, y0, y1], m.value(), [o0, o1, o2]) {
+                    return;
+                }
                 for c in 0..n {
                     o0[c] = m.mul(x0[c], y0[c]);
                     o1[c] = m
@@ -455,9 +467,14 @@ impl Evaluator {
             what: "tensor product without c2",
         })?;
         let dec = decompose(&self.params, &c2);
+        crate::ring::scratch::give(c2.into_data());
         let (mut acc0, mut acc1) = key_inner_product(&self.params, &dec, key, None);
+        drop(dec);
         lift_by_p(&self.params, &mut acc0, &t.polys[0]);
         lift_by_p(&self.params, &mut acc1, &t.polys[1]);
+        for p in t.polys.drain(..) {
+            crate::ring::scratch::give(p.into_data());
+        }
         let (r0, r1) = rayon::join(
             || mod_down_rescale(&self.params, acc0),
             || mod_down_rescale(&self.params, acc1),
@@ -647,6 +664,41 @@ impl Evaluator {
         }
         Ok(acc)
     }
+}
+
+/// One limb of the tensor product on the AVX-512 IFMA path; false (nothing written) where the CPU or the
+/// sizes do not allow it.
+#[cfg(target_arch = "x86_64")]
+#[expect(
+    unsafe_code,
+    reason = "calls the IFMA kernel after checking the CPU and the bounds"
+)]
+fn tensor_limb_simd(x: [&[u64]; 4], p: u64, o: [&mut [u64]; 3]) -> bool {
+    use crate::ring::ifma;
+    let n = o[0].len();
+    if !n.is_multiple_of(8) || !ifma::inner_product_fits(2, p) || !ifma::available() {
+        return false;
+    }
+    let [o0, o1, o2] = o;
+    // SAFETY: the CPU has IFMA (checked above); the kernel asserts the lengths and the bound.
+    unsafe {
+        ifma::tensor_limb(
+            x[0],
+            x[1],
+            x[2],
+            x[3],
+            &ifma::FoldConsts::new(p),
+            o0,
+            o1,
+            o2,
+        )
+    };
+    true
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+fn tensor_limb_simd(_: [&[u64]; 4], _: u64, _: [&mut [u64]; 3]) -> bool {
+    false
 }
 
 /// Divides an NTT-form polynomial over q_0..q_l by q_l with rounding, leaving q_0..q_{l-1}.

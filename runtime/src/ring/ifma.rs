@@ -265,3 +265,58 @@ pub unsafe fn inner_product_limb(
         _mm512_storeu_epi64(o1.as_mut_ptr().add(c) as *mut i64, fold(hi1, lo1, k));
     }
 }
+
+/// One limb of the tensor product of (x0, x1) and (y0, y1): o0 = x0 y0, o1 = x0 y1 + x1 y0, o2 = x1 y1
+/// mod p, each from unreduced 52-bit halves and one `fold`.
+///
+/// # Safety
+/// As `scale_block`; all slices of one length, a multiple of 8; `inner_product_fits(2, p)`; residues < p.
+#[target_feature(enable = "avx512f,avx512dq,avx512ifma")]
+#[expect(
+    clippy::too_many_arguments,
+    reason = "the four inputs and three outputs of one limb"
+)]
+pub unsafe fn tensor_limb(
+    x0: &[u64],
+    x1: &[u64],
+    y0: &[u64],
+    y1: &[u64],
+    k: &FoldConsts,
+    o0: &mut [u64],
+    o1: &mut [u64],
+    o2: &mut [u64],
+) {
+    let n = o0.len();
+    assert!(
+        inner_product_fits(2, k.p)
+            && n.is_multiple_of(8)
+            && [x0, x1, y0, y1].iter().all(|s| s.len() == n)
+            && o1.len() == n
+            && o2.len() == n
+    );
+    let zero = _mm512_setzero_si512();
+    for c in (0..n).step_by(8) {
+        let a0 = _mm512_loadu_epi64(x0.as_ptr().add(c) as *const i64);
+        let a1 = _mm512_loadu_epi64(x1.as_ptr().add(c) as *const i64);
+        let b0 = _mm512_loadu_epi64(y0.as_ptr().add(c) as *const i64);
+        let b1 = _mm512_loadu_epi64(y1.as_ptr().add(c) as *const i64);
+        let r0 = fold(
+            _mm512_madd52hi_epu64(zero, a0, b0),
+            _mm512_madd52lo_epu64(zero, a0, b0),
+            k,
+        );
+        let r1 = fold(
+            _mm512_madd52hi_epu64(_mm512_madd52hi_epu64(zero, a0, b1), a1, b0),
+            _mm512_madd52lo_epu64(_mm512_madd52lo_epu64(zero, a0, b1), a1, b0),
+            k,
+        );
+        let r2 = fold(
+            _mm512_madd52hi_epu64(zero, a1, b1),
+            _mm512_madd52lo_epu64(zero, a1, b1),
+            k,
+        );
+        _mm512_storeu_epi64(o0.as_mut_ptr().add(c) as *mut i64, r0);
+        _mm512_storeu_epi64(o1.as_mut_ptr().add(c) as *mut i64, r1);
+        _mm512_storeu_epi64(o2.as_mut_ptr().add(c) as *mut i64, r2);
+    }
+}
