@@ -572,3 +572,53 @@ fn small_model_conv_cost_figures() {
         }
     }
 }
+
+#[test]
+fn hft_plan_survives_the_scheduling_passes() {
+    // The lowering's ops (complex constants, conjugation, hoisted rotations) through relinearize,
+    // collect-rotations, manage-scales and liveness: the managed plan verifies, its depth is the
+    // lowering's, and it still computes the convolution.
+    let g = geom(2, 6, 6, 3, 3, 1, [1; 4]);
+    let opts = fhec_compiler::testutil::options("TEST_INSECURE_N12_L8", 8).unwrap();
+    let mut b = CircuitBuilder::new(scratch_plan(&opts.params));
+    let input = dense_chw_input(&mut b, 2, 6, 6).unwrap();
+    b.plan.inputs = vec![input.signature("x", &[2, 6, 6])];
+    let w = Tensor::new(vec![3, 2, 3, 3], pseudo_random(8, 54)).unwrap();
+    let bias = pseudo_random(9, 3);
+    let out = lower_conv_hft(&mut b, &input, &g, &w, &bias, "conv").unwrap();
+    b.plan.outputs = vec![out.signature("y", &[3, 6, 6])];
+    let expected_depth = lowering_cost(&b.plan.instrs, &[], &CostTable::new(&opts.params), 8).depth;
+    // The tensor graph the plan implements (the passes verify it after each).
+    let mut graph = fhec_ir::Graph::new();
+    let xv = graph.add_input("x", vec![1, 2, 6, 6]);
+    let conv = fhec_ir::Op::Conv {
+        weight: w.clone(),
+        bias: bias.clone(),
+        strides: [1, 1],
+        pads: [1; 4],
+        dilations: [1, 1],
+    };
+    let yv = graph.add_node("conv", conv, &[xv]).unwrap();
+    graph.add_output("y", yv).unwrap();
+    let mut state = fhec_compiler::CompileState::new(graph, opts, Vec::new());
+    state.plan = Some(b.finish());
+    let passes = fhec_compiler::pass::passes_by_name(&[
+        "relinearize",
+        "collect-rotations",
+        "manage-scales",
+        "liveness",
+    ])
+    .unwrap();
+    fhec_compiler::pass::run_passes(&mut state, &passes, |_, _| {}).unwrap();
+    let plan = state.plan.unwrap();
+    let summary = fhec_ir::plan::verify(&plan).unwrap();
+    assert_eq!(summary.depth_used, expected_depth);
+    assert!(plan.needs_conjugation);
+    let x = pseudo_random(10, 72);
+    let want = conv_direct(&g, &w, &bias, &x);
+    let got = simulate(&plan, &[x]).unwrap().outputs.remove(0);
+    let scale = want.iter().fold(1.0f64, |m, v| m.max(v.abs()));
+    for (a, w) in got.iter().zip(&want) {
+        assert!((a - w).abs() <= REL_TOL * scale, "{a} vs {w}");
+    }
+}
