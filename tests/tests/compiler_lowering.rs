@@ -129,3 +129,175 @@ fn packed_conv_matches_direct_convolution() {
         }
     }
 }
+
+/// Three convolutions and a Dense on a 512-slot ring: the first output (8 x 12 x 12 = 1152 values)
+/// spans several ciphertexts, so the multi-ciphertext diagonals, the per-ciphertext bias and the Dense
+/// over several gapped inputs are all exercised; strides 1-3, padding and dilation; compared with
+/// direct convolution and the interpreter. Linear only, so the match is to f64 rounding.
+#[test]
+fn gapped_multi_ciphertext_convolutions_match_direct_convolution() {
+    let geoms = [
+        ConvGeometry {
+            in_c: 3,
+            in_h: 12,
+            in_w: 12,
+            out_c: 8,
+            k_h: 3,
+            k_w: 3,
+            stride: [1, 1],
+            pads: [1, 1, 1, 1],
+            dilation: [1, 1],
+        },
+        ConvGeometry {
+            in_c: 8,
+            in_h: 12,
+            in_w: 12,
+            out_c: 5,
+            k_h: 3,
+            k_w: 2,
+            stride: [2, 3],
+            pads: [2, 0, 1, 1],
+            dilation: [2, 1],
+        },
+    ];
+    let mut g = Graph::new();
+    let x = g.add_input("x", vec![1, 3, 12, 12]);
+    let mut v = x;
+    let mut weights = Vec::new();
+    for (k, geom) in geoms.iter().enumerate() {
+        let w = Tensor::new(
+            vec![geom.out_c, geom.in_c, geom.k_h, geom.k_w],
+            pseudo_random(40 + k as u64, geom.out_c * geom.in_c * geom.k_h * geom.k_w),
+        )
+        .unwrap();
+        let bias = pseudo_random(50 + k as u64, geom.out_c);
+        let op = Op::Conv {
+            weight: w.clone(),
+            bias: bias.clone(),
+            strides: geom.stride,
+            pads: geom.pads,
+            dilations: geom.dilation,
+        };
+        v = g.add_node(&format!("conv{k}"), op, &[v]).unwrap();
+        weights.push((w, bias));
+    }
+    let (oh, ow) = (geoms[1].out_h(), geoms[1].out_w());
+    let flat_n = 5 * oh * ow;
+    let f = g
+        .add_node(
+            "flat",
+            Op::Reshape {
+                shape: vec![1, flat_n],
+            },
+            &[v],
+        )
+        .unwrap();
+    let wd = pseudo_random(60, 3 * flat_n);
+    let bd = pseudo_random(61, 3);
+    let y = g
+        .add_node(
+            "fc",
+            Op::Dense {
+                weight: Tensor::new(vec![3, flat_n], wd.clone()).unwrap(),
+                bias: bd.clone(),
+            },
+            &[f],
+        )
+        .unwrap();
+    g.add_output("y", y).unwrap();
+    let out = compile_graph(&g, &[1, 3, 12, 12]);
+    // conv0's output ciphertexts 1 and 2 have diagonals (labels "<node>.d<out ct>.<in ct>.<rotation>").
+    for label in ["conv0.d1.", "conv0.d2.", "conv1.d0.1."] {
+        assert!(
+            out.plan
+                .constants
+                .iter()
+                .any(|c| c.label.starts_with(label)),
+            "no {label} diagonal: the multi-ciphertext path was not taken"
+        );
+    }
+    for seed in 0..2 {
+        let xv = pseudo_random(90 + seed, 3 * 12 * 12);
+        let mut want = xv.clone();
+        for (geom, (w, b)) in geoms.iter().zip(&weights) {
+            want = conv_direct(geom, w, b, &want);
+        }
+        let want: Vec<f64> = (0..3)
+            .map(|o| {
+                bd[o]
+                    + (0..flat_n)
+                        .map(|i| wd[o * flat_n + i] * want[i])
+                        .sum::<f64>()
+            })
+            .collect();
+        let interp = interpret(&g, &[Tensor::new(vec![1, 3, 12, 12], xv.clone()).unwrap()])
+            .unwrap()
+            .remove(0);
+        let got = simulate(&out.plan, &[xv]).unwrap().outputs.remove(0);
+        for ((a, b), r) in got.iter().zip(&want).zip(&interp.data) {
+            assert!(
+                (a - b).abs() < EXACT && (b - r).abs() < EXACT,
+                "{a} {b} {r}"
+            );
+        }
+    }
+}
+
+/// The output layouts of strided, padded and multiplexed convolutions give every element its own slot,
+/// on several ciphertexts when the slots run out; a clash is reported.
+#[test]
+fn conv_output_layouts_are_valid() {
+    use fhec_compiler::lower::layout::GridLayout;
+    for slots in [256usize, 1024, 32768] {
+        for (c, h, w, o, k, s, p) in [
+            (1usize, 50usize, 150usize, 32usize, 8usize, 4usize, 0usize),
+            (3, 9, 9, 7, 3, 2, 1),
+            (2, 6, 6, 40, 2, 1, 0),
+            (4, 10, 10, 6, 3, 3, 2),
+        ] {
+            let Ok(input) = GridLayout::contiguous(c, h, w, slots) else {
+                assert!(h * w > slots);
+                continue;
+            };
+            input.validate(slots).unwrap();
+            let geom = ConvGeometry {
+                in_c: c,
+                in_h: h,
+                in_w: w,
+                out_c: o,
+                k_h: k,
+                k_w: k,
+                stride: [s, s],
+                pads: [p; 4],
+                dilation: [1, 1],
+            };
+            match input.conv_output(&geom, slots) {
+                Ok(out) => {
+                    out.validate(slots).unwrap();
+                    assert_eq!(out.places.len(), o);
+                    assert_eq!(out.row_step, s * input.row_step);
+                    // A second layer on the gapped layout is valid too.
+                    let g2 = ConvGeometry {
+                        in_c: o,
+                        in_h: geom.out_h(),
+                        in_w: geom.out_w(),
+                        out_c: 5,
+                        k_h: 1,
+                        k_w: 1,
+                        stride: [1, 1],
+                        pads: [0; 4],
+                        dilation: [1, 1],
+                    };
+                    out.conv_output(&g2, slots)
+                        .unwrap()
+                        .validate(slots)
+                        .unwrap();
+                }
+                Err(m) => assert!(slots < 1024, "{m}"),
+            }
+        }
+    }
+    let mut clash = GridLayout::contiguous(2, 3, 3, 64).unwrap();
+    clash.places[1].base = 2;
+    assert!(clash.validate(64).unwrap_err().contains("shares slot"));
+}

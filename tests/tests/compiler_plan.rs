@@ -5,8 +5,8 @@
 
 use fhec_ir::ckks_params::CkksParamsLiteral;
 use fhec_ir::plan::{
-    binary, simulate, verify, ConstData, Constant, CtId, CtOp, Instr, PackedCt, Plan, PlanError,
-    PtId, SlotRun, TensorSignature, PLAN_FORMAT_VERSION,
+    binary, simulate, verify, ConstData, ConstRun, Constant, CtId, CtOp, Instr, PackedCt, Plan,
+    PlanError, PtId, SlotRun, TensorSignature, PLAN_FORMAT_VERSION,
 };
 
 fn ins(out: u32, op: CtOp, level: u32, log_scale: f64) -> Instr {
@@ -255,4 +255,78 @@ fn simulator_rotation_is_cyclic_over_all_slots() {
     assert_eq!(out.outputs[0][0], 2.0);
     assert_eq!(out.outputs[0][7], 0.0);
     assert_eq!(out.outputs[0][slots - 1], 1.0);
+}
+
+/// A runs constant: a uniform run, a run of distinct values that wraps past the period, an overlap.
+fn runs_constant() -> ConstData {
+    ConstData::Runs {
+        len: 16,
+        runs: vec![
+            ConstRun::uniform(1, 3, 4, 0.5),
+            ConstRun {
+                start: 14,
+                step: 1,
+                count: 4,
+                values: vec![1.0, 2.0, 3.0, 4.0],
+            },
+            ConstRun::uniform(0, 1, 1, -0.25),
+        ],
+    }
+}
+
+#[test]
+fn runs_constant_at_and_expand_agree_with_hand_values() {
+    let c = runs_constant();
+    let mut want = vec![0.0; 16];
+    for k in 0..4 {
+        want[1 + 3 * k] += 0.5;
+    }
+    // 14, 15, then wrapping to 0, 1.
+    for (k, s) in [14usize, 15, 0, 1].into_iter().enumerate() {
+        want[s] += (k + 1) as f64;
+    }
+    want[0] += -0.25;
+    let expanded = c.expand();
+    for s in 0..32 {
+        assert_eq!(c.at(s).re, want[s % 16], "slot {s}");
+        assert_eq!(c.at(s).im, 0.0);
+        assert_eq!(expanded[s % 16].re, want[s % 16]);
+    }
+    assert!(c.is_real());
+    assert_eq!(c.len(), 16);
+    assert_eq!(c.stored_values(), 6);
+}
+
+#[test]
+fn runs_constant_round_trips_and_is_verified() {
+    let mut plan = small_plan();
+    plan.constants.push(Constant {
+        label: "runs".into(),
+        data: runs_constant(),
+    });
+    verify(&plan).unwrap();
+    let bytes = binary::to_bytes(&plan).unwrap();
+    assert_eq!(binary::from_bytes(&bytes).unwrap(), plan);
+    assert_eq!(Plan::from_json(&plan.to_json().unwrap()).unwrap(), plan);
+    assert!(matches!(
+        binary::from_bytes(&bytes[..bytes.len() - 8]),
+        Err(PlanError::Binary { .. })
+    ));
+    // A run longer than its period, and a run with the wrong number of values, are refused.
+    for bad in [
+        ConstRun::uniform(0, 6, 4, 1.0),
+        ConstRun {
+            start: 0,
+            step: 1,
+            count: 3,
+            values: vec![1.0, 2.0],
+        },
+    ] {
+        let mut p = plan.clone();
+        p.constants[1].data = ConstData::Runs {
+            len: 16,
+            runs: vec![bad],
+        };
+        assert!(matches!(verify(&p), Err(PlanError::ConstantRun { .. })));
+    }
 }

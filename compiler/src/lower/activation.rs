@@ -3,9 +3,10 @@
 //! Clip by two ReLUs.
 
 use fhec_approx::{CompgRelu, EvalPlan, MinimaxRelu};
-use fhec_ir::plan::{DomainCheck, SlotRun};
+use fhec_ir::plan::DomainCheck;
 
-use super::builder::{CircuitBuilder, Packed};
+use super::builder::CircuitBuilder;
+use super::layout::GridLayout;
 use super::poly::emit_eval_plan;
 use crate::error::CompileError;
 use crate::state::{ApproxChoice, Range, ReluMethod};
@@ -21,27 +22,41 @@ pub struct ActivationSettings {
 /// A lowered activation: its result, what the report says, and the domain checks on its inputs.
 #[derive(Debug)]
 pub struct Lowered {
-    pub out: Packed,
+    pub out: GridLayout,
     pub choices: Vec<ApproxChoice>,
     pub domains: Vec<DomainCheck>,
 }
 
-fn domain(p: &Packed, what: String, lo: f64, hi: f64) -> DomainCheck {
-    let runs = vec![SlotRun {
-        slot_start: 0,
-        slot_step: 1,
-        element_start: 0,
-        element_step: 1,
-        count: p.numel,
-    }];
-    DomainCheck {
-        what,
-        lo,
-        hi,
-        value: p.ct,
-        period: p.period,
-        runs,
+/// One domain check per ciphertext of `x`, on its valid slots.
+fn domains(x: &GridLayout, what: String, lo: f64, hi: f64) -> Vec<DomainCheck> {
+    x.cts
+        .iter()
+        .enumerate()
+        .map(|(k, &value)| DomainCheck {
+            what: what.clone(),
+            lo,
+            hi,
+            value,
+            period: x.replica_period,
+            runs: x.runs_of(k),
+        })
+        .collect()
+}
+
+/// Emits `plan` on every ciphertext of `x` (gap slots go through it too: 0 maps to f(0), bounded).
+fn emit_per_ct(
+    b: &mut CircuitBuilder,
+    x: &GridLayout,
+    plan: &EvalPlan,
+    node: &str,
+    offset: f64,
+) -> Result<GridLayout, CompileError> {
+    let mut cts = Vec::with_capacity(x.cts.len());
+    for &ct in &x.cts {
+        let out = emit_eval_plan(b, ct, plan, node)?;
+        cts.push(b.add_const(out, offset));
     }
+    Ok(x.with_cts(cts))
 }
 
 fn approx_err(node: &str) -> impl Fn(fhec_approx::ApproxError) -> CompileError + '_ {
@@ -71,7 +86,7 @@ fn minimax_for(bits: u32) -> (i32, &'static [usize]) {
 /// producer's weights were divided by M), which saves a level.
 pub fn lower_relu(
     b: &mut CircuitBuilder,
-    x: Packed,
+    x: &GridLayout,
     range: Range,
     s: ActivationSettings,
     node: &str,
@@ -121,14 +136,14 @@ pub fn lower_relu(
             )
         }
     };
-    let out = emit_eval_plan(b, x.ct, &plan, node)?;
+    let out = emit_per_ct(b, x, &plan, node, 0.0)?;
     let (lo, hi) = if prescaled.is_some() {
         (-1.0, 1.0)
     } else {
         (-m, m)
     };
     Ok(Lowered {
-        out: Packed { ct: out, ..x },
+        out,
         choices: vec![ApproxChoice {
             node: node.to_string(),
             what,
@@ -136,7 +151,7 @@ pub fn lower_relu(
             depth: plan.depth,
             error_bound: bound,
         }],
-        domains: vec![domain(&x, format!("relu input of \"{node}\""), lo, hi)],
+        domains: domains(x, format!("relu input of \"{node}\""), lo, hi),
     })
 }
 
@@ -152,7 +167,7 @@ pub const MAX_ODD_DEGREE: usize = 127;
 )]
 pub fn lower_odd_fn(
     b: &mut CircuitBuilder,
-    x: Packed,
+    x: &GridLayout,
     range: Range,
     s: ActivationSettings,
     node: &str,
@@ -169,8 +184,7 @@ pub fn lower_odd_fn(
         }
     };
     let plan = fit.plan().map_err(approx_err(node))?;
-    let mut out = emit_eval_plan(b, x.ct, &plan, node)?;
-    out = b.add_const(out, offset);
+    let out = emit_per_ct(b, x, &plan, node, offset)?;
     let choice = ApproxChoice {
         node: node.to_string(),
         what: format!(
@@ -182,35 +196,30 @@ pub fn lower_odd_fn(
         error_bound: fit.max_error,
     };
     Ok(Lowered {
-        out: Packed { ct: out, ..x },
+        out,
         choices: vec![choice],
-        domains: vec![domain(
-            &x,
-            format!("{name} input of \"{node}\""),
-            -bound,
-            bound,
-        )],
+        domains: domains(x, format!("{name} input of \"{node}\""), -bound, bound),
     })
 }
 
 /// clip(x, lo, hi) = x - ReLU(x - hi) + ReLU(lo - x); an infinite bound drops its ReLU.
 pub fn lower_clip(
     b: &mut CircuitBuilder,
-    x: Packed,
+    x: &GridLayout,
     range: Range,
     lo: f64,
     hi: f64,
     s: ActivationSettings,
     node: &str,
 ) -> Result<Lowered, CompileError> {
-    let mut out = x.ct;
+    let mut out = x.cts.clone();
     let mut choices = Vec::new();
     let mut domains = Vec::new();
     if hi.is_finite() {
-        let shifted = b.add_const(x.ct, -hi);
+        let shifted: Vec<_> = x.cts.iter().map(|&c| b.add_const(c, -hi)).collect();
         let r = lower_relu(
             b,
-            Packed { ct: shifted, ..x },
+            &x.with_cts(shifted),
             Range {
                 min: range.min - hi,
                 max: range.max - hi,
@@ -219,16 +228,24 @@ pub fn lower_clip(
             node,
             None,
         )?;
-        out = b.sub(out, r.out.ct);
+        for (o, &c) in out.iter_mut().zip(&r.out.cts) {
+            *o = b.sub(*o, c);
+        }
         choices.extend(r.choices);
         domains.extend(r.domains);
     }
     if lo.is_finite() {
-        let neg = b.emit(fhec_ir::plan::CtOp::Neg { x: x.ct });
-        let shifted = b.add_const(neg, lo);
+        let shifted: Vec<_> = x
+            .cts
+            .iter()
+            .map(|&c| {
+                let neg = b.emit(fhec_ir::plan::CtOp::Neg { x: c });
+                b.add_const(neg, lo)
+            })
+            .collect();
         let r = lower_relu(
             b,
-            Packed { ct: shifted, ..x },
+            &x.with_cts(shifted),
             Range {
                 min: lo - range.max,
                 max: lo - range.min,
@@ -237,12 +254,14 @@ pub fn lower_clip(
             node,
             None,
         )?;
-        out = b.add(out, r.out.ct);
+        for (o, &c) in out.iter_mut().zip(&r.out.cts) {
+            *o = b.add(*o, c);
+        }
         choices.extend(r.choices);
         domains.extend(r.domains);
     }
     Ok(Lowered {
-        out: Packed { ct: out, ..x },
+        out: x.with_cts(out),
         choices,
         domains,
     })

@@ -1,9 +1,16 @@
-//! Convolution as a linear map on the flat (NCHW row-major) packing: the sparse matrix of a Conv,
-//! which `linear::lower_matvec` turns into its nonzero generalised diagonals (the packed lowering).
+//! Convolutions. The packed lowering works on gapped, multiplexed layouts ([`lower_conv_gapped`]):
+//! each kernel tap is one rotation shared by every output position. [`conv_matrix`] (the sparse matrix
+//! on the flat packing) stays for cost estimates and tests; [`conv_direct`] is the f64 reference.
 
+use std::collections::BTreeMap;
+
+use fhec_ir::plan::{ConstData, ConstRun};
 use fhec_ir::Tensor;
 
-use super::linear::SparseMatrix;
+use super::builder::CircuitBuilder;
+use super::layout::GridLayout;
+use super::linear::{emit_diagonal_sum, SparseMatrix};
+use crate::error::CompileError;
 
 /// Geometry of one 2-D convolution (batch 1, group 1).
 #[derive(Clone, Debug, PartialEq)]
@@ -104,4 +111,121 @@ pub fn conv_direct(g: &ConvGeometry, weight: &Tensor, bias: &[f64], x: &[f64]) -
         }
     }
     out
+}
+
+/// Plaintext diagonals keyed by (output ciphertext, input ciphertext, rotation), as strided runs.
+pub type RunDiagonals = BTreeMap<(usize, usize, usize), Vec<ConstRun>>;
+
+/// The diagonals of a convolution from layout `input` to layout `output` (from
+/// [`GridLayout::conv_output`]), weights multiplied by `scale`. Output (co, y, x) at slot
+/// base_out(co) + y*RS + x*CS reads input (ci, y*s_h + ky*d_h - p_t, x*s_w + kx*d_w - p_l), so the
+/// rotation `input slot - output slot` depends only on (co, ci, ky, kx): one run per (co, ci, ky, kx,
+/// output row) holds that weight on the valid output slots, zero elsewhere (the gaps stay zero; taps
+/// that fall into the padding are left out).
+pub fn conv_diagonals(
+    g: &ConvGeometry,
+    weight: &Tensor,
+    scale: f64,
+    input: &GridLayout,
+    output: &GridLayout,
+) -> RunDiagonals {
+    let period = input.replica_period.max(1) as i64;
+    let (oh, ow) = (g.out_h(), g.out_w());
+    // Valid output columns [lo, hi) for each kx (input column inside the image).
+    let x_range = |kx: usize| -> (usize, usize) {
+        let off = (kx * g.dilation[1]) as i64 - g.pads[1] as i64;
+        let s = g.stride[1] as i64;
+        let lo = if off >= 0 { 0 } else { (-off + s - 1) / s };
+        let hi = (g.in_w as i64 - 1 - off).div_euclid(s) + 1;
+        (lo.max(0) as usize, hi.clamp(0, ow as i64) as usize)
+    };
+    let mut diags: RunDiagonals = BTreeMap::new();
+    for co in 0..g.out_c {
+        let po = output.places[co];
+        for ci in 0..g.in_c {
+            let pi = input.places[ci];
+            for ky in 0..g.k_h {
+                let dy = (ky * g.dilation[0]) as i64 - g.pads[0] as i64;
+                for kx in 0..g.k_w {
+                    let w = weight.data[((co * g.in_c + ci) * g.k_h + ky) * g.k_w + kx] * scale;
+                    let (x_lo, x_hi) = x_range(kx);
+                    if w == 0.0 || x_lo >= x_hi {
+                        continue;
+                    }
+                    let dx = (kx * g.dilation[1]) as i64 - g.pads[1] as i64;
+                    let delta = (pi.base as i64 - po.base as i64
+                        + dy * input.row_step as i64
+                        + dx * input.col_step as i64)
+                        .rem_euclid(period) as usize;
+                    let runs = diags.entry((po.ct, pi.ct, delta)).or_default();
+                    for y in 0..oh {
+                        let iy = (y * g.stride[0]) as i64 + dy;
+                        if iy < 0 || iy >= g.in_h as i64 {
+                            continue;
+                        }
+                        runs.push(ConstRun::uniform(
+                            po.base + y * output.row_step + x_lo * output.col_step,
+                            output.col_step,
+                            x_hi - x_lo,
+                            w,
+                        ));
+                    }
+                }
+            }
+        }
+    }
+    diags.retain(|_, r| !r.is_empty());
+    diags
+}
+
+/// Emits a convolution in the gapped, multiplexed layout (see [`GridLayout::conv_output`]): a sum of
+/// rotations of the input ciphertexts times the diagonals, BSGS over the rotations, and the bias at the
+/// valid slots. Weights and bias are multiplied by `scale`.
+#[expect(
+    clippy::too_many_arguments,
+    reason = "the convolution's geometry, weights and layouts are all needed"
+)]
+pub fn lower_conv_gapped(
+    b: &mut CircuitBuilder,
+    x: &GridLayout,
+    g: &ConvGeometry,
+    weight: &Tensor,
+    bias: &[f64],
+    scale: f64,
+    label: &str,
+) -> Result<GridLayout, CompileError> {
+    let slots = b.plan.slots;
+    let out = x
+        .conv_output(g, slots)
+        .map_err(|message| CompileError::TooLarge {
+            node: label.to_string(),
+            elements: g.out_c * g.out_h() * g.out_w(),
+            slots,
+            what: format!("convolution output: {message}"),
+        })?;
+    let diags = conv_diagonals(g, weight, scale, x, &out);
+    let len = out.replica_period;
+    let mut cts = emit_diagonal_sum(b, &x.cts, out.cts.len(), diags, len, label)?;
+    for (k, ct) in cts.iter_mut().enumerate() {
+        let mut runs = Vec::new();
+        for (co, p) in out.places.iter().enumerate() {
+            let v = bias.get(co).copied().unwrap_or(0.0) * scale;
+            if p.ct != k || v == 0.0 {
+                continue;
+            }
+            for y in 0..out.height {
+                runs.push(ConstRun::uniform(
+                    p.base + y * out.row_step,
+                    out.col_step,
+                    out.width,
+                    v,
+                ));
+            }
+        }
+        if !runs.is_empty() {
+            let c = b.constant(format!("{label}.bias{k}"), ConstData::Runs { len, runs });
+            *ct = b.add_plain(*ct, c);
+        }
+    }
+    Ok(out.with_cts(cts))
 }

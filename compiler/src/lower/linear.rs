@@ -13,9 +13,11 @@
 
 use std::collections::{BTreeMap, BTreeSet};
 
-use fhec_ir::plan::ConstData;
+use fhec_ir::plan::{ConstData, ConstRun, CtId};
 
 use super::builder::{CircuitBuilder, Packed};
+use super::conv::RunDiagonals;
+use super::layout::GridLayout;
 use crate::error::CompileError;
 
 /// A sparse matrix: rows x cols with (row, col, weight) entries (duplicates add up).
@@ -196,5 +198,214 @@ pub fn lower_matvec(
         ct: y,
         period: d_out,
         numel: m.rows,
+    })
+}
+
+/// Emits `out_j = sum over (j, i, d) of diag_(j,i,d) * rot(inputs[i], d)` for j < `n_out`: the
+/// multi-ciphertext diagonal method with BSGS. Rotations d = g*bs + s; the baby rotations rot(x_i, s)
+/// of each input form one hoisting group shared by every output; each output rotates once per giant
+/// step g, after summing over the inputs (diagonals pre-shifted by g*bs). `bs` minimises the rotation
+/// count. Diagonals have period `len`; an output without diagonals is an encrypted zero.
+pub fn emit_diagonal_sum(
+    b: &mut CircuitBuilder,
+    inputs: &[CtId],
+    n_out: usize,
+    diags: RunDiagonals,
+    len: usize,
+    label: &str,
+) -> Result<Vec<CtId>, CompileError> {
+    let first = *inputs.first().ok_or_else(|| CompileError::Invalid {
+        what: format!("linear map {label}"),
+        message: "no input ciphertext".into(),
+    })?;
+    let max_delta = diags.keys().map(|k| k.2).max().unwrap_or(0);
+    let rotations_for = |bs: usize| -> usize {
+        let babies: BTreeSet<(usize, usize)> = diags
+            .keys()
+            .map(|&(_, i, d)| (i, d % bs))
+            .filter(|k| k.1 != 0)
+            .collect();
+        let giants: BTreeSet<(usize, usize)> = diags
+            .keys()
+            .map(|&(j, _, d)| (j, d / bs))
+            .filter(|k| k.1 != 0)
+            .collect();
+        babies.len() + giants.len()
+    };
+    let mut bs = 1;
+    let mut best = (rotations_for(1), 1);
+    while bs <= max_delta {
+        bs *= 2;
+        let r = rotations_for(bs);
+        if r < best.0 {
+            best = (r, bs);
+        }
+    }
+    let bs = best.1;
+    let mut baby: BTreeMap<(usize, usize), CtId> = BTreeMap::new();
+    let needed: BTreeSet<(usize, usize)> = diags.keys().map(|&(_, i, d)| (i, d % bs)).collect();
+    let mut group = None;
+    let mut group_input = usize::MAX;
+    for &(i, s) in &needed {
+        let x = *inputs.get(i).ok_or_else(|| CompileError::Invalid {
+            what: format!("linear map {label}"),
+            message: format!("diagonal reads input ciphertext {i} of {}", inputs.len()),
+        })?;
+        if group_input != i {
+            group = Some(b.new_hoist_group());
+            group_input = i;
+        }
+        baby.insert((i, s), b.rotate(x, s as i64, group));
+    }
+    let mut by_giant: BTreeMap<(usize, usize), Vec<(usize, usize, Vec<ConstRun>)>> =
+        BTreeMap::new();
+    for ((j, i, d), runs) in diags {
+        by_giant.entry((j, d / bs)).or_default().push((i, d, runs));
+    }
+    let mut per_out: Vec<Vec<CtId>> = vec![Vec::new(); n_out];
+    for ((j, g), members) in by_giant {
+        let shift = g * bs;
+        let mut terms = Vec::with_capacity(members.len());
+        for (i, d, runs) in members {
+            let shifted = runs
+                .into_iter()
+                .map(|mut r| {
+                    r.start = (r.start + shift) % len;
+                    r
+                })
+                .collect();
+            let c = b.constant(
+                format!("{label}.d{j}.{i}.{d}"),
+                ConstData::Runs { len, runs: shifted },
+            );
+            terms.push(b.mul_plain(baby[&(i, d % bs)], c));
+        }
+        if let (Some(inner), Some(out)) = (b.sum(terms), per_out.get_mut(j)) {
+            out.push(b.rotate(inner, shift as i64, None));
+        }
+    }
+    let mut outs = Vec::with_capacity(n_out);
+    for (j, terms) in per_out.into_iter().enumerate() {
+        outs.push(match b.sum(terms) {
+            Some(y) => y,
+            None => {
+                let c = b.constant(
+                    format!("{label}.zero{j}"),
+                    ConstData::Runs {
+                        len,
+                        runs: Vec::new(),
+                    },
+                );
+                b.mul_plain(first, c)
+            }
+        });
+    }
+    Ok(outs)
+}
+
+/// y = W x + bias for an input in any layout (several ciphertexts, gaps): the hybrid diagonal method
+/// on slot positions. `weight(r, e)` is the entry of output r and flat input element e. With the
+/// input period P and d_out = pow2(rows): if P >= d_out, diagonal d < d_out holds at slot t = s - d the
+/// weight W[t mod d_out][element at s], summed over the inputs, then log2(P/d_out) rotate-and-add folds;
+/// otherwise diagonal d < P holds W[r][element at (r + d) mod P] at slot r (no folds). Result: flat,
+/// replicated every d_out slots.
+pub fn lower_dense_layout(
+    b: &mut CircuitBuilder,
+    x: &GridLayout,
+    rows: usize,
+    weight: impl Fn(usize, usize) -> f64,
+    bias: Option<&[f64]>,
+    label: &str,
+) -> Result<Packed, CompileError> {
+    let slots = b.plan.slots;
+    let period = x.replica_period;
+    let d_out = pow2_at_least(rows);
+    let len = period.max(d_out);
+    if len > slots {
+        return Err(CompileError::TooLarge {
+            node: label.to_string(),
+            elements: rows,
+            slots,
+            what: "matrix-vector product output".into(),
+        });
+    }
+    let mut diags: RunDiagonals = BTreeMap::new();
+    if period >= d_out {
+        for (k, _) in x.cts.iter().enumerate() {
+            for run in x.runs_of(k) {
+                for d in 0..d_out {
+                    let values: Vec<f64> = (0..run.count)
+                        .map(|q| {
+                            let s = run.slot_start + q * run.slot_step;
+                            let r = (s + d_out - d % d_out) % d_out;
+                            if r < rows {
+                                weight(r, run.element_start + q * run.element_step)
+                            } else {
+                                0.0
+                            }
+                        })
+                        .collect();
+                    if values.iter().all(|v| *v == 0.0) {
+                        continue;
+                    }
+                    diags.entry((0, k, d)).or_default().push(ConstRun {
+                        start: (run.slot_start + period - d) % period,
+                        step: run.slot_step,
+                        count: run.count,
+                        values,
+                    });
+                }
+            }
+        }
+    } else {
+        // Element at each slot of the (small, replicated) input block.
+        for (k, _) in x.cts.iter().enumerate() {
+            let mut at_slot: Vec<Option<usize>> = vec![None; period];
+            for run in x.runs_of(k) {
+                for q in 0..run.count {
+                    if let Some(cell) = at_slot.get_mut(run.slot_start + q * run.slot_step) {
+                        *cell = Some(run.element_start + q * run.element_step);
+                    }
+                }
+            }
+            for d in 0..period {
+                let values: Vec<f64> = (0..rows)
+                    .map(|r| at_slot[(r + d) % period].map_or(0.0, |e| weight(r, e)))
+                    .collect();
+                if values.iter().any(|v| *v != 0.0) {
+                    diags.entry((0, k, d)).or_default().push(ConstRun {
+                        start: 0,
+                        step: 1,
+                        count: rows,
+                        values,
+                    });
+                }
+            }
+        }
+    }
+    let mut y = emit_diagonal_sum(b, &x.cts, 1, diags, len, label)?
+        .pop()
+        .ok_or_else(|| CompileError::Invalid {
+            what: format!("matvec {label}"),
+            message: "no output".into(),
+        })?;
+    let mut step = period / 2;
+    while step >= d_out {
+        let r = b.rotate(y, step as i64, None);
+        y = b.add(y, r);
+        step /= 2;
+    }
+    if let Some(bias) = bias {
+        if bias.iter().any(|v| *v != 0.0) {
+            let mut v = vec![0.0; d_out];
+            v[..bias.len().min(d_out)].copy_from_slice(&bias[..bias.len().min(d_out)]);
+            let c = b.constant(format!("{label}.bias"), ConstData::Real(v));
+            y = b.add_plain(y, c);
+        }
+    }
+    Ok(Packed {
+        ct: y,
+        period: d_out,
+        numel: rows,
     })
 }

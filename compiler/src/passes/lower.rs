@@ -1,16 +1,16 @@
 //! `lower`: turns the tensor graph into an unmanaged ciphertext-op plan.
 //!
-//! Every tensor lives in one ciphertext in the flat packing (element e at slot e, the block replicated
-//! every power-of-two period), so Reshape/Flatten cost nothing and every linear op is a
-//! matrix-vector product (`lower::linear`). Non-polynomial ops become polynomials (`lower::activation`).
+//! Every tensor has a [`GridLayout`]: model inputs and Dense outputs the flat packing (element e at
+//! slot e, replicated every power-of-two period), convolution outputs the gapped, multiplexed layout
+//! of `lower::conv` over as many ciphertexts as needed. Reshape/Flatten cost nothing (the next Dense
+//! reads the layout's slot positions), elementwise ops and activations run per ciphertext.
+//! Non-polynomial ops become polynomials (`lower::activation`).
 //! Each activation ends a block ("conv block k" if the block holds a convolution, else "linear block
 //! k"); the graph output ends the last one ("gym surrogate" when it contains the action clip).
 
 use std::collections::BTreeMap;
 
-use fhec_ir::plan::{
-    BlockMarker, CtOp, PackedCt, Plan, SlotRun, TensorSignature, PLAN_FORMAT_VERSION,
-};
+use fhec_ir::plan::{BlockMarker, CtId, CtOp, Plan, PLAN_FORMAT_VERSION};
 use fhec_ir::{BinaryKind, NodeId, Op, Tensor, ValueId};
 
 use crate::error::CompileError;
@@ -18,32 +18,36 @@ use crate::lower::activation::{
     lower_clip, lower_odd_fn, lower_relu, relu_bound, ActivationSettings, Lowered,
 };
 use crate::lower::builder::{CircuitBuilder, Packed};
-use crate::lower::conv::{conv_matrix, ConvGeometry};
-use crate::lower::linear::{lower_matvec, pow2_at_least, SparseMatrix};
+use crate::lower::conv::{lower_conv_gapped, ConvGeometry};
+use crate::lower::layout::GridLayout;
+use crate::lower::linear::{lower_dense_layout, lower_matvec, SparseMatrix};
 use crate::pass::Pass;
 use crate::state::{CompileState, ConvStrategy, Range};
 
 #[derive(Debug)]
 pub struct Lower;
 
-fn flat_sig(name: &str, shape: &[usize], p: Packed) -> TensorSignature {
-    TensorSignature {
-        name: name.to_string(),
-        shape: shape.to_vec(),
-        cts: vec![PackedCt {
-            value: p.ct,
-            level: 0,
-            log_scale: 0.0,
-            period: p.period,
-            runs: vec![SlotRun {
-                slot_start: 0,
-                slot_step: 1,
-                element_start: 0,
-                element_step: 1,
-                count: p.numel,
-            }],
-        }],
+/// (channels, height, width) of a tensor shape with batch 1: [1, C, H, W], [1, H, W], [1, n], [n].
+fn grid_dims(shape: &[usize]) -> (usize, usize, usize) {
+    match shape {
+        [1, c, h, w] => (*c, *h, *w),
+        [1, h, w] => (1, *h, *w),
+        _ => (1, 1, shape.iter().product()),
     }
+}
+
+/// A slot vector of `x.replica_period` values with `value(e)` at the slot of each element e of
+/// ciphertext `k` of `x`, zero in the gaps.
+fn per_element(x: &GridLayout, k: usize, value: impl Fn(usize) -> f64) -> Vec<f64> {
+    let mut v = vec![0.0; x.replica_period];
+    for run in x.runs_of(k) {
+        for q in 0..run.count {
+            if let Some(cell) = v.get_mut(run.slot_start + q * run.slot_step) {
+                *cell = value(run.element_start + q * run.element_step);
+            }
+        }
+    }
+    v
 }
 
 /// The constant broadcast to `shape`, flat.
@@ -101,11 +105,7 @@ fn dense_matrix(weight: &Tensor, in_shape: &[usize]) -> SparseMatrix {
 }
 
 /// Multiplicative depth of `out` over the instructions of one node's lowering, from its inputs.
-fn segment_depth(
-    instrs: &[fhec_ir::plan::Instr],
-    inputs: &[fhec_ir::plan::CtId],
-    out: fhec_ir::plan::CtId,
-) -> u32 {
+fn segment_depth(instrs: &[fhec_ir::plan::Instr], inputs: &[CtId], outs: &[CtId]) -> u32 {
     let mut depth: BTreeMap<fhec_ir::plan::CtId, u32> = inputs.iter().map(|c| (*c, 0)).collect();
     for ins in instrs {
         let base = ins
@@ -121,7 +121,10 @@ fn segment_depth(
         );
         depth.insert(ins.out, base + u32::from(mult));
     }
-    depth.get(&out).copied().unwrap_or(0)
+    outs.iter()
+        .map(|o| depth.get(o).copied().unwrap_or(0))
+        .max()
+        .unwrap_or(0)
 }
 
 /// A matvec, divided by `scale` when given (recorded in `prescaled` for the ReLU that follows).
@@ -191,7 +194,7 @@ impl Pass for Lower {
         };
         let mut b = CircuitBuilder::new(plan);
         let g = &state.graph;
-        let mut packed: BTreeMap<ValueId, Packed> = BTreeMap::new();
+        let mut packed: BTreeMap<ValueId, GridLayout> = BTreeMap::new();
         // Linear outputs whose only user is a ReLU are computed divided by the ReLU's bound M, so the
         // sign approximation needs no separate scaling level.
         let mut prescaled: BTreeMap<ValueId, f64> = BTreeMap::new();
@@ -219,11 +222,11 @@ impl Pass for Lower {
             let numel: usize = out_shape.iter().product();
             b.set_node(&name);
             let operands = g.operands(id)?;
-            let arg = |k: usize| -> Result<Packed, CompileError> {
+            let arg = |k: usize| -> Result<GridLayout, CompileError> {
                 operands
                     .get(k)
                     .and_then(|v| packed.get(v))
-                    .copied()
+                    .cloned()
                     .ok_or_else(|| CompileError::Unsupported {
                         node: name.clone(),
                         op: node.op.name(),
@@ -248,53 +251,78 @@ impl Pass for Lower {
             };
             let mut lowered_act: Option<Lowered> = None;
             let first_instr = b.plan.instrs.len();
-            let operand_cts: Vec<fhec_ir::plan::CtId> = operands
+            let operand_cts: Vec<CtId> = operands
                 .iter()
                 .filter_map(|v| packed.get(v))
-                .map(|p| p.ct)
+                .flat_map(|p| p.cts.iter().copied())
                 .collect();
-            let result: Option<Packed> = match &node.op {
+            let result: Option<GridLayout> = match &node.op {
                 Op::Input {
                     name: input_name,
                     shape,
                 } => {
-                    let period = pow2_at_least(numel);
-                    if period > slots {
-                        return Err(CompileError::TooLarge {
+                    let (c, h, w) = grid_dims(shape);
+                    let layout = GridLayout::contiguous(c, h, w, slots).map_err(|message| {
+                        CompileError::TooLarge {
                             node: name.clone(),
                             elements: numel,
                             slots,
-                            what: "model input".into(),
-                        });
-                    }
+                            what: format!("model input: {message}"),
+                        }
+                    })?;
                     let index = b.plan.inputs.len() as u32;
-                    let ct = b.emit(CtOp::Input {
-                        input: index,
-                        ct: 0,
-                    });
-                    let p = Packed { ct, period, numel };
-                    b.plan.inputs.push(flat_sig(input_name, shape, p));
-                    Some(p)
+                    let cts = (0..layout.cts.len() as u32)
+                        .map(|ct| b.emit(CtOp::Input { input: index, ct }))
+                        .collect();
+                    let layout = layout.with_cts(cts);
+                    b.plan.inputs.push(layout.signature(input_name, shape));
+                    Some(layout)
                 }
                 Op::Constant { .. } => None,
-                Op::Reshape { .. } => Some(Packed { numel, ..arg(0)? }),
+                // The element order is unchanged; a later Conv reinterprets the grid (`as_grid`).
+                Op::Reshape { .. } => Some(arg(0)?),
                 Op::Dense { weight, bias } => {
                     let in_shape = g.shape(operands[0])?.to_vec();
-                    let m = dense_matrix(weight, &in_shape);
-                    let lead = m.rows / weight.shape[0].max(1);
+                    let (outs, ins) = (weight.shape[0], weight.shape[1]);
+                    let lead = numel / outs.max(1);
                     let full_bias: Vec<f64> =
                         (0..lead).flat_map(|_| bias.iter().copied()).collect();
                     let scale = relu_scale(ValueId::of(id))?;
-                    Some(lower_linear(
-                        &mut b,
-                        arg(0)?,
-                        m,
-                        full_bias,
-                        &name,
-                        scale,
-                        &mut prescaled,
-                        ValueId::of(id),
-                    )?)
+                    let x = arg(0)?;
+                    let p = match x.as_packed() {
+                        Some(p) => lower_linear(
+                            &mut b,
+                            p,
+                            dense_matrix(weight, &in_shape),
+                            full_bias,
+                            &name,
+                            scale,
+                            &mut prescaled,
+                            ValueId::of(id),
+                        )?,
+                        None => {
+                            let k = scale.unwrap_or(1.0);
+                            if let Some(m) = scale {
+                                prescaled.insert(ValueId::of(id), m);
+                            }
+                            let bias_k: Vec<f64> = full_bias.iter().map(|v| v / k).collect();
+                            lower_dense_layout(
+                                &mut b,
+                                &x,
+                                lead * outs,
+                                |r, e| {
+                                    if r / outs == e / ins {
+                                        weight.data[(r % outs) * ins + e % ins] / k
+                                    } else {
+                                        0.0
+                                    }
+                                },
+                                Some(&bias_k),
+                                &name,
+                            )?
+                        }
+                    };
+                    Some(GridLayout::flat(p.ct, p.numel, p.period))
                 }
                 Op::Conv {
                     weight,
@@ -332,23 +360,21 @@ impl Pass for Lower {
                         return Err(unsupported("HFT lowering is selected but this build lowers convolutions by the packed method only; use --conv packed"));
                     }
                     block_has_conv = true;
-                    let m = conv_matrix(&geom, weight);
-                    let (oh, ow) = (geom.out_h(), geom.out_w());
-                    let full_bias: Vec<f64> = (0..geom.out_c)
-                        .flat_map(|o| {
-                            std::iter::repeat_n(bias.get(o).copied().unwrap_or(0.0), oh * ow)
-                        })
-                        .collect();
+                    let x = arg(0)?.as_grid(c, h, w).ok_or_else(|| {
+                        unsupported("the convolution's input is not laid out as a [C, H, W] grid")
+                    })?;
                     let scale = relu_scale(ValueId::of(id))?;
-                    Some(lower_linear(
+                    if let Some(m) = scale {
+                        prescaled.insert(ValueId::of(id), m);
+                    }
+                    Some(lower_conv_gapped(
                         &mut b,
-                        arg(0)?,
-                        m,
-                        full_bias,
+                        &x,
+                        &geom,
+                        weight,
+                        bias,
+                        1.0 / scale.unwrap_or(1.0),
                         &name,
-                        scale,
-                        &mut prescaled,
-                        ValueId::of(id),
                     )?)
                 }
                 Op::BatchNorm {
@@ -361,23 +387,25 @@ impl Pass for Lower {
                     let x = arg(0)?;
                     let channels = out_shape.get(1).copied().unwrap_or(1);
                     let per = numel / channels.max(1);
-                    let mut mul = vec![0.0; x.period];
-                    let mut add = vec![0.0; x.period];
-                    for e in 0..numel {
+                    let k_of = |e: usize| {
                         let ch = (e / per) % channels;
-                        let k = scale[ch] / (var[ch] + epsilon).sqrt();
-                        mul[e] = k;
-                        add[e] = bias[ch] - mean[ch] * k;
+                        (ch, scale[ch] / (var[ch] + epsilon).sqrt())
+                    };
+                    let mut cts = Vec::with_capacity(x.cts.len());
+                    for (k, &ct) in x.cts.iter().enumerate() {
+                        let mul = per_element(&x, k, |e| k_of(e).1);
+                        let add = per_element(&x, k, |e| {
+                            let (ch, m) = k_of(e);
+                            bias[ch] - mean[ch] * m
+                        });
+                        let cm = b
+                            .constant(format!("{name}.scale"), fhec_ir::plan::ConstData::Real(mul));
+                        let ca = b
+                            .constant(format!("{name}.shift"), fhec_ir::plan::ConstData::Real(add));
+                        let t = b.mul_plain(ct, cm);
+                        cts.push(b.add_plain(t, ca));
                     }
-                    let cm =
-                        b.constant(format!("{name}.scale"), fhec_ir::plan::ConstData::Real(mul));
-                    let ca =
-                        b.constant(format!("{name}.shift"), fhec_ir::plan::ConstData::Real(add));
-                    let t = b.mul_plain(x.ct, cm);
-                    Some(Packed {
-                        ct: b.add_plain(t, ca),
-                        ..x
-                    })
+                    Some(x.with_cts(cts))
                 }
                 Op::BinaryConst {
                     kind,
@@ -392,99 +420,89 @@ impl Pass for Lower {
                         ));
                     }
                     let scalar = constant.as_scalar();
-                    let vec_of = |f: &dyn Fn(f64) -> f64| -> Result<Vec<f64>, CompileError> {
-                        let flat = broadcast_to(constant, &out_shape)
-                            .ok_or_else(|| unsupported("constant does not broadcast"))?;
-                        let mut v = vec![0.0; x.period];
-                        for (d, s) in v.iter_mut().zip(flat) {
-                            *d = f(s);
-                        }
-                        Ok(v)
+                    let flat = match scalar {
+                        Some(_) => Vec::new(),
+                        None => broadcast_to(constant, &out_shape)
+                            .ok_or_else(|| unsupported("constant does not broadcast"))?,
                     };
-                    let ct = match (kind, constant_is_lhs, scalar) {
-                        (BinaryKind::Add, _, Some(s)) => b.add_const(x.ct, s),
-                        (BinaryKind::Sub, false, Some(s)) => b.add_const(x.ct, -s),
-                        (BinaryKind::Mul, _, Some(s)) => b.mul_const(x.ct, s),
-                        (BinaryKind::Div, false, Some(s)) if s != 0.0 => b.mul_const(x.ct, 1.0 / s),
-                        (BinaryKind::Sub, true, Some(s)) => {
-                            let n = b.emit(CtOp::Neg { x: x.ct });
-                            b.add_const(n, s)
-                        }
-                        (BinaryKind::Add, _, None) | (BinaryKind::Sub, false, None) => {
-                            let sign = if *kind == BinaryKind::Sub { -1.0 } else { 1.0 };
-                            let c = b.constant(
-                                format!("{name}.c"),
-                                fhec_ir::plan::ConstData::Real(vec_of(&|v| sign * v)?),
-                            );
-                            b.add_plain(x.ct, c)
-                        }
-                        (BinaryKind::Sub, true, None) => {
-                            let n = b.emit(CtOp::Neg { x: x.ct });
-                            let c = b.constant(
-                                format!("{name}.c"),
-                                fhec_ir::plan::ConstData::Real(vec_of(&|v| v)?),
-                            );
-                            b.add_plain(n, c)
-                        }
-                        (BinaryKind::Mul, _, None) => {
-                            let c = b.constant(
-                                format!("{name}.c"),
-                                fhec_ir::plan::ConstData::Real(vec_of(&|v| v)?),
-                            );
-                            b.mul_plain(x.ct, c)
-                        }
-                        (BinaryKind::Div, false, None) => {
-                            let c = b.constant(
-                                format!("{name}.c"),
-                                fhec_ir::plan::ConstData::Real(vec_of(&|v| {
-                                    if v == 0.0 {
-                                        0.0
-                                    } else {
-                                        1.0 / v
-                                    }
-                                })?),
-                            );
-                            b.mul_plain(x.ct, c)
-                        }
-                        _ => {
-                            return Err(unsupported(
-                                "division by an encrypted value has no polynomial form here",
-                            ))
-                        }
-                    };
-                    Some(Packed { ct, ..x })
+                    let mut cts = Vec::with_capacity(x.cts.len());
+                    for (k, &ct) in x.cts.iter().enumerate() {
+                        let mut vec_of = |f: &dyn Fn(f64) -> f64| {
+                            let v = per_element(&x, k, |e| f(flat[e]));
+                            b.constant(format!("{name}.c"), fhec_ir::plan::ConstData::Real(v))
+                        };
+                        let out =
+                            match (kind, constant_is_lhs, scalar) {
+                                (BinaryKind::Add, _, Some(s)) => b.add_const(ct, s),
+                                (BinaryKind::Sub, false, Some(s)) => b.add_const(ct, -s),
+                                (BinaryKind::Mul, _, Some(s)) => b.mul_const(ct, s),
+                                (BinaryKind::Div, false, Some(s)) if s != 0.0 => {
+                                    b.mul_const(ct, 1.0 / s)
+                                }
+                                (BinaryKind::Sub, true, Some(s)) => {
+                                    let n = b.emit(CtOp::Neg { x: ct });
+                                    b.add_const(n, s)
+                                }
+                                (BinaryKind::Add, _, None) | (BinaryKind::Sub, false, None) => {
+                                    let sign = if *kind == BinaryKind::Sub { -1.0 } else { 1.0 };
+                                    let c = vec_of(&|v| sign * v);
+                                    b.add_plain(ct, c)
+                                }
+                                (BinaryKind::Sub, true, None) => {
+                                    let c = vec_of(&|v| v);
+                                    let n = b.emit(CtOp::Neg { x: ct });
+                                    b.add_plain(n, c)
+                                }
+                                (BinaryKind::Mul, _, None) => {
+                                    let c = vec_of(&|v| v);
+                                    b.mul_plain(ct, c)
+                                }
+                                (BinaryKind::Div, false, None) => {
+                                    let c = vec_of(&|v| if v == 0.0 { 0.0 } else { 1.0 / v });
+                                    b.mul_plain(ct, c)
+                                }
+                                _ => return Err(unsupported(
+                                    "division by an encrypted value has no polynomial form here",
+                                )),
+                            };
+                        cts.push(out);
+                    }
+                    Some(x.with_cts(cts))
                 }
                 Op::Binary { kind } => {
                     let (x, y) = (arg(0)?, arg(1)?);
                     let shapes_equal = g.shape(operands[0])? == g.shape(operands[1])?;
-                    if !shapes_equal || x.period != y.period {
+                    if !shapes_equal || x.with_cts(y.cts.clone()) != y {
                         return Err(unsupported(
-                            "elementwise ops of two encrypted tensors need equal shapes",
+                            "elementwise ops of two encrypted tensors need equal shapes and layouts",
                         ));
                     }
-                    let ct = match kind {
-                        BinaryKind::Add => b.add(x.ct, y.ct),
-                        BinaryKind::Sub => b.sub(x.ct, y.ct),
-                        BinaryKind::Mul => b.mul_ct(x.ct, y.ct),
-                        BinaryKind::Div => {
-                            return Err(unsupported(
-                                "division by an encrypted value has no polynomial form here",
-                            ))
-                        }
-                    };
-                    Some(Packed { ct, ..x })
+                    let mut cts = Vec::with_capacity(x.cts.len());
+                    for (&a, &c) in x.cts.iter().zip(&y.cts) {
+                        cts.push(match kind {
+                            BinaryKind::Add => b.add(a, c),
+                            BinaryKind::Sub => b.sub(a, c),
+                            BinaryKind::Mul => b.mul_ct(a, c),
+                            BinaryKind::Div => {
+                                return Err(unsupported(
+                                    "division by an encrypted value has no polynomial form here",
+                                ))
+                            }
+                        });
+                    }
+                    Some(x.with_cts(cts))
                 }
                 Op::Relu => {
                     let pre = operands.first().and_then(|v| prescaled.get(v)).copied();
-                    let l = lower_relu(&mut b, arg(0)?, range_of(0), settings, &name, pre)?;
-                    let p = l.out;
+                    let l = lower_relu(&mut b, &arg(0)?, range_of(0), settings, &name, pre)?;
+                    let p = l.out.clone();
                     lowered_act = Some(l);
                     Some(p)
                 }
                 Op::Tanh => {
                     let l = lower_odd_fn(
                         &mut b,
-                        arg(0)?,
+                        &arg(0)?,
                         range_of(0),
                         settings,
                         &name,
@@ -492,14 +510,14 @@ impl Pass for Lower {
                         f64::tanh,
                         0.0,
                     )?;
-                    let p = l.out;
+                    let p = l.out.clone();
                     lowered_act = Some(l);
                     Some(p)
                 }
                 Op::Sigmoid => {
                     let l = lower_odd_fn(
                         &mut b,
-                        arg(0)?,
+                        &arg(0)?,
                         range_of(0),
                         settings,
                         &name,
@@ -507,14 +525,14 @@ impl Pass for Lower {
                         |x| 1.0 / (1.0 + (-x).exp()) - 0.5,
                         0.5,
                     )?;
-                    let p = l.out;
+                    let p = l.out.clone();
                     lowered_act = Some(l);
                     Some(p)
                 }
                 Op::Clip { min, max } => {
                     block_has_clip = true;
-                    let l = lower_clip(&mut b, arg(0)?, range_of(0), *min, *max, settings, &name)?;
-                    let p = l.out;
+                    let l = lower_clip(&mut b, &arg(0)?, range_of(0), *min, *max, settings, &name)?;
+                    let p = l.out.clone();
                     lowered_act = Some(l);
                     Some(p)
                 }
@@ -530,8 +548,7 @@ impl Pass for Lower {
                 }
             };
             let Some(p) = result else { continue };
-            packed.insert(ValueId::of(id), p);
-            let depth = segment_depth(&b.plan.instrs[first_instr..], &operand_cts, p.ct);
+            let depth = segment_depth(&b.plan.instrs[first_instr..], &operand_cts, &p.cts);
             for ct in &operand_cts {
                 let h = level_hints.entry(*ct).or_insert(0);
                 *h = (*h).max(depth);
@@ -561,23 +578,24 @@ impl Pass for Lower {
                 b.plan.blocks.push(BlockMarker {
                     name: block,
                     ir_node: name.clone(),
-                    tensor: flat_sig(&name, &out_shape, p),
+                    tensor: p.signature(&name, &out_shape),
                 });
                 block_has_conv = false;
                 block_has_clip = false;
             }
+            packed.insert(ValueId::of(id), p);
         }
         for out in g.outputs() {
             let p = packed
                 .get(&out.value)
-                .copied()
+                .cloned()
                 .ok_or_else(|| CompileError::Unsupported {
                     node: out.name.clone(),
                     op: "output",
                     reason: "the graph output is a constant".into(),
                 })?;
             let shape = g.shape(out.value)?.to_vec();
-            b.plan.outputs.push(flat_sig(&out.name, &shape, p));
+            b.plan.outputs.push(p.signature(&out.name, &shape));
         }
         state.approximations = approximations;
         state.level_hints = level_hints;

@@ -3,22 +3,31 @@
 //! ```text
 //! magic "FHECPLAN" | u32 LE format version | u64 LE header length | header JSON (the plan with every
 //! constant's values emptied) | for each constant, in order: its values as f64 LE (real: len values;
-//! complex: len real parts then len imaginary parts)
+//! complex: len real parts then len imaginary parts; runs: for each run start, step, count and its
+//! number of values as u64 LE, then its values as f64 LE)
 //! ```
-//! Constant lengths are in the header (`data_len`), so the reader knows how much to take.
+//! Constant kinds and sizes are in the header (`data_len`), so the reader knows how much to take.
 
 use serde::{Deserialize, Serialize};
 
 use super::error::PlanError;
-use super::format::{ConstData, Plan, PLAN_FORMAT_VERSION};
+use super::format::{ConstData, ConstRun, Plan, PLAN_FORMAT_VERSION};
 
 pub const MAGIC: &[u8; 8] = b"FHECPLAN";
+
+/// How a constant's values are laid out in the data section.
+#[derive(Clone, Copy, Serialize, Deserialize)]
+enum DataKind {
+    Real,
+    Complex,
+    Runs,
+}
 
 #[derive(Serialize, Deserialize)]
 struct Header {
     plan: Plan,
-    /// (is_complex, len) for every constant.
-    data_len: Vec<(bool, usize)>,
+    /// (kind, len) for every constant: len values (real, complex) or len runs.
+    data_len: Vec<(DataKind, usize)>,
 }
 
 fn bad(message: impl Into<String>) -> PlanError {
@@ -29,10 +38,14 @@ fn bad(message: impl Into<String>) -> PlanError {
 
 /// Encodes the plan (the constants' values go to the data section, not the JSON header).
 pub fn to_bytes(plan: &Plan) -> Result<Vec<u8>, PlanError> {
-    let data_len: Vec<(bool, usize)> = plan
+    let data_len: Vec<(DataKind, usize)> = plan
         .constants
         .iter()
-        .map(|c| (!c.data.is_real(), c.data.len()))
+        .map(|c| match &c.data {
+            ConstData::Real(v) => (DataKind::Real, v.len()),
+            ConstData::Complex { re, .. } => (DataKind::Complex, re.len()),
+            ConstData::Runs { runs, .. } => (DataKind::Runs, runs.len()),
+        })
         .collect();
     let stripped_constants = plan
         .constants
@@ -44,6 +57,10 @@ pub fn to_bytes(plan: &Plan) -> Result<Vec<u8>, PlanError> {
                 ConstData::Complex { .. } => ConstData::Complex {
                     re: Vec::new(),
                     im: Vec::new(),
+                },
+                ConstData::Runs { len, .. } => ConstData::Runs {
+                    len,
+                    runs: Vec::new(),
                 },
             },
         })
@@ -74,24 +91,31 @@ pub fn to_bytes(plan: &Plan) -> Result<Vec<u8>, PlanError> {
     .map_err(|e| PlanError::Serde {
         message: e.to_string(),
     })?;
-    let values: usize = plan
-        .constants
-        .iter()
-        .map(|c| c.data.len() * if c.data.is_real() { 1 } else { 2 })
-        .sum();
+    let values: usize = plan.constants.iter().map(|c| c.data.stored_values()).sum();
     let mut out = Vec::with_capacity(header.len() + 20 + values * 8);
     out.extend_from_slice(MAGIC);
     out.extend_from_slice(&PLAN_FORMAT_VERSION.to_le_bytes());
     out.extend_from_slice(&(header.len() as u64).to_le_bytes());
     out.extend_from_slice(&header);
+    let put_f64s = |out: &mut Vec<u8>, v: &[f64]| {
+        for x in v {
+            out.extend_from_slice(&x.to_le_bytes());
+        }
+    };
     for c in &plan.constants {
-        let parts: Vec<&Vec<f64>> = match &c.data {
-            ConstData::Real(v) => vec![v],
-            ConstData::Complex { re, im } => vec![re, im],
-        };
-        for part in parts {
-            for x in part {
-                out.extend_from_slice(&x.to_le_bytes());
+        match &c.data {
+            ConstData::Real(v) => put_f64s(&mut out, v),
+            ConstData::Complex { re, im } => {
+                put_f64s(&mut out, re);
+                put_f64s(&mut out, im);
+            }
+            ConstData::Runs { runs, .. } => {
+                for r in runs {
+                    for n in [r.start, r.step, r.count, r.values.len()] {
+                        out.extend_from_slice(&(n as u64).to_le_bytes());
+                    }
+                    put_f64s(&mut out, &r.values);
+                }
             }
         }
     }
@@ -120,6 +144,14 @@ fn read_f64s(bytes: &[u8], pos: &mut usize, n: usize) -> Result<Vec<f64>, PlanEr
         .chunks_exact(8)
         .map(|c| f64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]))
         .collect())
+}
+
+fn read_usize(bytes: &[u8], pos: &mut usize) -> Result<usize, PlanError> {
+    let raw = take(bytes, pos, 8)?;
+    let v = u64::from_le_bytes([
+        raw[0], raw[1], raw[2], raw[3], raw[4], raw[5], raw[6], raw[7],
+    ]);
+    usize::try_from(v).map_err(|_| bad(format!("run field {v} does not fit in usize")))
 }
 
 /// True if `bytes` start with the binary magic.
@@ -154,13 +186,37 @@ pub fn from_bytes(bytes: &[u8]) -> Result<Plan, PlanError> {
     if header.data_len.len() != plan.constants.len() {
         return Err(bad("constant count differs between header and data table"));
     }
-    for (c, &(complex, len)) in plan.constants.iter_mut().zip(&header.data_len) {
-        c.data = if complex {
-            let re = read_f64s(bytes, &mut pos, len)?;
-            let im = read_f64s(bytes, &mut pos, len)?;
-            ConstData::Complex { re, im }
-        } else {
-            ConstData::Real(read_f64s(bytes, &mut pos, len)?)
+    for (c, &(kind, len)) in plan.constants.iter_mut().zip(&header.data_len) {
+        c.data = match kind {
+            DataKind::Complex => {
+                let re = read_f64s(bytes, &mut pos, len)?;
+                let im = read_f64s(bytes, &mut pos, len)?;
+                ConstData::Complex { re, im }
+            }
+            DataKind::Real => ConstData::Real(read_f64s(bytes, &mut pos, len)?),
+            DataKind::Runs => {
+                let ConstData::Runs { len: period, .. } = c.data else {
+                    return Err(bad(format!(
+                        "constant \"{}\" is runs in the data table but not in the header",
+                        c.label
+                    )));
+                };
+                let mut runs = Vec::with_capacity(len.min(bytes.len() / 32));
+                for _ in 0..len {
+                    let start = read_usize(bytes, &mut pos)?;
+                    let step = read_usize(bytes, &mut pos)?;
+                    let count = read_usize(bytes, &mut pos)?;
+                    let n = read_usize(bytes, &mut pos)?;
+                    let values = read_f64s(bytes, &mut pos, n)?;
+                    runs.push(ConstRun {
+                        start,
+                        step,
+                        count,
+                        values,
+                    });
+                }
+                ConstData::Runs { len: period, runs }
+            }
         };
     }
     if pos != bytes.len() {

@@ -33,6 +33,8 @@ pub enum PlanError {
         constant: PtId,
         count: usize,
     },
+    #[error("constant {constant} has a bad run: {message}; the plan file is corrupt or was written by a buggy compiler")]
+    ConstantRun { constant: PtId, message: String },
     #[error("constant {constant} has period {len}, which does not divide the {slots} slots")]
     ConstantPeriod {
         constant: PtId,

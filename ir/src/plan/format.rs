@@ -8,7 +8,7 @@ use crate::ckks_params::CkksParamsLiteral;
 
 /// The plan format version this crate writes and reads. Bump it on any change that an older reader
 /// would misinterpret (new op, changed semantics, renamed field); see docs/plan-format.md.
-pub const PLAN_FORMAT_VERSION: u32 = 1;
+pub const PLAN_FORMAT_VERSION: u32 = 2;
 
 /// A ciphertext value of the plan (SSA: defined by exactly one instruction). Printed `%N`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
@@ -121,7 +121,73 @@ pub struct TensorSignature {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub enum ConstData {
     Real(Vec<f64>),
-    Complex { re: Vec<f64>, im: Vec<f64> },
+    Complex {
+        re: Vec<f64>,
+        im: Vec<f64>,
+    },
+    /// A real vector of `len` values, zero except on strided runs (what a convolution's diagonals in a
+    /// gapped layout are: one weight per channel on its valid output slots). Where runs overlap their
+    /// values add up.
+    Runs {
+        len: usize,
+        runs: Vec<ConstRun>,
+    },
+}
+
+/// Slots `(start + k * step) % len` for `k < count` hold `values[k]`, or `values[0]` for every k when
+/// `values` has one element. A run does not wrap onto itself: `(count - 1) * step < len`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ConstRun {
+    pub start: usize,
+    pub step: usize,
+    pub count: usize,
+    pub values: Vec<f64>,
+}
+
+impl ConstRun {
+    /// A run of one repeated value.
+    pub fn uniform(start: usize, step: usize, count: usize, value: f64) -> Self {
+        Self {
+            start,
+            step,
+            count,
+            values: vec![value],
+        }
+    }
+
+    /// Value of element k of the run.
+    pub fn value(&self, k: usize) -> f64 {
+        match self.values.as_slice() {
+            [v] => *v,
+            vs => vs.get(k).copied().unwrap_or(0.0),
+        }
+    }
+
+    /// Checks the run against the period `len`; `Err` says what is wrong.
+    pub fn check(&self, len: usize) -> Result<(), String> {
+        if self.step == 0 || self.count == 0 {
+            return Err(format!(
+                "run at {} has step {} and count {} (both must be >= 1)",
+                self.start, self.step, self.count
+            ));
+        }
+        if self.start >= len || (self.count - 1).saturating_mul(self.step) >= len {
+            return Err(format!(
+                "run at {} (step {}, count {}) does not fit in the period {len}",
+                self.start, self.step, self.count
+            ));
+        }
+        if self.values.len() != 1 && self.values.len() != self.count {
+            return Err(format!(
+                "run at {} has {} values for {} slots (need 1 or {})",
+                self.start,
+                self.values.len(),
+                self.count,
+                self.count
+            ));
+        }
+        Ok(())
+    }
 }
 
 impl ConstData {
@@ -130,6 +196,7 @@ impl ConstData {
         match self {
             ConstData::Real(v) => v.len(),
             ConstData::Complex { re, .. } => re.len(),
+            ConstData::Runs { len, .. } => *len,
         }
     }
 
@@ -137,17 +204,60 @@ impl ConstData {
         self.len() == 0
     }
 
-    /// Slot `s` (periodic), as complex.
+    /// Slot `s` (periodic), as complex. For runs this scans every run; use [`ConstData::expand`] to
+    /// read a whole vector.
     pub fn at(&self, s: usize) -> super::C64 {
         match self {
             ConstData::Real(v) => super::C64::real(v[s % v.len()]),
             ConstData::Complex { re, im } => super::C64::new(re[s % re.len()], im[s % im.len()]),
+            ConstData::Runs { len, runs } => {
+                let s = s % len;
+                let mut acc = 0.0;
+                for r in runs {
+                    let d = (s + len - r.start % len) % len;
+                    if d % r.step == 0 && d / r.step < r.count {
+                        acc += r.value(d / r.step);
+                    }
+                }
+                super::C64::real(acc)
+            }
+        }
+    }
+
+    /// The period as a slot vector of `len()` values (runs expanded in one pass).
+    pub fn expand(&self) -> Vec<super::C64> {
+        match self {
+            ConstData::Real(v) => v.iter().map(|&x| super::C64::real(x)).collect(),
+            ConstData::Complex { re, im } => re
+                .iter()
+                .zip(im)
+                .map(|(&a, &b)| super::C64::new(a, b))
+                .collect(),
+            ConstData::Runs { len, runs } => {
+                let mut out = vec![super::C64::ZERO; *len];
+                for r in runs {
+                    for k in 0..r.count {
+                        let s = (r.start + k * r.step) % len;
+                        out[s] = out[s] + super::C64::real(r.value(k));
+                    }
+                }
+                out
+            }
         }
     }
 
     /// True if every value is real.
     pub fn is_real(&self) -> bool {
-        matches!(self, ConstData::Real(_))
+        matches!(self, ConstData::Real(_) | ConstData::Runs { .. })
+    }
+
+    /// Number of stored f64 values (the size of the constant in a plan file, runs' headers aside).
+    pub fn stored_values(&self) -> usize {
+        match self {
+            ConstData::Real(v) => v.len(),
+            ConstData::Complex { re, im } => re.len() + im.len(),
+            ConstData::Runs { runs, .. } => runs.iter().map(|r| r.values.len()).sum(),
+        }
     }
 }
 

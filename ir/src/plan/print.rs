@@ -102,12 +102,12 @@ pub fn print_plan(plan: &Plan) -> String {
     for (i, c) in plan.constants.iter().enumerate() {
         let (kind, nz, l2) = match &c.data {
             ConstData::Real(v) => (
-                "real",
+                "real".to_string(),
                 v.iter().filter(|x| **x != 0.0).count(),
                 v.iter().map(|x| x * x).sum::<f64>().sqrt(),
             ),
             ConstData::Complex { re, im } => (
-                "complex",
+                "complex".to_string(),
                 re.iter()
                     .zip(im)
                     .filter(|(a, b)| **a != 0.0 || **b != 0.0)
@@ -118,6 +118,14 @@ pub fn print_plan(plan: &Plan) -> String {
                     .sum::<f64>()
                     .sqrt(),
             ),
+            ConstData::Runs { runs, .. } => {
+                let v = c.data.expand();
+                (
+                    format!("runs {}", runs.len()),
+                    v.iter().filter(|x| x.re != 0.0).count(),
+                    v.iter().map(|x| x.re * x.re).sum::<f64>().sqrt(),
+                )
+            }
         };
         let _ = writeln!(
             out,

@@ -164,19 +164,19 @@ pub fn simulate(plan: &Plan, inputs: &[Vec<f64>]) -> Result<SimOutput, PlanError
             CtOp::MulCt { a, b } => zip(get(a)?, get(b)?, |x, y| x * y),
             CtOp::Neg { x } => get(x)?.iter().map(|&c| -c).collect(),
             CtOp::AddPlain { x, c } => {
-                let d = &constant(c)?.data;
+                let d = constant(c)?.data.expand();
                 get(x)?
                     .iter()
                     .enumerate()
-                    .map(|(s, &v)| v + d.at(s))
+                    .map(|(s, &v)| v + d[s % d.len()])
                     .collect()
             }
             CtOp::MulPlain { x, c, .. } => {
-                let d = &constant(c)?.data;
+                let d = constant(c)?.data.expand();
                 get(x)?
                     .iter()
                     .enumerate()
-                    .map(|(s, &v)| v * d.at(s))
+                    .map(|(s, &v)| v * d[s % d.len()])
                     .collect()
             }
             CtOp::AddConst { x, value } => get(x)?.iter().map(|&v| v + C64::real(value)).collect(),

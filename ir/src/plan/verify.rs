@@ -4,7 +4,7 @@
 use std::collections::{BTreeMap, BTreeSet};
 
 use super::error::PlanError;
-use super::format::{normalize_rotation, CtId, CtOp, Plan, SlotRun};
+use super::format::{normalize_rotation, ConstData, CtId, CtOp, Plan, SlotRun};
 
 /// Two log2 scales closer than this are equal (they are sums and differences of integers and of the
 /// logs of small integers, so real mismatches are far larger).
@@ -50,6 +50,14 @@ pub fn verify(plan: &Plan) -> Result<VerifySummary, PlanError> {
                 len,
                 slots,
             });
+        }
+        if let ConstData::Runs { len, runs } = &c.data {
+            for r in runs {
+                r.check(*len).map_err(|message| PlanError::ConstantRun {
+                    constant: super::PtId(i as u32),
+                    message,
+                })?;
+            }
         }
     }
     let rotation_set: BTreeSet<i64> = plan.rotations.iter().copied().collect();
