@@ -70,18 +70,21 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             println!("phase {name:<18} {:>9.1} ms", s * 1e3);
         }
         println!(
-            "{:<16} {:<44} {:>5} {:>6} {:>10}",
-            "phase", "op", "level", "count", "ms"
+            "{:<16} {:<44} {:>5} {:>6} {:>10} {:>10}",
+            "phase", "op", "level", "count", "wall_ms", "cpu_ms"
         );
         for e in &entries {
             println!(
-                "{:<16} {:<44} {:>5} {:>6} {:>10.1}",
-                e.phase, e.op, e.level, e.count, e.ms
+                "{:<16} {:<44} {:>5} {:>6} {:>10.1} {:>10.1}",
+                e.phase, e.op, e.level, e.count, e.ms, e.cpu_ms
             );
         }
         println!("totals per phase and op:");
-        for (phase, op, count, ms) in totals(&entries) {
-            println!("{phase:<16} {op:<44} {count:>6} {ms:>10.1}");
+        for e in totals(&entries) {
+            println!(
+                "{:<16} {:<44} {:>5} {:>6} {:>10.1} {:>10.1}",
+                e.phase, e.op, "all", e.count, e.ms, e.cpu_ms
+            );
         }
         return Ok(());
     }

@@ -16,13 +16,17 @@ pub struct ProfileEntry {
     pub op: String,
     pub level: usize,
     pub count: usize,
+    /// Wall time.
     pub ms: f64,
+    /// CPU time of the calling thread: with a one-thread pool the whole operation runs there, so this is
+    /// the operation's own cost even on a loaded machine (with more threads it is only this thread's part).
+    pub cpu_ms: f64,
 }
 
 #[derive(Default)]
 struct Recorder {
     phase: &'static str,
-    entries: BTreeMap<(&'static str, &'static str, usize), (usize, f64)>,
+    entries: BTreeMap<(&'static str, &'static str, usize), (usize, f64, f64)>,
 }
 
 thread_local! {
@@ -41,12 +45,13 @@ pub(crate) fn finish(phase_order: &[&str]) -> Vec<ProfileEntry> {
     let mut out: Vec<ProfileEntry> = rec
         .entries
         .into_iter()
-        .map(|((phase, op, level), (count, secs))| ProfileEntry {
+        .map(|((phase, op, level), (count, secs, cpu))| ProfileEntry {
             phase: phase.to_string(),
             op: op.to_string(),
             level,
             count,
             ms: secs * 1e3,
+            cpu_ms: cpu * 1e3,
         })
         .collect();
     let rank = |p: &str| {
@@ -73,15 +78,16 @@ pub(crate) fn set_phase(phase: &'static str) {
     });
 }
 
-fn add(op: &'static str, level: usize, count: usize, secs: f64) {
+fn add(op: &'static str, level: usize, count: usize, secs: f64, cpu: f64) {
     RECORDER.with(|r| {
         if let Some(rec) = r.borrow_mut().as_mut() {
             let e = rec
                 .entries
                 .entry((rec.phase, op, level))
-                .or_insert((0, 0.0));
+                .or_insert((0, 0.0, 0.0));
             e.0 += count;
             e.1 += secs;
+            e.2 += cpu;
         }
     });
 }
@@ -96,24 +102,27 @@ pub(crate) fn timed<T>(op: &'static str, level: usize, count: usize, f: impl FnO
         return f();
     }
     let start = Instant::now();
+    let cpu_start = cpu_time::ThreadTime::try_now().ok();
     let out = f();
-    add(op, level, count, start.elapsed().as_secs_f64());
+    let cpu = cpu_start.map_or(f64::NAN, |c| c.elapsed().as_secs_f64());
+    add(op, level, count, start.elapsed().as_secs_f64(), cpu);
     out
 }
 
-/// Sums the entries per (phase, op) over levels: (phase, op, count, ms).
-pub fn totals(entries: &[ProfileEntry]) -> Vec<(String, String, usize, f64)> {
-    let mut out: Vec<(String, String, usize, f64)> = Vec::new();
+/// The entries summed per (phase, op) over levels (level 0 in the result).
+pub fn totals(entries: &[ProfileEntry]) -> Vec<ProfileEntry> {
+    let mut out: Vec<ProfileEntry> = Vec::new();
     for e in entries {
-        match out
-            .iter_mut()
-            .find(|(p, o, _, _)| *p == e.phase && *o == e.op)
-        {
+        match out.iter_mut().find(|t| t.phase == e.phase && t.op == e.op) {
             Some(t) => {
-                t.2 += e.count;
-                t.3 += e.ms;
+                t.count += e.count;
+                t.ms += e.ms;
+                t.cpu_ms += e.cpu_ms;
             }
-            None => out.push((e.phase.clone(), e.op.clone(), e.count, e.ms)),
+            None => out.push(ProfileEntry {
+                level: 0,
+                ..e.clone()
+            }),
         }
     }
     out
