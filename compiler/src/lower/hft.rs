@@ -39,7 +39,7 @@
 
 use std::collections::{BTreeMap, BTreeSet};
 
-use fhec_ir::plan::{ConstData, CtId, CtOp, C64};
+use fhec_ir::plan::{ConstData, CtId, CtOp, PtId, C64};
 use fhec_ir::Tensor;
 
 use super::builder::CircuitBuilder;
@@ -161,6 +161,24 @@ impl SlotTransform {
     /// the diagonals of each giant step are pre-rotated in plaintext, and each giant sum is rotated
     /// once. None if the map is zero.
     pub fn emit(&self, b: &mut CircuitBuilder, x: CtId, label: &str) -> Option<CtId> {
+        self.emit_shared(b, x, label, &mut Vec::new())
+    }
+
+    /// [`Self::emit`] with the diagonals' constants shared between applications of the same map to
+    /// different ciphertexts: an empty `shared` is filled with the constants made, a filled one is
+    /// used instead of making them again (the emission order is deterministic).
+    pub fn emit_shared(
+        &self,
+        b: &mut CircuitBuilder,
+        x: CtId,
+        label: &str,
+        shared: &mut Vec<PtId>,
+    ) -> Option<CtId> {
+        let reuse = shared.len() == self.diags.len();
+        if !reuse {
+            shared.clear();
+        }
+        let mut next = 0usize;
         let (bs, _) = self.bsgs();
         let offs = self.signed_offsets();
         let hoist = b.new_hoist_group();
@@ -177,11 +195,20 @@ impl SlotTransform {
         for (g, members) in giants {
             let mut terms = Vec::new();
             for (k, s) in members {
-                let d = &self.diags[&k];
-                let n = d.len() as i64;
-                // rot(D * rot(x, s), g) = D' * rot(x, s + g) with D'[j + g] = D[j].
-                let pre: Vec<C64> = (0..n).map(|j| d[(j - g).rem_euclid(n) as usize]).collect();
-                let c = b.constant(format!("{label}.d{k}"), const_data(&pre));
+                let c = match shared.get(next) {
+                    Some(&c) if reuse => c,
+                    _ => {
+                        let d = &self.diags[&k];
+                        let n = d.len() as i64;
+                        // rot(D * rot(x, s), g) = D' * rot(x, s + g) with D'[j + g] = D[j].
+                        let pre: Vec<C64> =
+                            (0..n).map(|j| d[(j - g).rem_euclid(n) as usize]).collect();
+                        let c = b.constant(format!("{label}.d{k}"), const_data(&pre));
+                        shared.push(c);
+                        c
+                    }
+                };
+                next += 1;
                 terms.push(b.mul_plain(baby[&s], c));
             }
             if let Some(inner) = b.sum(terms) {
@@ -538,7 +565,9 @@ pub fn lower_conv_hft(
     let fwd = grid.dft_levels(false);
     let inv = grid.dft_levels(true);
 
-    // 1-2. Gather and forward DFT per grid ciphertext.
+    // 1-2. Gather and forward DFT per grid ciphertext. The DFT levels' constants are the same for
+    // every ciphertext (a folded first level carries its ciphertext's mask and is not shared).
+    let mut fwd_consts: Vec<Vec<PtId>> = vec![Vec::new(); fwd.len()];
     let mut spectra_in: Vec<CtId> = Vec::new();
     for (i, gather) in gathers.iter().enumerate() {
         let label = format!("{name}.in{i}");
@@ -564,7 +593,7 @@ pub fn lower_conv_hft(
                     .ok_or_else(|| invalid("an input grid is empty".into()))?;
                 match levels.next() {
                     Some(first) => first
-                        .emit(b, gathered, &format!("{label}.dft0"))
+                        .emit_shared(b, gathered, &format!("{name}.dft0"), &mut fwd_consts[0])
                         .ok_or_else(|| invalid("an input grid is empty".into()))?,
                     None => gathered,
                 }
@@ -572,7 +601,12 @@ pub fn lower_conv_hft(
         };
         for (l, t) in levels.enumerate() {
             x = t
-                .emit(b, x, &format!("{label}.dft{}", l + 1))
+                .emit_shared(
+                    b,
+                    x,
+                    &format!("{name}.dft{}", l + 1),
+                    &mut fwd_consts[l + 1],
+                )
                 .ok_or_else(|| invalid("a DFT level is zero".into()))?;
         }
         spectra_in.push(x);
@@ -609,40 +643,55 @@ pub fn lower_conv_hft(
         }
     }
 
-    // 4-5. Inverse DFT with the output mask in its last level, real part, bias.
+    // 4-5. Inverse DFT with the output mask in its last level, real part, bias. The levels and their
+    // constants are shared between output ciphertexts; the last level (with the mask) between those
+    // with the same number of valid blocks.
+    let mut inv_consts: Vec<Vec<PtId>> = vec![Vec::new(); inv.len()];
+    let mut last_levels: BTreeMap<usize, (SlotTransform, Vec<PtId>)> = BTreeMap::new();
     let mut out_cts = Vec::with_capacity(n_out);
     for (j, terms) in products.into_iter().enumerate() {
         let label = format!("{name}.out{j}");
-        // Mask and bias of the valid outputs of this ciphertext's channels.
-        let mut mask = SlotTransform::new(slots);
+        // Bias of the valid outputs of this ciphertext's channels.
+        let valid = per.min(g.out_c - j * per);
         let mut bias_slots = vec![0.0; slots];
-        for blk in 0..per {
-            let o = j * per + blk;
-            if o >= g.out_c {
-                continue;
-            }
+        for blk in 0..valid {
             for yy in 0..oh {
                 for xx in 0..ow {
                     let s = blk * block + grid.pos(yy * g.stride[0], xx * g.stride[1]);
-                    mask.add_entry(0, slots, s, C64::real(1.0));
-                    bias_slots[s] = bias.get(o).copied().unwrap_or(0.0);
+                    bias_slots[s] = bias.get(j * per + blk).copied().unwrap_or(0.0);
                 }
             }
         }
         let mut z = match b.sum(terms) {
             Some(y) => {
-                // A 1x1 grid has no DFT level: the mask is then a level of its own.
-                let mut levels = inv.clone();
-                match levels.last_mut() {
-                    Some(last) => *last = mask.after(last),
-                    None => levels.push(mask),
-                }
+                let (last, last_consts) = last_levels.entry(valid).or_insert_with(|| {
+                    let mut mask = SlotTransform::new(slots);
+                    for blk in 0..valid {
+                        for yy in 0..oh {
+                            for xx in 0..ow {
+                                let s = blk * block + grid.pos(yy * g.stride[0], xx * g.stride[1]);
+                                mask.add_entry(0, slots, s, C64::real(1.0));
+                            }
+                        }
+                    }
+                    // A 1x1 grid has no DFT level: the mask is then a level of its own.
+                    let last = match inv.last() {
+                        Some(l) => mask.after(l),
+                        None => mask,
+                    };
+                    (last, Vec::new())
+                });
                 let mut z = y;
-                for (l, t) in levels.iter().enumerate() {
+                let n_inv = inv.len();
+                for (l, t) in inv.iter().take(n_inv.saturating_sub(1)).enumerate() {
                     z = t
-                        .emit(b, z, &format!("{label}.idft{l}"))
+                        .emit_shared(b, z, &format!("{name}.idft{l}"), &mut inv_consts[l])
                         .ok_or_else(|| invalid("an inverse DFT level is zero".into()))?;
                 }
+                let last_label = format!("{name}.idft{}.valid{valid}", n_inv.saturating_sub(1));
+                z = last
+                    .emit_shared(b, z, &last_label, last_consts)
+                    .ok_or_else(|| invalid("an inverse DFT level is zero".into()))?;
                 let zc = b.emit(CtOp::Conjugate { x: z });
                 b.plan.needs_conjugation = true;
                 b.add(z, zc)
