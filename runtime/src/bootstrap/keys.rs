@@ -44,12 +44,16 @@ impl BootstrappingKeys {
 
     /// Bytes held in memory by all keys (each polynomial limb is N words).
     pub fn size_bytes(&self, params: &Parameters) -> usize {
-        let n = params.n();
-        let limbs = params.q().len() + params.p().len();
-        let per_switching_key = |k: &SwitchingKey| k.digits() * 2 * limbs * n * 8;
-        let galois: usize = self.eval.galois.values().map(per_switching_key).sum();
-        let relin = self.eval.relin.as_ref().map_or(0, per_switching_key);
-        galois + relin + per_switching_key(&self.from_sparse) + 4 * n * 8
+        let galois: usize = self
+            .eval
+            .galois
+            .values()
+            .map(SwitchingKey::size_bytes)
+            .sum();
+        let relin = self.eval.relin.as_ref().map_or(0, SwitchingKey::size_bytes);
+        // The encapsulation key: b and a over (q_0, p').
+        let encapsulation = 4 * params.n() * 8;
+        galois + relin + self.from_sparse.size_bytes() + encapsulation
     }
 }
 
@@ -124,7 +128,13 @@ impl<'a> BootstrapKeyGenerator<'a> {
         let prime = ephemeral_prime(&params, prime_bits)?;
         let to_sparse = self.encapsulation_key(&params, &sparse, prime)?;
         bar.inc(1);
-        let from_sparse = self.return_key(&params, &sparse);
+        // The switch back from s' to s happens at the top of the chain, so the key covers every level.
+        let from_sparse = {
+            let ring = params.ring();
+            let mut s_prime = ring.from_signed(&sparse, params.q().len(), 0);
+            ring.to_ntt(&mut s_prime);
+            self.keygen.switching_key(&s_prime, params.max_level())
+        };
         bar.inc(1);
         bar.finish_and_clear();
         Ok(BootstrappingKeys {
@@ -166,46 +176,6 @@ impl<'a> BootstrapKeyGenerator<'a> {
         ring.mul_assign(&mut sp, &a);
         ring.sub_assign(&mut b, &sp);
         Ok(SparseSwitchKey { prime, b, a })
-    }
-
-    /// A hybrid switching key from s' to s over QP: per digit d,
-    /// b_d = -a_d s + e_d + P [q_i in digit d] s' (the same construction as relinearisation keys).
-    fn return_key(&mut self, params: &Parameters, sparse: &[i64]) -> SwitchingKey {
-        let ring = params.ring();
-        let (q_len, p_len) = (params.q().len(), params.p().len());
-        let n = params.n();
-        let mut s_prime = ring.from_signed(sparse, q_len, p_len);
-        ring.to_ntt(&mut s_prime);
-        let s = &self.keygen.secret_key().s_qp;
-        let seed = fresh_seed(&mut self.rng);
-        let alpha = params.alpha();
-        let mut bs = Vec::with_capacity(params.dnum());
-        let mut as_ = Vec::with_capacity(params.dnum());
-        for d in 0..params.dnum() {
-            let a = uniform_poly_from_seed(ring, &seed, d as u64, q_len, p_len);
-            let e = gaussian(&mut self.rng, n, params.error_std_dev());
-            let mut b = ring.from_signed(&e, q_len, p_len);
-            ring.to_ntt(&mut b);
-            let mut a_s = a.clone();
-            ring.mul_assign(&mut a_s, s);
-            ring.sub_assign(&mut b, &a_s);
-            for i in d * alpha..((d + 1) * alpha).min(q_len) {
-                let m = *ring.modulus(q_len, i);
-                let pq = params.p_mod_q()[i];
-                let w = m.shoup(pq);
-                let sp = &s_prime.data()[i * n..(i + 1) * n];
-                for (x, &v) in b.limb_mut(i).iter_mut().zip(sp) {
-                    *x = m.add(*x, m.mul_shoup(v, pq, w));
-                }
-            }
-            bs.push(b);
-            as_.push(a);
-        }
-        SwitchingKey {
-            seed,
-            b: bs,
-            a: as_,
-        }
     }
 }
 

@@ -21,7 +21,7 @@ pub mod profile;
 use num_complex::Complex64;
 
 use crate::ckks::keys::SwitchingKey;
-use crate::ckks::keyswitch::{decompose, switch_key};
+use crate::ckks::keyswitch::{check_key_level, decompose, switch_key};
 use crate::ckks::{Ciphertext, Encoder, Evaluator, Parameters};
 use crate::error::RuntimeError;
 use crate::ring::{Form, RingContext, RnsPoly};
@@ -329,6 +329,9 @@ impl Bootstrapper {
             r
         };
         let (mut r0, r1) = profile::timed("ModRaise", top, 1, || (raise(&c0), raise(&c1)));
+        check_key_level("bootstrap", &self.from_sparse, top, || {
+            "the switch back from the sparse secret".into()
+        })?;
         let (d0, d1) = profile::timed("back to the dense secret (key switch)", top, 1, || {
             let dec = decompose(params, &r1);
             switch_key(params, &dec, &self.from_sparse, None)
