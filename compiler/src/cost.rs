@@ -177,11 +177,12 @@ pub struct LoweringCost {
     /// Multiplicative depth from the inputs to the deepest output.
     pub depth: u32,
     pub instructions: usize,
-    /// Bytes of the constants' values as the binary plan stores them (8 per real, 16 per complex).
+    /// Bytes of the constants' values as the binary plan stores them ([`constant_bytes`]).
     pub constant_bytes: u64,
 }
 
-/// Bytes of the plaintext constants' values as the binary plan stores them.
+/// Bytes of the plaintext constants' values as the binary plan's data section stores them: 8 per
+/// real value, 16 per complex one, and per run four u64 (start, step, count, values) and its values.
 pub fn constant_bytes(constants: &[fhec_ir::plan::Constant]) -> u64 {
     use fhec_ir::plan::ConstData;
     constants
@@ -189,12 +190,9 @@ pub fn constant_bytes(constants: &[fhec_ir::plan::Constant]) -> u64 {
         .map(|c| match &c.data {
             ConstData::Real(v) => v.len() as u64 * 8,
             ConstData::Complex { re, im } => (re.len() + im.len()) as u64 * 8,
-            // Other encodings (sparse runs, being added to the format) at most their period.
-            #[allow(
-                unreachable_patterns,
-                reason = "other constant encodings are being added"
-            )]
-            other => other.len() as u64 * 8,
+            ConstData::Runs { runs, .. } => {
+                runs.iter().map(|r| 32 + r.values.len() as u64 * 8).sum()
+            }
         })
         .sum()
 }

@@ -62,7 +62,7 @@ pub struct CompileReport {
     pub instructions: usize,
     pub constants: usize,
     pub constant_values: usize,
-    /// Bytes of the constants' values in the binary plan (8 per real value, 16 per complex one); the
+    /// Bytes of the constants' values in the binary plan's data section (`cost::constant_bytes`); the
     /// rest of the plan (header JSON) is small next to it.
     pub plan_bytes: u64,
     pub predicted_seconds: f64,

@@ -552,14 +552,17 @@ fn conv_choices(model: &str) -> Vec<fhec_compiler::state::ConvChoice> {
 
 #[test]
 fn full_model_conv1_cost_figures() {
-    // The full DRL-Nav conv1 (1x50x150 -> 32x22x72, 8x8, stride 2): the packed lowering's flat layout
-    // (pow2(50,688) output slots) does not fit a 2^15-slot ciphertext, so only HFT has a figure; HFT
-    // maps it to 64 x 256 grids, two per ciphertext, 16 output ciphertexts.
+    // The full DRL-Nav conv1 (1x50x150 -> 32x22x72, 8x8, stride 2) at 2^15 slots. HFT: 64 x 256
+    // grids, two per ciphertext, so 16 output ciphertexts each with its own inverse 2-D DFT (14
+    // radix-2 stages in 5 levels) and conjugation; packed: one rotation per kernel tap (BSGS) into
+    // the stride-gapped output. HFT must come out dearer (the figures are printed with --nocapture).
     let choices = conv_choices("full");
     let conv1 = &choices[0];
     let hft = conv1.hft_seconds.expect("conv1 fits the HFT lowering");
-    assert!(conv1.packed_seconds.is_none(), "{conv1:?}");
-    // 16 inverse transforms of 5 levels with 6-7 rotations each dominate: tens of seconds at 2^16.
+    let packed = conv1
+        .packed_seconds
+        .expect("conv1 fits the packed lowering");
+    assert!(hft > packed, "{conv1:?}");
     assert!(hft > 10.0 && hft < 1000.0, "{hft}");
 }
 

@@ -39,7 +39,7 @@
 
 use std::collections::{BTreeMap, BTreeSet};
 
-use fhec_ir::plan::{ConstData, CtId, CtOp, PtId, C64};
+use fhec_ir::plan::{ConstData, ConstRun, CtId, CtOp, PtId, C64};
 use fhec_ir::Tensor;
 
 use super::builder::CircuitBuilder;
@@ -219,15 +219,42 @@ impl SlotTransform {
     }
 }
 
-/// Real constants are stored as real (half the bytes, and the executor encodes them so).
+/// Real constants are stored as real (half the bytes, and the executor encodes them so), as strided
+/// runs when that is smaller (the gather's 0/1 masks, the output masks folded into the last inverse
+/// level on gapped outputs): one run per maximal stretch of nonzero slots, a single value when the
+/// stretch is constant.
 fn const_data(v: &[C64]) -> ConstData {
-    if v.iter().all(|c| c.im == 0.0) {
-        ConstData::Real(v.iter().map(|c| c.re).collect())
-    } else {
-        ConstData::Complex {
+    if v.iter().any(|c| c.im != 0.0) {
+        return ConstData::Complex {
             re: v.iter().map(|c| c.re).collect(),
             im: v.iter().map(|c| c.im).collect(),
+        };
+    }
+    let mut runs = Vec::new();
+    let mut i = 0;
+    while i < v.len() {
+        if v[i].re == 0.0 {
+            i += 1;
+            continue;
         }
+        let start = i;
+        while i < v.len() && v[i].re != 0.0 {
+            i += 1;
+        }
+        let values: Vec<f64> = v[start..i].iter().map(|c| c.re).collect();
+        let uniform = values.iter().all(|x| *x == values[0]);
+        runs.push(ConstRun {
+            start,
+            step: 1,
+            count: i - start,
+            values: if uniform { vec![values[0]] } else { values },
+        });
+    }
+    let run_bytes: usize = runs.iter().map(|r| 32 + 8 * r.values.len()).sum();
+    if !runs.is_empty() && run_bytes < 8 * v.len() {
+        ConstData::Runs { len: v.len(), runs }
+    } else {
+        ConstData::Real(v.iter().map(|c| c.re).collect())
     }
 }
 
@@ -707,7 +734,8 @@ pub fn lower_conv_hft(
             }
         };
         if bias_slots.iter().any(|v| *v != 0.0) {
-            let c = b.constant(format!("{label}.bias"), ConstData::Real(bias_slots));
+            let v: Vec<C64> = bias_slots.into_iter().map(C64::real).collect();
+            let c = b.constant(format!("{label}.bias"), const_data(&v));
             z = b.add_plain(z, c);
         }
         out_cts.push(z);

@@ -1,12 +1,12 @@
 //! `select-conv`: picks the lowering of each convolution (`--conv hft|packed|auto`) and records the
 //! predicted cost of both candidates for the report.
 //!
-//! Packed: the nonzero generalised diagonals of the convolution's matrix (one plaintext product each)
-//! and the BSGS rotations, from `lower::linear::matvec_counts` (the packed lowering's own count; it
-//! exposes no emitting counter), at the input's fresh level.
-//! HFT: `lower::hft::lower_conv_hft` is run on a scratch builder, from the dense CHW packing (the
-//! packed lowering's and the encryptor's layout), and its instructions are priced by
-//! `cost::lowering_cost` (levels from the products before each instruction, hoisting, rescales).
+//! Both candidates are emitted on a scratch builder from the contiguous CHW packing (the encryptor's
+//! layout): packed by `lower::conv::lower_conv_gapped` (the lowering the lower pass emits), HFT by
+//! `lower::hft::lower_conv_hft`; their instructions are priced by `cost::lowering_cost` at the
+//! fresh level (levels from the products before each instruction, hoisting, rescales). The note
+//! gives depth, rotations, products, output ciphertexts and constants of both, and with
+//! bootstrapping declared the cost with the consumed levels priced at the bootstrap's cost.
 
 use fhec_ir::ckks_params::CkksParamsLiteral;
 use fhec_ir::plan::{CtOp, Plan, PLAN_FORMAT_VERSION};
@@ -14,10 +14,9 @@ use fhec_ir::plan::{CtOp, Plan, PLAN_FORMAT_VERSION};
 use crate::cost::{lowering_cost, CostTable, LoweringCost};
 use crate::error::CompileError;
 use crate::lower::builder::CircuitBuilder;
-use crate::lower::conv::{conv_matrix, ConvGeometry};
+use crate::lower::conv::{lower_conv_gapped, ConvGeometry};
 use crate::lower::hft::lower_conv_hft;
 use crate::lower::layout::{ChannelPlace, GridLayout};
-use crate::lower::linear::{matvec_counts, pow2_at_least};
 use crate::pass::Pass;
 use crate::state::{CompileState, ConvChoice, ConvStrategy};
 use fhec_ir::{Op, ValueId};
@@ -25,22 +24,45 @@ use fhec_ir::{Op, ValueId};
 #[derive(Debug)]
 pub struct SelectConv;
 
-/// Predicted seconds of the packed lowering, or None if the layer does not fit one ciphertext.
-pub fn packed_seconds(
+/// Predicted cost of the packed lowering (`lower::conv::lower_conv_gapped`, the one the lower pass
+/// emits) on a scratch builder from the contiguous CHW packing, priced like the HFT one, and the
+/// number of output ciphertexts. Err if the layer does not fit.
+pub fn packed_cost(
     g: &ConvGeometry,
     weight: &fhec_ir::Tensor,
-    t: &CostTable,
+    params: &CkksParamsLiteral,
     level: u32,
-    slots: usize,
-) -> Option<f64> {
-    let m = conv_matrix(g, weight);
-    let d_in = pow2_at_least(m.cols);
-    let d_out = pow2_at_least(m.rows);
-    if d_in.max(d_out) > slots {
-        return None;
-    }
-    let (rot, mul) = matvec_counts(&m, d_in, d_out);
-    Some(rot as f64 * t.rotate(level) + mul as f64 * t.rotate(level) / 40.0)
+    bias: &[f64],
+    name: &str,
+) -> Result<(LoweringCost, usize), CompileError> {
+    let mut b = CircuitBuilder::new(scratch_plan(params));
+    let slots = b.plan.slots;
+    let layout = GridLayout::contiguous(g.in_c, g.in_h, g.in_w, slots).map_err(|what| {
+        CompileError::TooLarge {
+            node: name.to_string(),
+            elements: g.in_h * g.in_w,
+            slots,
+            what,
+        }
+    })?;
+    let cts = (0..layout.cts.len())
+        .map(|k| {
+            b.emit(CtOp::Input {
+                input: 0,
+                ct: k as u32,
+            })
+        })
+        .collect();
+    let input = layout.with_cts(cts);
+    let out = lower_conv_gapped(&mut b, &input, g, weight, bias, 1.0, name)?;
+    let plan = b.finish();
+    let cost = lowering_cost(
+        &plan.instrs,
+        &plan.constants,
+        &CostTable::new(params),
+        level,
+    );
+    Ok((cost, out.cts.len()))
 }
 
 /// An empty plan for the given parameters: what a lowering is emitted into to count its cost.
@@ -146,7 +168,6 @@ impl Pass for SelectConv {
     fn run(&self, state: &mut CompileState) -> Result<(), CompileError> {
         let t = CostTable::new(&state.options.params);
         let level = state.options.params.log_q.len().saturating_sub(1) as u32;
-        let slots = 1usize << state.options.params.log_slots;
         state.conv_choices.clear();
         for id in state.graph.topo_order()? {
             let node = state.graph.node(id)?;
@@ -178,49 +199,46 @@ impl Pass for SelectConv {
                 pads: *pads,
                 dilation: *dilations,
             };
-            let packed = packed_seconds(&g, weight, &t, level, slots);
-            let hft = hft_cost(&g, weight, &state.options.params, level, bias, &node.name);
+            let params = &state.options.params;
+            let packed = packed_cost(&g, weight, params, level, bias, &node.name);
+            let hft = hft_cost(&g, weight, params, level, bias, &node.name);
             let chosen = match state.options.conv {
                 ConvStrategy::Hft => ConvStrategy::Hft,
                 ConvStrategy::Packed => ConvStrategy::Packed,
                 // The lower pass does not emit HFT yet (the layout helper wires it): auto keeps packed.
                 ConvStrategy::Auto => ConvStrategy::Packed,
             };
-            let mut notes = Vec::new();
-            if packed.is_none() {
-                notes.push("packed layout does not fit one ciphertext".to_string());
-            }
-            match &hft {
+            // The levels a lowering consumes are paid later by bootstraps: each output ciphertext
+            // needs depth / output_level of one.
+            let per_level = state
+                .options
+                .bootstrap
+                .as_ref()
+                .map(|boot| t.bootstrap_seconds / f64::from(boot.output_level.max(1)));
+            let describe = |what: &str, r: &Result<(LoweringCost, usize), CompileError>| match r {
                 Ok((c, outs)) => {
-                    notes.push(format!(
-                        "hft: depth {} of {} levels, {} rotations, {} ct-pt mults, {} rescales, \
-                         {} output ciphertexts, {:.1} MiB of constants",
+                    let mut text = format!(
+                        "{what}: depth {} of {level} levels, {} rotations, {} ct-pt mults, {} \
+                         rescales, {outs} output ciphertexts, {:.1} MiB of constants",
                         c.depth,
-                        level,
                         c.rotations,
                         c.ct_pt_mults,
                         c.rescales,
-                        outs,
                         c.constant_bytes as f64 / (1024.0 * 1024.0)
-                    ));
-                    // The levels a lowering consumes are paid later by bootstraps: each output
-                    // ciphertext needs depth / output_level of one (packed: one level).
-                    if let Some(boot) = &state.options.bootstrap {
-                        let per_level = t.bootstrap_seconds / f64::from(boot.output_level.max(1));
-                        notes.push(format!(
-                            "with levels at the bootstrap's price: hft {:.1} s{}",
-                            c.seconds + per_level * f64::from(c.depth) * *outs as f64,
-                            packed.map_or(String::new(), |p| format!(
-                                ", packed {:.1} s",
-                                p + per_level
-                            ))
-                        ));
+                    );
+                    if let Some(p) = per_level {
+                        text += &format!(
+                            ", {:.1} s with its levels at the bootstrap's price",
+                            c.seconds + p * f64::from(c.depth) * *outs as f64
+                        );
                     }
+                    text
                 }
-                Err(e) => notes.push(format!("hft does not fit: {e}")),
-            }
-            let note = notes.join("; ");
+                Err(e) => format!("{what} does not fit: {e}"),
+            };
+            let note = format!("{}; {}", describe("hft", &hft), describe("packed", &packed));
             let hft = hft.ok().map(|(c, _)| c.seconds);
+            let packed = packed.ok().map(|(c, _)| c.seconds);
             let _ = ValueId::of(id);
             state.conv_choices.insert(
                 id,
