@@ -236,7 +236,21 @@ impl Pass for SelectConv {
                 }
                 Err(e) => format!("{what} does not fit: {e}"),
             };
-            let note = format!("{}; {}", describe("hft", &hft), describe("packed", &packed));
+            let effective = |r: &Result<(LoweringCost, usize), CompileError>| {
+                r.as_ref().ok().map(|(c, outs)| {
+                    c.seconds + per_level.map_or(0.0, |p| p * f64::from(c.depth) * *outs as f64)
+                })
+            };
+            let cheaper = match (effective(&hft), effective(&packed)) {
+                (Some(h), Some(p)) if h < p => "hft",
+                (Some(_), None) => "hft",
+                _ => "packed",
+            };
+            let note = format!(
+                "{}; {}; predicted cheaper: {cheaper}",
+                describe("hft", &hft),
+                describe("packed", &packed)
+            );
             let hft = hft.ok().map(|(c, _)| c.seconds);
             let packed = packed.ok().map(|(c, _)| c.seconds);
             let _ = ValueId::of(id);
