@@ -257,13 +257,12 @@ fn ip_limb_simd(
 
 /// ModDown: (x - ModUp(x mod P)) / P, from Q_l P to Q_l (NTT form in and out). The result lives in the
 /// conversion's buffer; x's buffer goes back to the pool.
-pub fn mod_down(params: &Parameters, x: RnsPoly) -> RnsPoly {
+pub fn mod_down(params: &Parameters, mut x: RnsPoly) -> RnsPoly {
     let ring = params.ring();
     let n = params.n();
     let q_len = x.q_len();
-    let mut p_coeff = scratch::take(x.p_part().len());
-    p_coeff.copy_from_slice(x.p_part());
-    p_coeff
+    // x is consumed: its P limbs go to coefficient form in place.
+    x.data_mut()[q_len * n..]
         .par_chunks_mut(n)
         .zip(ring.p_plans())
         .for_each(|(limb, plan)| plan.inverse(limb));
@@ -271,8 +270,7 @@ pub fn mod_down(params: &Parameters, x: RnsPoly) -> RnsPoly {
     let mut conv = pooled_uninit(n, q_len, 0, Form::Coeff);
     params
         .moddown(q_len - 1)
-        .convert(n, &p_coeff, conv.data_mut().chunks_mut(n).collect());
-    scratch::give(p_coeff);
+        .convert(n, x.p_part(), conv.data_mut().chunks_mut(n).collect());
     let p_inv = params.p_inv_mod_q();
     conv.data_mut()
         .par_chunks_mut(n)
@@ -309,29 +307,25 @@ pub fn switch_key(
 /// inner product plus P times the part to keep (see `lift_by_p`). Saves the separate rescale's transforms.
 /// The conversion is the centred (HPS) one, so this is a rounding division: a fast conversion's u P q_l
 /// error would otherwise stay, undivided, at the final scale (measured: 14.8 instead of 20 bits at 2^16).
-pub fn mod_down_rescale(params: &Parameters, x: RnsPoly) -> Option<RnsPoly> {
+pub fn mod_down_rescale(params: &Parameters, mut x: RnsPoly) -> Option<RnsPoly> {
     let ring = params.ring();
     let n = params.n();
     let q_len = x.q_len();
     let level = q_len - 1;
     let (conv, inv) = params.moddown_rescale(level)?;
-    // Special limbs in the converter's order: P first, then q_level.
-    let mut special = scratch::take(n * (params.p().len() + 1));
-    let p_words = x.p_part().len();
-    special[..p_words].copy_from_slice(x.p_part());
-    special[p_words..].copy_from_slice(x.limb(level));
-    special.par_chunks_mut(n).enumerate().for_each(|(j, limb)| {
-        let plan = if j < params.p().len() {
-            &ring.p_plans()[j]
-        } else {
-            ring.plan(q_len, level)
-        };
-        plan.inverse(limb);
-    });
+    // The special limbs q_level, P are the last limbs of x, in the converter's order; x is consumed, so
+    // they go to coefficient form in place.
+    x.data_mut()[level * n..]
+        .par_chunks_mut(n)
+        .enumerate()
+        .for_each(|(j, limb)| ring.plan(q_len, level + j).inverse(limb));
     // Written in full by the conversion; then holds the result.
     let mut out = pooled_uninit(n, level, 0, Form::Coeff);
-    conv.convert(n, &special, out.data_mut().chunks_mut(n).collect());
-    scratch::give(special);
+    conv.convert(
+        n,
+        &x.data()[level * n..],
+        out.data_mut().chunks_mut(n).collect(),
+    );
     out.data_mut()
         .par_chunks_mut(n)
         .zip(x.data()[..level * n].par_chunks(n))

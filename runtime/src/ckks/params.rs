@@ -26,8 +26,8 @@ struct Inner {
     modup: Vec<Vec<BasisConverter>>,
     /// moddown[level]: from P to q_0..q_level.
     moddown: Vec<BasisConverter>,
-    /// moddown_rescale[level] (level >= 1): from P and q_level to q_0..q_{level-1}, with (P q_level)^-1
-    /// mod q_i: ModDown and rescale in one division (used by mul + relinearise + rescale).
+    /// moddown_rescale[level] (level >= 1): from q_level and P (in that order) to q_0..q_{level-1}, with
+    /// (P q_level)^-1 mod q_i: ModDown and rescale in one division (used by mul + relinearise + rescale).
     moddown_rescale: Vec<Option<(BasisConverter, Vec<ShoupConst>)>>,
     /// P^-1 mod q_i.
     p_inv_mod_q: Vec<ShoupConst>,
@@ -91,11 +91,10 @@ impl Parameters {
         let moddown_rescale = (0..chain)
             .map(|level| {
                 (level > 0).then(|| {
-                    let from: Vec<Modulus> = pm
-                        .iter()
-                        .chain(std::iter::once(&qm[level]))
-                        .copied()
-                        .collect();
+                    // q_level first, then P: the order of the limbs at the end of a polynomial over
+                    // Q_level P, so that ModDown+rescale converts them in place.
+                    let from: Vec<Modulus> =
+                        std::iter::once(&qm[level]).chain(&pm).copied().collect();
                     let conv = BasisConverter::new_centered(&from, &qm[..level]);
                     let inv = qm[..level]
                         .iter()
