@@ -45,6 +45,10 @@ pub struct BootstrapRow {
     pub key_bytes: u64,
     #[serde(default)]
     pub keygen_s: f64,
+    /// Peak resident set size right after key generation (keys plus the client's state), to tell the
+    /// keys' share of `peak_rss_bytes` from the bootstrap's working set.
+    #[serde(default)]
+    pub keygen_peak_rss_bytes: u64,
     /// Wall time of each phase in the median run, in milliseconds.
     #[serde(default)]
     pub phase_ms: Vec<(String, f64)>,
@@ -77,6 +81,7 @@ struct Setup {
     params: Parameters,
     levels: usize,
     keygen_s: f64,
+    keygen_peak_rss_bytes: u64,
     key_bytes: u64,
     boot: Bootstrapper,
     encoder: Encoder,
@@ -102,6 +107,7 @@ impl Setup {
         let keys =
             pool(threads)?.install(|| generate_keys(&circuit, &mut keygen, &[], progress))?;
         let keygen_s = start.elapsed().as_secs_f64();
+        let keygen_peak_rss_bytes = peak_rss_bytes();
         let key_bytes = keys.size_bytes(&params) as u64;
         let boot = Bootstrapper::new(circuit, keys)?;
         let encoder = Encoder::new(&params);
@@ -122,6 +128,7 @@ impl Setup {
             params,
             levels,
             keygen_s,
+            keygen_peak_rss_bytes,
             key_bytes,
             boot,
             encoder,
@@ -160,6 +167,7 @@ pub fn bootstrap_ours(
         params,
         levels,
         keygen_s,
+        keygen_peak_rss_bytes,
         key_bytes,
         boot,
         encoder,
@@ -203,6 +211,7 @@ pub fn bootstrap_ours(
             peak_rss_bytes: peak_rss_bytes(),
             key_bytes,
             keygen_s,
+            keygen_peak_rss_bytes,
             phase_ms: median
                 .map(|m| m.2.iter().map(|(p, s)| (p.to_string(), s * 1e3)).collect())
                 .unwrap_or_default(),

@@ -150,11 +150,10 @@ impl EvalModPoly {
         let target = eval.params().q()[top] as f64;
         let mut y = eval_recursive(eval, &mut powers, &self.coeffs, self.baby, top, target)?;
         for _ in 0..self.double_angles {
-            // 2 y^2 - 1, the rescale fused with the product's ModDown (doubling after it is exact).
-            let mut sq = profile::timed("product + relinearisation + rescale", y.level, 1, || {
-                eval.mul_relin_rescale(&y, &y)
-            })?;
+            let mut sq =
+                profile::timed("product + relinearisation", y.level, 1, || eval.mul(&y, &y))?;
             eval.mul_integer_assign(&mut sq, 2)?;
+            eval.rescale_assign(&mut sq)?;
             eval.add_const_assign(&mut sq, Complex64::new(-1.0, 0.0))?;
             y = sq;
         }
@@ -163,9 +162,9 @@ impl EvalModPoly {
             // product's scale before the rescale.
             let mut sixth = eval.mul_const_real(&y, 1.0 / 6.0)?;
             eval.rescale_assign(&mut sixth)?;
-            let sq = profile::timed("product + relinearisation + rescale", y.level, 1, || {
-                eval.mul_relin_rescale(&y, &y)
-            })?;
+            let mut sq =
+                profile::timed("product + relinearisation", y.level, 1, || eval.mul(&y, &y))?;
+            eval.rescale_assign(&mut sq)?;
             let mut cube = profile::timed("product + relinearisation", sixth.level, 1, || {
                 eval.mul(&sixth, &sq)
             })?;
@@ -275,28 +274,22 @@ impl<'a> Powers<'a> {
         let level = ta.level.min(tb.level);
         let ta = eval.drop_level(&ta, level)?;
         let tb = eval.drop_level(&tb, level)?;
-        let prod = if a == b {
-            // T_2a = 2 T_a^2 - 1: the product's ModDown and rescale fused into one division, then the
-            // exact doubling and the constant at the rescaled scale.
-            let mut prod = profile::timed("product + relinearisation + rescale", level, 1, || {
-                eval.mul_relin_rescale(&ta, &tb)
-            })?;
-            eval.mul_integer_assign(&mut prod, 2)?;
+        let mut prod = profile::timed("product + relinearisation", ta.level, 1, || {
+            eval.mul(&ta, &tb)
+        })?;
+        eval.mul_integer_assign(&mut prod, 2)?;
+        if a == b {
+            // T_2a = 2 T_a^2 - 1.
             eval.add_const_assign(&mut prod, Complex64::new(-1.0, 0.0))?;
-            prod
         } else {
             // T_{2a+1} = 2 T_a T_{a+1} - T_1, with T_1 brought to the product's scale before the rescale.
-            let mut prod =
-                profile::timed("product + relinearisation", level, 1, || eval.mul(&ta, &tb))?;
-            eval.mul_integer_assign(&mut prod, 2)?;
             let t1 = self.get(b - a)?;
             let t1 = eval.drop_level(&t1, level)?;
             let t1 =
                 eval.mul_const_with_scale(&t1, Complex64::new(-1.0, 0.0), prod.scale / t1.scale)?;
             eval.add_assign(&mut prod, &t1)?;
-            eval.rescale_assign(&mut prod)?;
-            prod
-        };
+        }
+        eval.rescale_assign(&mut prod)?;
         self.t.insert(j, prod.clone());
         Ok(prod)
     }
@@ -346,10 +339,10 @@ fn eval_recursive(
             let l = level + 1;
             let tm = eval.drop_level(&tm, l)?;
             let qct = eval_recursive(eval, powers, &qc, baby, l, scale * q(l) / tm.scale)?;
-            let mut prod =
-                profile::timed("product + relinearisation + rescale", qct.level, 1, || {
-                    eval.mul_relin_rescale(&qct, &tm)
-                })?;
+            let mut prod = profile::timed("product + relinearisation", qct.level, 1, || {
+                eval.mul(&qct, &tm)
+            })?;
+            eval.rescale_assign(&mut prod)?;
             eval.set_scale(&mut prod, scale)?;
             let rct = eval_recursive(eval, powers, &rc, baby, level, scale)?;
             eval.add_assign(&mut prod, &rct)?;
