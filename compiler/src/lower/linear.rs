@@ -77,9 +77,22 @@ pub fn best_baby_step(indices: &BTreeSet<usize>, k: usize) -> usize {
 }
 
 /// Predicted operation counts of a matvec: (rotations, plaintext multiplications).
+/// Diagonals whose entries cancel exactly are counted too (only the index set is built, not the
+/// diagonals: cost estimates of large layers stay cheap).
 pub fn matvec_counts(m: &SparseMatrix, d_in: usize, d_out: usize) -> (usize, usize) {
-    let diags = diagonals(m, d_in, d_out);
-    let idx: BTreeSet<usize> = diags.keys().copied().collect();
+    let idx: BTreeSet<usize> = m
+        .entries
+        .iter()
+        .filter(|e| e.2 != 0.0)
+        .map(|&(r, c, _)| {
+            let delta = (c % d_in + d_in - r % d_in) % d_in;
+            if d_out >= d_in {
+                delta
+            } else {
+                delta % d_out
+            }
+        })
+        .collect();
     let k = d_in.min(d_out);
     let b = best_baby_step(&idx, k);
     let babies = idx
@@ -99,7 +112,7 @@ pub fn matvec_counts(m: &SparseMatrix, d_in: usize, d_out: usize) -> (usize, usi
     } else {
         0
     };
-    (babies + giants + folds, diags.len())
+    (babies + giants + folds, idx.len())
 }
 
 /// Power of two at least n (and at least 1).

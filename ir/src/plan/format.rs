@@ -233,16 +233,28 @@ impl ConstData {
                 .zip(im)
                 .map(|(&a, &b)| super::C64::new(a, b))
                 .collect(),
+            ConstData::Runs { .. } => {
+                let mut out = Vec::new();
+                self.expand_into(&mut out);
+                out
+            }
+        }
+    }
+
+    /// [`ConstData::expand`] into `out` (cleared first), reusing its allocation.
+    pub fn expand_into(&self, out: &mut Vec<super::C64>) {
+        out.clear();
+        match self {
             ConstData::Runs { len, runs } => {
-                let mut out = vec![super::C64::ZERO; *len];
+                out.resize(*len, super::C64::ZERO);
                 for r in runs {
                     for k in 0..r.count {
                         let s = (r.start + k * r.step) % len;
                         out[s] = out[s] + super::C64::real(r.value(k));
                     }
                 }
-                out
             }
+            other => out.extend(other.expand()),
         }
     }
 

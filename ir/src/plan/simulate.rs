@@ -7,7 +7,7 @@ use std::collections::{BTreeMap, BTreeSet, HashMap};
 
 use super::complex::C64;
 use super::error::PlanError;
-use super::format::{CtId, CtOp, PackedCt, Plan, SlotRun, TensorSignature};
+use super::format::{ConstData, CtId, CtOp, PackedCt, Plan, SlotRun, TensorSignature};
 
 /// A slot value outside the domain an approximation was fitted for.
 #[derive(Clone, Debug, PartialEq)]
@@ -117,6 +117,8 @@ pub fn simulate(plan: &Plan, inputs: &[Vec<f64>]) -> Result<SimOutput, PlanError
     let mut violations = Vec::new();
     let mut bootstraps = 0usize;
     let mut values: HashMap<CtId, Vec<C64>> = HashMap::new();
+    let mut pool: Vec<Vec<C64>> = Vec::new();
+    let mut scratch: Vec<C64> = Vec::new();
 
     for (index, ins) in plan.instrs.iter().enumerate() {
         let op = ins.op.name();
@@ -137,10 +139,14 @@ pub fn simulate(plan: &Plan, inputs: &[Vec<f64>]) -> Result<SimOutput, PlanError
                     count: plan.constants.len(),
                 })
         };
-        let zip = |a: &[C64], b: &[C64], f: fn(C64, C64) -> C64| {
-            a.iter().zip(b).map(|(&x, &y)| f(x, y)).collect::<Vec<_>>()
+        // Slot vectors are recycled through `pool` (a fresh 2^15-slot vector per instruction made
+        // allocation and page faults most of the simulation time).
+        let mut out = pool.pop().unwrap_or_default();
+        out.clear();
+        let zip = |out: &mut Vec<C64>, a: &[C64], b: &[C64], f: fn(C64, C64) -> C64| {
+            out.extend(a.iter().zip(b).map(|(&x, &y)| f(x, y)));
         };
-        let result: Vec<C64> = match ins.op {
+        match ins.op {
             CtOp::Input { input, ct } => {
                 let sig = plan
                     .inputs
@@ -151,44 +157,57 @@ pub fn simulate(plan: &Plan, inputs: &[Vec<f64>]) -> Result<SimOutput, PlanError
                         op,
                         value: ins.out,
                     })?;
-                encode_layout(sig, &inputs[input as usize], slots)
+                out = encode_layout(sig, &inputs[input as usize], slots);
             }
             CtOp::Rotate { x, steps, .. } => {
                 let v = get(x)?;
                 let r = steps.rem_euclid(n) as usize;
-                (0..slots).map(|i| v[(i + r) % slots]).collect()
+                out.extend_from_slice(&v[r..]);
+                out.extend_from_slice(&v[..r]);
             }
-            CtOp::Conjugate { x } => get(x)?.iter().map(|c| c.conj()).collect(),
-            CtOp::Add { a, b } => zip(get(a)?, get(b)?, |x, y| x + y),
-            CtOp::Sub { a, b } => zip(get(a)?, get(b)?, |x, y| x - y),
-            CtOp::MulCt { a, b } => zip(get(a)?, get(b)?, |x, y| x * y),
-            CtOp::Neg { x } => get(x)?.iter().map(|&c| -c).collect(),
-            CtOp::AddPlain { x, c } => {
-                let d = constant(c)?.data.expand();
-                get(x)?
-                    .iter()
-                    .enumerate()
-                    .map(|(s, &v)| v + d[s % d.len()])
-                    .collect()
+            CtOp::Conjugate { x } => out.extend(get(x)?.iter().map(|c| c.conj())),
+            CtOp::Add { a, b } => zip(&mut out, get(a)?, get(b)?, |x, y| x + y),
+            CtOp::Sub { a, b } => zip(&mut out, get(a)?, get(b)?, |x, y| x - y),
+            CtOp::MulCt { a, b } => zip(&mut out, get(a)?, get(b)?, |x, y| x * y),
+            CtOp::Neg { x } => out.extend(get(x)?.iter().map(|&c| -c)),
+            CtOp::AddPlain { x, c } | CtOp::MulPlain { x, c, .. } => {
+                let data = &constant(c)?.data;
+                let v = get(x)?;
+                let add = matches!(ins.op, CtOp::AddPlain { .. });
+                if let ConstData::Real(d) = data {
+                    let len = d.len();
+                    out.extend(v.iter().enumerate().map(|(s, &x)| {
+                        if add {
+                            x + C64::real(d[s % len])
+                        } else {
+                            x.scale(d[s % len])
+                        }
+                    }));
+                } else {
+                    data.expand_into(&mut scratch);
+                    let len = scratch.len();
+                    out.extend(v.iter().enumerate().map(|(s, &x)| {
+                        if add {
+                            x + scratch[s % len]
+                        } else {
+                            x * scratch[s % len]
+                        }
+                    }));
+                }
             }
-            CtOp::MulPlain { x, c, .. } => {
-                let d = constant(c)?.data.expand();
-                get(x)?
-                    .iter()
-                    .enumerate()
-                    .map(|(s, &v)| v * d[s % d.len()])
-                    .collect()
+            CtOp::AddConst { x, value } => {
+                out.extend(get(x)?.iter().map(|&v| v + C64::real(value)))
             }
-            CtOp::AddConst { x, value } => get(x)?.iter().map(|&v| v + C64::real(value)).collect(),
-            CtOp::MulConst { x, value, .. } => get(x)?.iter().map(|&v| v.scale(value)).collect(),
+            CtOp::MulConst { x, value, .. } => out.extend(get(x)?.iter().map(|&v| v.scale(value))),
             CtOp::Relinearize { x } | CtOp::Rescale { x } | CtOp::DropLevel { x, .. } => {
-                get(x)?.clone()
+                out.extend_from_slice(get(x)?)
             }
             CtOp::Bootstrap { x } => {
                 bootstraps += 1;
-                get(x)?.clone()
+                out.extend_from_slice(get(x)?)
             }
-        };
+        }
+        let result = out;
         values.insert(ins.out, result);
         if let Some(ds) = domain_of.get(&ins.out) {
             for &d in ds {
@@ -223,7 +242,9 @@ pub fn simulate(plan: &Plan, inputs: &[Vec<f64>]) -> Result<SimOutput, PlanError
             pinned.insert(ins.out, values[&ins.out].clone());
         }
         for v in &ins.free_after {
-            values.remove(v);
+            if let Some(buf) = values.remove(v) {
+                pool.push(buf);
+            }
         }
     }
     let outputs = plan
