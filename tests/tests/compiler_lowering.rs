@@ -301,3 +301,55 @@ fn conv_output_layouts_are_valid() {
     clash.places[1].base = 2;
     assert!(clash.validate(64).unwrap_err().contains("shares slot"));
 }
+
+/// `--conv hft` reaches the frequency-domain lowering through the pipeline (the lower pass calls
+/// `lower::hft::lower_conv_hft`); the simulated plan matches direct convolution. HFT goes through a
+/// DFT with complex twiddles, so the match is to 1e-9 (f64 rounding over a few hundred terms), not exact.
+#[test]
+fn hft_choice_is_lowered_by_the_pipeline() {
+    let geom = ConvGeometry {
+        in_c: 2,
+        in_h: 6,
+        in_w: 6,
+        out_c: 3,
+        k_h: 3,
+        k_w: 3,
+        stride: [1, 1],
+        pads: [0; 4],
+        dilation: [1, 1],
+    };
+    let w = Tensor::new(vec![3, 2, 3, 3], pseudo_random(5, 54)).unwrap();
+    let bias = pseudo_random(6, 3);
+    let mut g = Graph::new();
+    let x = g.add_input("x", vec![1, 2, 6, 6]);
+    let op = Op::Conv {
+        weight: w.clone(),
+        bias: bias.clone(),
+        strides: [1, 1],
+        pads: [0; 4],
+        dilations: [1, 1],
+    };
+    let y = g.add_node("conv", op, &[x]).unwrap();
+    g.add_output("y", y).unwrap();
+    let mut opts = options("TEST_INSECURE_N12_L8", 8).unwrap();
+    opts.conv = fhec_compiler::ConvStrategy::Hft;
+    let out = compile(
+        g,
+        opts,
+        frames(&[1, 2, 6, 6], 4, 5, 1.0).unwrap(),
+        None,
+        false,
+    )
+    .unwrap();
+    assert!(out.report.convolutions.iter().all(|c| c.lowering == "hft"));
+    // The frequency-domain circuit (DFT levels, spectra, inverse) is far longer than the packed
+    // lowering's 9 taps per channel pair would be.
+    assert!(out.plan.instrs.len() > 20);
+    let xv = pseudo_random(8, 72);
+    let want = conv_direct(&geom, &w, &bias, &xv);
+    let got = simulate(&out.plan, &[xv]).unwrap().outputs.remove(0);
+    assert_eq!(got.len(), want.len());
+    for (a, b) in got.iter().zip(&want) {
+        assert!((a - b).abs() < 1e-9, "{a} vs {b}");
+    }
+}

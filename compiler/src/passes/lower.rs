@@ -19,6 +19,7 @@ use crate::lower::activation::{
 };
 use crate::lower::builder::{CircuitBuilder, Packed};
 use crate::lower::conv::{lower_conv_gapped, ConvGeometry};
+use crate::lower::hft::lower_conv_hft;
 use crate::lower::layout::GridLayout;
 use crate::lower::linear::{lower_dense_layout, lower_matvec, SparseMatrix};
 use crate::pass::Pass;
@@ -356,26 +357,28 @@ impl Pass for Lower {
                         .get(&id)
                         .map(|c| c.chosen)
                         .unwrap_or(ConvStrategy::Packed);
-                    if chosen == ConvStrategy::Hft {
-                        return Err(unsupported("HFT lowering is selected but this build lowers convolutions by the packed method only; use --conv packed"));
-                    }
                     block_has_conv = true;
                     let x = arg(0)?.as_grid(c, h, w).ok_or_else(|| {
                         unsupported("the convolution's input is not laid out as a [C, H, W] grid")
                     })?;
-                    let scale = relu_scale(ValueId::of(id))?;
-                    if let Some(m) = scale {
-                        prescaled.insert(ValueId::of(id), m);
+                    if chosen == ConvStrategy::Hft {
+                        // The frequency-domain lowering takes unscaled weights (no prescaled ReLU).
+                        Some(lower_conv_hft(&mut b, &x, &geom, weight, bias, &name)?)
+                    } else {
+                        let scale = relu_scale(ValueId::of(id))?;
+                        if let Some(m) = scale {
+                            prescaled.insert(ValueId::of(id), m);
+                        }
+                        Some(lower_conv_gapped(
+                            &mut b,
+                            &x,
+                            &geom,
+                            weight,
+                            bias,
+                            1.0 / scale.unwrap_or(1.0),
+                            &name,
+                        )?)
                     }
-                    Some(lower_conv_gapped(
-                        &mut b,
-                        &x,
-                        &geom,
-                        weight,
-                        bias,
-                        1.0 / scale.unwrap_or(1.0),
-                        &name,
-                    )?)
                 }
                 Op::BatchNorm {
                     scale,
