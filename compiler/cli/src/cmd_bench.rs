@@ -163,7 +163,8 @@ fn run_bootstrap(args: BootstrapArgs) -> Result<(), CliError> {
     let mut rows = ours;
     if let Some((python, dir)) = openfhe {
         let log_n = rows.first().map_or(16, |r| r.log_n).to_string();
-        let reps = common.reps.unwrap_or(3).to_string();
+        // `--reps 0` (one timed run of ours, no warm-up) still needs one timed OpenFHE call.
+        let reps = common.reps.unwrap_or(3).max(1).to_string();
         eprintln!("timing OpenFHE EvalBootstrap at log N {log_n} ...");
         let theirs: Vec<BootstrapRow> = run_openfhe_script(
             &python,
