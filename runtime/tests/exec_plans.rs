@@ -17,8 +17,8 @@ use fhec_runtime::exec::files::{
 use fhec_runtime::exec::synthetic::{independent_chains, CHAIN_WIDTH};
 use fhec_runtime::exec::ExecStats;
 use fhec_runtime::exec::{
-    encrypt_inputs, generate_keys, key_counts, ExecError, ExecOptions, KeyCounts, PlanDecryptor,
-    PlanExecutor, ProgressBar, Schedule,
+    encrypt_inputs, generate_keys, held_key_bytes, key_counts, ExecError, ExecOptions,
+    PlanDecryptor, PlanExecutor, ProgressBar, Schedule,
 };
 
 const PRESET: &str = "TEST_INSECURE_N10_L4";
@@ -439,14 +439,25 @@ fn only_the_plan_keys_are_made_and_missing_ones_fail() {
     // The count the report and the progress bar use: public, two rotations, conjugation,
     // relinearisation; the bar advanced once per key made.
     assert_eq!(
-        counts,
-        KeyCounts {
-            rotations: 2,
-            bootstrap_rotations: 0,
-            conjugation: true,
-            relinearization: true,
-            encapsulation: 0,
-        }
+        (
+            counts.rotations,
+            counts.bootstrap_rotations,
+            counts.conjugation,
+            counts.relinearization,
+            counts.encapsulation
+        ),
+        (2, 0, true, true, 0)
+    );
+    // The memory estimate (keys truncated to the level of their last use: relinearisation and
+    // conjugation are used below the top) is what the generated keys hold, and less than full keys.
+    assert_eq!(counts.bytes, held_key_bytes(&keys.eval));
+    let (q, p) = (params.q().len(), params.p().len());
+    let full_key = (q.div_ceil(params.alpha()) * 2 * (q + p) * params.n() * 8) as u64;
+    assert!(
+        counts.bytes < 4 * full_key,
+        "{} >= {}",
+        counts.bytes,
+        4 * full_key
     );
     assert_eq!(counts.total(), 5);
     assert_eq!(bar.position(), counts.total());

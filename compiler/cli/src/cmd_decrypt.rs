@@ -8,7 +8,7 @@ use fhec_ir::Tensor;
 use fhec_runtime::exec::files::{ciphertexts_from_bytes, secret_key_from_bytes, FileKind};
 use fhec_runtime::exec::PlanDecryptor;
 
-use crate::encrypted_infer::{exec_err, load_plan, plan_params, read_input, write_atomic};
+use crate::encrypted_infer::{exec_err, write_atomic, BoundPlan};
 use crate::error::CliError;
 
 #[derive(Debug, clap::Args)]
@@ -31,25 +31,17 @@ pub struct Args {
 }
 
 pub fn run(args: Args) -> Result<(), CliError> {
-    let plan = load_plan(&args.plan)?;
-    let params = plan_params(&plan, args.allow_insecure)?;
-    let key_file = args.secret_key.display().to_string();
-    let secret = secret_key_from_bytes(
-        &plan,
-        &params,
-        &read_input(&args.secret_key, "secret key")?,
-        &key_file,
-    )
-    .map_err(exec_err)?;
+    let bound = BoundPlan::load(&args.plan, args.allow_insecure)?;
+    let secret = bound.read(&args.secret_key, "secret key", secret_key_from_bytes)?;
+    let cts = bound.read(
+        &args.input,
+        "encrypted outputs",
+        |plan, params, bytes, file| {
+            ciphertexts_from_bytes(FileKind::OutputCiphertexts, plan, params, bytes, file)
+        },
+    )?;
     let input_file = args.input.display().to_string();
-    let cts = ciphertexts_from_bytes(
-        FileKind::OutputCiphertexts,
-        &plan,
-        &params,
-        &read_input(&args.input, "encrypted outputs")?,
-        &input_file,
-    )
-    .map_err(exec_err)?;
+    let BoundPlan { plan, params } = bound;
     let decryptor = PlanDecryptor::new(&params, secret).map_err(exec_err)?;
     let mut values = Vec::new();
     for (sig, cts) in plan.outputs.iter().zip(&cts) {

@@ -6,9 +6,7 @@ use std::path::PathBuf;
 use fhec_runtime::exec::encrypt_inputs;
 use fhec_runtime::exec::files::{ciphertexts_to_bytes, public_key_from_bytes, FileKind};
 
-use crate::encrypted_infer::{
-    exec_err, load_plan, plan_frames, plan_params, read_input, write_atomic,
-};
+use crate::encrypted_infer::{exec_err, plan_frames, write_atomic, BoundPlan};
 use crate::error::CliError;
 
 #[derive(Debug, clap::Args)]
@@ -33,16 +31,9 @@ pub struct Args {
 }
 
 pub fn run(args: Args) -> Result<(), CliError> {
-    let plan = load_plan(&args.plan)?;
-    let params = plan_params(&plan, args.allow_insecure)?;
-    let key_file = args.public_key.display().to_string();
-    let public = public_key_from_bytes(
-        &plan,
-        &params,
-        &read_input(&args.public_key, "public key")?,
-        &key_file,
-    )
-    .map_err(exec_err)?;
+    let bound = BoundPlan::load(&args.plan, args.allow_insecure)?;
+    let public = bound.read(&args.public_key, "public key", public_key_from_bytes)?;
+    let BoundPlan { plan, params } = bound;
     let data = fhec_ir::npy::read_npy(&args.input).map_err(CliError::Npy)?;
     let frames = plan_frames(&plan, &data, &args.input.display().to_string())?;
     let frame = frames.get(args.frame).ok_or_else(|| {

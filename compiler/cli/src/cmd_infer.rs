@@ -22,7 +22,7 @@ pub struct Args {
     /// bundled model: its 16 bundled test frames.
     #[arg(long)]
     input: Option<PathBuf>,
-    /// Run only the first N frames.
+    /// Run only the first N frames (default with the bundled model: 1 of its 16).
     #[arg(long, value_name = "N")]
     frames: Option<usize>,
     /// Run the plaintext reference interpreter (f64).
@@ -54,7 +54,10 @@ pub fn run(args: Args) -> Result<(), CliError> {
                 "--plaintext needs a MODEL (the bundled default runs encrypted)".into(),
             ));
         }
-        return encrypted_infer::run(InferTarget::Bundled, &settings(&args, None));
+        // One frame unless asked for more: at N = 2^16 with bootstrapping a frame takes many minutes.
+        let mut settings = settings(&args, None);
+        settings.max_frames = Some(args.frames.unwrap_or(1));
+        return encrypted_infer::run(InferTarget::Bundled, &settings);
     };
     let Some(input) = args.input.as_deref() else {
         return Err(CliError::Usage(format!(

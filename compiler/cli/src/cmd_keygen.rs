@@ -9,7 +9,7 @@ use fhec_runtime::exec::files::{
 };
 use fhec_runtime::exec::{generate_keys, key_counts, progress_bar};
 
-use crate::encrypted_infer::{exec_err, load_plan, plan_params, write_atomic, KeysReport};
+use crate::encrypted_infer::{check_key_memory, exec_err, write_atomic, BoundPlan, KeysReport};
 use crate::error::CliError;
 
 #[derive(Debug, clap::Args)]
@@ -25,8 +25,7 @@ pub struct Args {
 }
 
 pub fn run(args: Args) -> Result<(), CliError> {
-    let plan = load_plan(&args.plan)?;
-    let params = plan_params(&plan, args.allow_insecure)?;
+    let BoundPlan { plan, params } = BoundPlan::load(&args.plan, args.allow_insecure)?;
     std::fs::create_dir_all(&args.out).map_err(|e| {
         CliError::Output(std::io::Error::new(
             e.kind(),
@@ -34,6 +33,7 @@ pub fn run(args: Args) -> Result<(), CliError> {
         ))
     })?;
     let counts = KeysReport::from(&key_counts(&plan, &params).map_err(exec_err)?);
+    check_key_memory(&counts)?;
     let pb = progress_bar(counts.total, "keygen", false);
     let keys = generate_keys(&plan, &params, Some(&pb)).map_err(exec_err)?;
     pb.finish_and_clear();

@@ -9,9 +9,7 @@ use fhec_runtime::exec::files::{
 };
 use fhec_runtime::exec::{progress_bar, ExecOptions, PlanExecutor};
 
-use crate::encrypted_infer::{
-    exec_err, load_plan, peak_rss_bytes, plan_params, read_input, write_atomic, ScheduleArg,
-};
+use crate::encrypted_infer::{exec_err, peak_rss_bytes, write_atomic, BoundPlan, ScheduleArg};
 use crate::error::CliError;
 
 #[derive(Debug, clap::Args)]
@@ -39,26 +37,21 @@ pub struct Args {
 }
 
 pub fn run(args: Args) -> Result<(), CliError> {
-    let plan = load_plan(&args.plan)?;
-    let params = plan_params(&plan, args.allow_insecure)?;
-    let keys_file = args.eval_keys.display().to_string();
+    let bound = BoundPlan::load(&args.plan, args.allow_insecure)?;
     // The bootstrapping keys, when the plan bootstraps (an error if the file lacks them).
-    let (keys, bootstrap) = eval_keys_with_bootstrap_from_bytes(
-        &plan,
-        &params,
-        &read_input(&args.eval_keys, "evaluation keys")?,
-        &keys_file,
-    )
-    .map_err(exec_err)?;
-    let input_file = args.input.display().to_string();
-    let inputs = ciphertexts_from_bytes(
-        FileKind::InputCiphertexts,
-        &plan,
-        &params,
-        &read_input(&args.input, "encrypted inputs")?,
-        &input_file,
-    )
-    .map_err(exec_err)?;
+    let (keys, bootstrap) = bound.read(
+        &args.eval_keys,
+        "evaluation keys",
+        eval_keys_with_bootstrap_from_bytes,
+    )?;
+    let inputs = bound.read(
+        &args.input,
+        "encrypted inputs",
+        |plan, params, bytes, file| {
+            ciphertexts_from_bytes(FileKind::InputCiphertexts, plan, params, bytes, file)
+        },
+    )?;
+    let BoundPlan { plan, params } = bound;
     let executor =
         PlanExecutor::with_bootstrap(&plan, &params, keys, bootstrap).map_err(exec_err)?;
     let pb = progress_bar(plan.instrs.len() as u64, "run", args.json);

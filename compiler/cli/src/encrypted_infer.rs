@@ -52,6 +52,41 @@ pub fn plan_params(plan: &Plan, allow_insecure: bool) -> Result<Parameters, CliE
     })
 }
 
+/// A plan with its parameters, as the split commands (`keygen`, `encrypt`, `run`, `decrypt`) load it,
+/// and the reading of key and ciphertext files bound to it.
+#[derive(Debug)]
+pub struct BoundPlan {
+    pub plan: Plan,
+    pub params: Parameters,
+}
+
+impl BoundPlan {
+    /// Loads and verifies the plan; test-only parameters need `allow_insecure`.
+    pub fn load(path: &Path, allow_insecure: bool) -> Result<Self, CliError> {
+        let plan = load_plan(path)?;
+        let params = plan_params(&plan, allow_insecure)?;
+        Ok(Self { plan, params })
+    }
+
+    /// Reads the file at `path` (`what` names it in messages) and parses it with `parse`, which checks
+    /// that it belongs to this plan (fingerprint, kind, checksum).
+    pub fn read<T>(
+        &self,
+        path: &Path,
+        what: &str,
+        parse: impl FnOnce(&Plan, &Parameters, &[u8], &str) -> Result<T, ExecError>,
+    ) -> Result<T, CliError> {
+        let bytes = read_input(path, what)?;
+        parse(
+            &self.plan,
+            &self.params,
+            &bytes,
+            &path.display().to_string(),
+        )
+        .map_err(exec_err)
+    }
+}
+
 /// Reads a file the user named.
 pub fn read_input(path: &Path, what: &str) -> Result<Vec<u8>, CliError> {
     std::fs::read(path)
@@ -107,6 +142,33 @@ pub fn plan_frames(plan: &Plan, data: &Tensor, file: &str) -> Result<Vec<Vec<f64
     Ok(data.data.chunks(per).map(<[f64]>::to_vec).collect())
 }
 
+const GIB: f64 = (1u64 << 30) as f64;
+
+/// Refuses to generate keys that cannot fit: the evaluation keys alone would exceed the memory the
+/// system has available (MemAvailable), so the run would be killed hours in, or push others out.
+pub fn check_key_memory(keys: &KeysReport) -> Result<(), CliError> {
+    let Some(available) = available_memory_bytes() else {
+        return Ok(());
+    };
+    if keys.bytes > available {
+        return Err(CliError::Usage(format!(
+            "the plan's evaluation keys ({keys}) need {:.1} GiB, more than the {:.1} GiB of memory available; \
+             run on a machine with more memory, or compile a plan with fewer distinct rotations",
+            keys.bytes as f64 / GIB,
+            available as f64 / GIB
+        )));
+    }
+    Ok(())
+}
+
+/// MemAvailable from /proc/meminfo, in bytes.
+fn available_memory_bytes() -> Option<u64> {
+    let info = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let line = info.lines().find(|l| l.starts_with("MemAvailable:"))?;
+    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb * 1024)
+}
+
 /// Peak resident set size of this process (VmHWM), in bytes.
 pub fn peak_rss_bytes() -> Option<u64> {
     let status = std::fs::read_to_string("/proc/self/status").ok()?;
@@ -145,11 +207,14 @@ pub struct KeysReport {
     pub conjugation: bool,
     pub relinearization: bool,
     pub encapsulation: usize,
+    /// Memory of the switching keys (level-truncated where the plan allows).
+    pub bytes: u64,
 }
 
 impl From<&KeyCounts> for KeysReport {
     fn from(c: &KeyCounts) -> Self {
         Self {
+            bytes: c.bytes,
             total: c.total(),
             rotations: c.rotations,
             bootstrap_rotations: c.bootstrap_rotations,
@@ -176,7 +241,7 @@ impl std::fmt::Display for KeysReport {
         if self.encapsulation > 0 {
             write!(f, ", {} encapsulation", self.encapsulation)?;
         }
-        Ok(())
+        write!(f, " ({:.2} GiB)", self.bytes as f64 / GIB)
     }
 }
 
@@ -421,14 +486,13 @@ pub fn run(target: InferTarget<'_>, settings: &InferSettings<'_>) -> Result<(), 
     // Client: keys. The server gets only the evaluation keys (moved into the executor).
     let keygen_start = Instant::now();
     let counts = key_counts(&plan, &params).map_err(exec_err)?;
+    check_key_memory(&KeysReport::from(&counts))?;
+    status(format!("keygen: {} ...", KeysReport::from(&counts)));
     let pb = progress_bar(counts.total(), "keygen", json);
     let keys = generate_keys(&plan, &params, Some(&pb)).map_err(exec_err)?;
     pb.finish_and_clear();
     let keygen_seconds = keygen_start.elapsed().as_secs_f64();
-    status(format!(
-        "keygen: {} in {keygen_seconds:.1} s",
-        KeysReport::from(&counts)
-    ));
+    status(format!("keygen: done in {keygen_seconds:.1} s"));
     let public = keys.public;
     let decryptor = PlanDecryptor::new(&params, keys.secret).map_err(exec_err)?;
     let executor = PlanExecutor::with_bootstrap(&plan, &params, keys.eval, keys.bootstrap)

@@ -1,7 +1,7 @@
 //! The client side of a plan: key generation (only the keys the plan uses), input packing and encryption
 //! with the public key, and decryption of outputs and block markers with the secret key.
 
-use std::collections::{BTreeMap, BTreeSet};
+use std::collections::BTreeMap;
 
 use fhec_ir::plan::simulate::{decode_runs, encode_layout};
 use fhec_ir::plan::{CtOp, Plan, TensorSignature};
@@ -118,6 +118,8 @@ pub struct KeyCounts {
     pub relinearization: bool,
     /// The two sparse-secret encapsulation keys of a bootstrapping plan (0 or 2).
     pub encapsulation: usize,
+    /// Memory the switching keys take (both halves expanded, as the server holds them).
+    pub bytes: u64,
 }
 
 impl KeyCounts {
@@ -130,29 +132,55 @@ impl KeyCounts {
     }
 }
 
-/// What one plan's key generation makes: the Galois elements of its rotations, and for a bootstrapping
-/// plan the circuit (whose keys `crate::bootstrap` generates: conjugation, relinearisation, the
-/// encapsulation keys).
+/// What one plan's key generation makes. Keys the plan alone uses are level-truncated to the highest
+/// level the plan uses them at (a rotation key at level l holds l + 1 of the q limbs and
+/// ceil((l + 1) / alpha) digits); the bootstrapping circuit's keys are full. For a bootstrapping plan
+/// `crate::bootstrap` makes conjugation, relinearisation and the encapsulation keys.
 struct KeyPlan {
-    /// Rotation Galois elements (the plan's and the circuit's), without the identity and conjugation.
-    rotation_elements: Vec<u64>,
+    /// Rotation Galois elements (the plan's and the circuit's) with the level their key serves,
+    /// without the identity and conjugation.
+    rotations: Vec<(u64, usize)>,
     bootstrap_rotations: usize,
     circuit: Option<BootstrapCircuit>,
-    conjugation: bool,
-    relinearization: bool,
+    /// Levels of the conjugation and relinearisation keys, if needed.
+    conjugation: Option<usize>,
+    relinearization: Option<usize>,
+    bytes: u64,
 }
 
 impl KeyPlan {
     fn new(plan: &Plan, params: &Parameters) -> Result<Self, ExecError> {
         let n = params.n();
-        let elements = |steps: &[i64]| -> BTreeSet<u64> {
-            steps
-                .iter()
-                .map(|&k| galois_element_for_rotation(k, n))
-                .filter(|&g| g != 1)
-                .collect()
+        let top = params.max_level();
+        // Highest level each kind of key is used at by the plan's instructions.
+        let mut rotation_level: BTreeMap<u64, usize> = BTreeMap::new();
+        let mut conjugation_level: Option<usize> = None;
+        let mut relin_level: Option<usize> = None;
+        let raise = |slot: &mut Option<usize>, level: usize| {
+            *slot = Some(slot.map_or(level, |l| l.max(level)));
         };
-        let plan_elements = elements(&plan.rotations);
+        for ins in &plan.instrs {
+            let level = (ins.level as usize).min(top);
+            match ins.op {
+                CtOp::Rotate { steps, .. } => {
+                    let g = galois_element_for_rotation(steps, n);
+                    let l = rotation_level.entry(g).or_insert(level);
+                    *l = (*l).max(level);
+                }
+                CtOp::Conjugate { .. } => raise(&mut conjugation_level, level),
+                CtOp::Relinearize { .. } | CtOp::MulCt { .. } => raise(&mut relin_level, level),
+                _ => {}
+            }
+        }
+        // Declared rotations no instruction uses still get a (full) key, as the plan lists them.
+        for &k in &plan.rotations {
+            rotation_level
+                .entry(galois_element_for_rotation(k, n))
+                .or_insert(top);
+        }
+        if plan.needs_conjugation && conjugation_level.is_none() {
+            conjugation_level = Some(top);
+        }
         let first_bootstrap = plan
             .instrs
             .iter()
@@ -168,35 +196,64 @@ impl KeyPlan {
                 Some(BootstrapCircuit::new(params, &preset.boot)?)
             }
         };
-        let circuit_elements = circuit
-            .as_ref()
-            .map(|c| elements(&c.rotations()))
-            .unwrap_or_default();
-        let bootstrap_rotations = circuit_elements.difference(&plan_elements).count();
-        let all: BTreeSet<u64> = plan_elements.union(&circuit_elements).copied().collect();
+        let mut bootstrap_rotations = 0;
+        if let Some(c) = &circuit {
+            for k in c.rotations() {
+                let g = galois_element_for_rotation(k, n);
+                if g == 1 {
+                    continue;
+                }
+                if rotation_level.insert(g, top).is_none() {
+                    bootstrap_rotations += 1;
+                }
+            }
+            conjugation_level = Some(top);
+            relin_level = Some(top);
+        }
         let conjugation_element = galois_element_for_conjugation(n);
-        let bootstrapping = circuit.is_some();
+        let rotations: Vec<(u64, usize)> = rotation_level
+            .into_iter()
+            .filter(|&(g, _)| g != 1 && g != conjugation_element)
+            .collect();
+        let key_bytes = |level: usize| -> u64 {
+            let q_len = level + 1;
+            (q_len.div_ceil(params.alpha()) * 2 * (q_len + params.p().len()) * n * 8) as u64
+        };
+        let mut bytes: u64 = rotations.iter().map(|&(_, l)| key_bytes(l)).sum();
+        bytes += conjugation_level.map_or(0, key_bytes) + relin_level.map_or(0, key_bytes);
+        if circuit.is_some() {
+            // The switch back from the sparse secret is a full key.
+            bytes += key_bytes(top);
+        }
         Ok(Self {
-            rotation_elements: all
-                .into_iter()
-                .filter(|&g| g != conjugation_element)
-                .collect(),
+            rotations,
             bootstrap_rotations,
             circuit,
-            conjugation: plan.needs_conjugation || bootstrapping,
-            relinearization: needs_relinearization(plan) || bootstrapping,
+            conjugation: conjugation_level,
+            relinearization: relin_level,
+            bytes,
         })
     }
 
     fn counts(&self) -> KeyCounts {
         KeyCounts {
-            rotations: self.rotation_elements.len(),
+            rotations: self.rotations.len(),
             bootstrap_rotations: self.bootstrap_rotations,
-            conjugation: self.conjugation,
-            relinearization: self.relinearization,
+            conjugation: self.conjugation.is_some(),
+            relinearization: self.relinearization.is_some(),
             encapsulation: if self.circuit.is_some() { 2 } else { 0 },
+            bytes: self.bytes,
         }
     }
+}
+
+/// Memory the switching keys in `eval` hold (what `KeyCounts::bytes` estimates before generating them).
+pub fn held_key_bytes(eval: &EvaluationKeys) -> u64 {
+    eval.galois
+        .values()
+        .chain(eval.relin.as_ref())
+        .map(|k| k.size_bytes() as u64)
+        .sum()
 }
 
 /// Every key `generate_keys` makes for `plan`, by kind.
@@ -224,8 +281,8 @@ pub fn generate_keys(
     let public = keygen.public_key();
     tick(1);
     let mut galois = BTreeMap::new();
-    for &g in &key_plan.rotation_elements {
-        galois.insert(g, keygen.galois_key(g));
+    for &(g, level) in &key_plan.rotations {
+        galois.insert(g, keygen.galois_key_up_to(g, level));
         tick(1);
     }
     if let Some(circuit) = &key_plan.circuit {
@@ -263,18 +320,16 @@ pub fn generate_keys(
             }),
         });
     }
-    if key_plan.conjugation {
+    if let Some(level) = key_plan.conjugation {
         let g = galois_element_for_conjugation(params.n());
-        galois.insert(g, keygen.galois_key(g));
+        galois.insert(g, keygen.galois_key_up_to(g, level));
         tick(1);
     }
-    let relin = if key_plan.relinearization {
-        let k = keygen.relin_key();
+    let relin = key_plan.relinearization.map(|level| {
+        let k = keygen.relin_key_up_to(level);
         tick(1);
-        Some(k)
-    } else {
-        None
-    };
+        k
+    });
     let eval = EvaluationKeys {
         fingerprint: params.fingerprint(),
         relin,

@@ -16,8 +16,8 @@ pub mod progress;
 pub mod synthetic;
 
 pub use client::{
-    bootstrap_declaration, bootstrap_preset_of, encrypt_inputs, generate_keys, key_counts,
-    EncapsulationKeys, KeyCounts, PlanDecryptor, PlanKeys,
+    bootstrap_declaration, bootstrap_preset_of, encrypt_inputs, generate_keys, held_key_bytes,
+    key_counts, EncapsulationKeys, KeyCounts, PlanDecryptor, PlanKeys,
 };
 pub use error::ExecError;
 pub use executor::{ExecOptions, ExecOutput, ExecStats, PlanExecutor, Schedule};

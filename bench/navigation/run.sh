@@ -1,0 +1,73 @@
+#!/usr/bin/env bash
+# Benchmark of encrypted inference of the navigation model at 128-bit secure parameters.
+#
+#   bench/navigation/run.sh [--model MODEL.onnx] [--frames N] [--schedule parallel|sequential] [--out FILE.json]
+#
+# Defaults: models/full/navigation.onnx, 1 frame (the first of the model's test.npy), parallel
+# schedule, output bench/navigation/result-<model variant>-<frames>f.json.
+# 1. `fhec compile MODEL --bootstrap-preset BOOT_N16_L10` (N = 2^16, 128-bit secure, bootstrapping;
+#    calibration.npy next to the model), timed;
+# 2. `fhec infer PLAN --input test.npy --frames N --json` under /usr/bin/time (wall and peak RSS of the
+#    whole process: key generation, encryption, the server run, decryption, the f64 reference);
+# 3. writes one JSON: model, preset, frames, seconds (wall of step 2), compile_seconds,
+#    keygen_seconds, run_seconds_per_frame, peak_rss_bytes, max_abs_error, r2 (null for one frame),
+#    blocks [{name, mae, seconds}], params, keys, and the issue-7 targets with pass/fail.
+# Needs jq. Check `free -g` first: N = 2^16 with bootstrapping keys takes several GiB.
+set -euo pipefail
+ROOT="$(cd "$(dirname "$0")/../.." && pwd)"
+MODEL="$ROOT/models/full/navigation.onnx"
+FRAMES=1
+SCHEDULE=parallel
+OUT=""
+while [ $# -gt 0 ]; do
+  case "$1" in
+    --model) MODEL="$(cd "$(dirname "$2")" && pwd)/$(basename "$2")"; shift 2 ;;
+    --frames) FRAMES="$2"; shift 2 ;;
+    --schedule) SCHEDULE="$2"; shift 2 ;;
+    --out) OUT="$2"; shift 2 ;;
+    *) echo "unknown argument $1" >&2; exit 2 ;;
+  esac
+done
+VARIANT="$(basename "$(dirname "$MODEL")")"
+OUT="${OUT:-$ROOT/bench/navigation/result-$VARIANT-${FRAMES}f.json}"
+WORK="$(mktemp -d)"
+trap 'rm -rf "$WORK"' EXIT
+TARGET="${CARGO_TARGET_DIR:-$ROOT/target}"
+FHEC="$TARGET/release/fhec"
+cargo build --release -q -j 2 -p fhec-cli --bin fhec --manifest-path "$ROOT/Cargo.toml"
+
+PLAN="$WORK/navigation.fhecplan"
+start=$(date +%s.%N)
+if ! "$FHEC" compile "$MODEL" --bootstrap-preset BOOT_N16_L10 -o "$PLAN" > "$WORK/compile.txt" 2>&1; then
+  echo "compile failed:" >&2
+  tail -n 5 "$WORK/compile.txt" >&2
+  jq -n --arg model "$MODEL" --arg why "$(tail -n 1 "$WORK/compile.txt")" \
+    '{model: $model, preset: "BOOT_N16_L10", status: "compile failed", message: $why}' > "$OUT"
+  cat "$OUT"
+  exit 1
+fi
+compile_seconds=$(echo "$(date +%s.%N) - $start" | bc)
+
+/usr/bin/time -f '%e %M' -o "$WORK/time" \
+  "$FHEC" infer "$PLAN" --input "$(dirname "$MODEL")/test.npy" --frames "$FRAMES" \
+    --schedule "$SCHEDULE" --json > "$WORK/report.json" 2> "$WORK/infer.err" || {
+  echo "fhec infer failed:" >&2; tail -n 5 "$WORK/infer.err" >&2; exit 1; }
+read -r wall rss_kb < "$WORK/time"
+
+jq --arg model "$MODEL" --argjson frames "$FRAMES" --arg schedule "$SCHEDULE" \
+   --argjson wall "$wall" --argjson rss "$((rss_kb * 1024))" --argjson compile "$compile_seconds" '
+  {
+    model: $model, preset: "BOOT_N16_L10", frames: $frames, schedule: $schedule, status: "ok",
+    seconds: $wall, compile_seconds: $compile, infer_seconds: .seconds,
+    keygen_seconds, run_seconds_per_frame, peak_rss_bytes: $rss,
+    max_abs_error, r2,
+    blocks: [.blocks[] | {name, mae, seconds}],
+    params, keys, run,
+    targets: {
+      seconds_le_60: ($wall <= 60), peak_rss_le_8GiB: ($rss <= 8 * 1073741824),
+      max_abs_error_le_2e-3: (.max_abs_error <= 2e-3),
+      block_mae_le_1e-3: ([.blocks[].mae] | all(. <= 1e-3)),
+      r2_ge_0.9999: (if .r2 == null then null else .r2 >= 0.9999 end)
+    }
+  }' "$WORK/report.json" > "$OUT"
+cat "$OUT"
