@@ -625,3 +625,68 @@ fn hft_plan_survives_the_scheduling_passes() {
         assert!((a - w).abs() <= REL_TOL * scale, "{a} vs {w}");
     }
 }
+
+#[test]
+fn hft_and_packed_lowerings_chain_both_ways() {
+    // The packed lowering's multiplexed gapped output (lanes) into HFT, and HFT's output into the
+    // packed lowering: each reads the other's GridLayout as is.
+    use fhec_compiler::lower::conv::lower_conv_gapped;
+    let slots_log = 12;
+    let ga = geom(2, 12, 12, 4, 3, 2, [1; 4]);
+    let gb = geom(4, ga.out_h(), ga.out_w(), 3, 3, 1, [1; 4]);
+    let wa = Tensor::new(vec![4, 2, 3, 3], pseudo_random(11, 72)).unwrap();
+    let wb = Tensor::new(vec![3, 4, 3, 3], pseudo_random(12, 108)).unwrap();
+    let (ba, bb) = (pseudo_random(13, 4), pseudo_random(14, 3));
+    let x = pseudo_random(15, 2 * 144);
+    let want = conv_direct(&gb, &wb, &bb, &conv_direct(&ga, &wa, &ba, &x));
+    let scale = want.iter().fold(1.0f64, |m, v| m.max(v.abs()));
+    for hft_first in [false, true] {
+        let mut b = CircuitBuilder::new(scratch_plan(&params(slots_log)));
+        let input = dense_chw_input(&mut b, 2, 12, 12).unwrap();
+        b.plan.inputs = vec![input.signature("x", &[2, 12, 12])];
+        let out = if hft_first {
+            let mid = lower_conv_hft(&mut b, &input, &ga, &wa, &ba, "a").unwrap();
+            lower_conv_gapped(&mut b, &mid, &gb, &wb, &bb, 1.0, "b").unwrap()
+        } else {
+            let mid = lower_conv_gapped(&mut b, &input, &ga, &wa, &ba, 1.0, "a").unwrap();
+            let before = b.plan.instrs.len();
+            let out = lower_conv_hft(&mut b, &mid, &gb, &wb, &bb, "b").unwrap();
+            // The lanes are adopted: the gather is one masked rotation per input channel (4), plus
+            // the DFT, spectrum and inverse products; a per-element gather would add 144.
+            let c = lowering_cost(
+                &b.plan.instrs[before..],
+                &[],
+                &CostTable::new(&params(slots_log)),
+                8,
+            );
+            let grid = fhec_compiler::lower::hft::GridGeometry {
+                slots: 1 << slots_log,
+                lx: 8,
+                ly: 8,
+                col_step: mid.col_step,
+                row_step: mid.row_step,
+            };
+            let dft: usize = grid
+                .dft_levels(false)
+                .iter()
+                .chain(&grid.dft_levels(true))
+                .map(|t| t.diags.len())
+                .sum();
+            assert!(
+                c.ct_pt_mults <= 4 + dft * 2 + 16 * 4,
+                "{} products (DFT levels {dft} diagonals)",
+                c.ct_pt_mults
+            );
+            out
+        };
+        b.plan.outputs = vec![out.signature("y", &[3, gb.out_h(), gb.out_w()])];
+        let plan = b.finish();
+        let got = simulate(&plan, &[x.clone()]).unwrap().outputs.remove(0);
+        for (a, w) in got.iter().zip(&want) {
+            assert!(
+                (a - w).abs() <= REL_TOL * scale,
+                "hft first {hft_first}: {a} vs {w}"
+            );
+        }
+    }
+}

@@ -1,7 +1,7 @@
 //! The paper's frequency-domain ("HFT") convolution on the plan's ciphertext ops.
 //!
 //! Each input channel is a grid of `ly` rows by `lx` columns (powers of two, at least the padded
-//! image) inside a block of `block = ly * row_step` slots; element (y, x) of the grid sits at slot
+//! image) inside a block of `block = pow2(ly * row_step)` slots; element (y, x) of the grid sits at slot
 //! `block_start + y * row_step + x * col_step` (the *lattice*), every other slot of the block is zero.
 //! Several blocks share a ciphertext; all transforms below act on every block at once and never move
 //! a value from one block to another, so the blocks transform independently.
@@ -269,8 +269,10 @@ pub struct GridGeometry {
 }
 
 impl GridGeometry {
+    /// Slots per grid block: the grid's rows rounded up to a power of two, so blocks tile the
+    /// ciphertext and a rotation by whole blocks permutes them.
     pub fn block(&self) -> usize {
-        self.ly * self.row_step
+        (self.ly * self.row_step).next_power_of_two()
     }
     pub fn per_ct(&self) -> usize {
         self.slots / self.block()
@@ -461,8 +463,8 @@ fn gather_groups(gs: &[Gather]) -> usize {
         .sum()
 }
 
-/// Chooses the grid: the input's own lattice when it is already a grid (its steps are powers of two
-/// and a padded row fits between rows): folded when each block is one shifted copy, else gathered by
+/// Chooses the grid: the input's own lattice when it is already a grid (a padded row fits between
+/// rows): folded when each block is one shifted copy, else gathered by
 /// one masked rotation per channel; otherwise a dense grid of pitch lx, whichever needs fewer
 /// masked rotations.
 fn choose_grid(
@@ -475,7 +477,7 @@ fn choose_grid(
     let ly = (g.in_h + g.pads[0] + g.pads[2]).next_power_of_two();
     let (rs, cs) = (input.row_step, input.col_step);
     let mut own_choice = None;
-    if rs.is_power_of_two() && cs.is_power_of_two() && lx * cs <= rs && ly * rs <= slots {
+    if cs > 0 && lx * cs <= rs && (ly * rs).next_power_of_two() <= slots {
         let own = GridGeometry {
             slots,
             lx,
