@@ -760,3 +760,55 @@ pub fn lower_conv_hft(
     layout.validate(slots).map_err(invalid)?;
     Ok(layout)
 }
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used, reason = "tests may unwrap (team rule)")]
+mod tests {
+    use super::*;
+
+    fn random_transform(slots: usize, seed: u64, offsets: &[i64], period: usize) -> SlotTransform {
+        let mut t = SlotTransform::new(slots);
+        let v = crate::testutil::pseudo_random(seed, 2 * period * offsets.len());
+        for (n, &k) in offsets.iter().enumerate() {
+            for i in 0..period {
+                let c = C64::new(v[2 * (n * period + i)], v[2 * (n * period + i) + 1]);
+                t.add_entry(k, period, i, c);
+            }
+        }
+        t
+    }
+
+    #[test]
+    fn composition_equals_applying_in_turn() {
+        // Periods shorter than the slot count and negative offsets included.
+        let slots = 64;
+        let a = random_transform(slots, 1, &[0, 3, -5, 17], 16);
+        let b = random_transform(slots, 2, &[0, -1, 8], 64);
+        let x: Vec<C64> = crate::testutil::pseudo_random(3, slots)
+            .into_iter()
+            .map(C64::real)
+            .collect();
+        let want = a.apply(&b.apply(&x));
+        let got = a.after(&b).apply(&x);
+        for (g, w) in got.iter().zip(&want) {
+            // Sums of 12 products of values below 1: f64 rounding near 1e-15.
+            assert!((*g - *w).abs() < 1e-12, "{g:?} vs {w:?}");
+        }
+    }
+
+    #[test]
+    fn merged_radix8_level_needs_six_rotations() {
+        // Three radix-2 stages along x (h = 4, 2, 1 on a 1 x 8 grid): 15 diagonals, BSGS 3 + 3.
+        let grid = GridGeometry {
+            slots: 64,
+            lx: 8,
+            ly: 1,
+            col_step: 1,
+            row_step: 8,
+        };
+        let levels = grid.dft_levels(false);
+        assert_eq!(levels.len(), 1);
+        assert_eq!(levels[0].diags.len(), 15);
+        assert_eq!(levels[0].bsgs().1, 6);
+    }
+}

@@ -19,7 +19,7 @@ use crate::lower::hft::lower_conv_hft;
 use crate::lower::layout::{ChannelPlace, GridLayout};
 use crate::pass::Pass;
 use crate::state::{CompileState, ConvChoice, ConvStrategy};
-use fhec_ir::{Op, ValueId};
+use fhec_ir::Op;
 
 #[derive(Debug)]
 pub struct SelectConv;
@@ -253,7 +253,6 @@ impl Pass for SelectConv {
             );
             let hft = hft.ok().map(|(c, _)| c.seconds);
             let packed = packed.ok().map(|(c, _)| c.seconds);
-            let _ = ValueId::of(id);
             state.conv_choices.insert(
                 id,
                 ConvChoice {
