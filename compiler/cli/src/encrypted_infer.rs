@@ -380,13 +380,23 @@ fn compile_model(
         };
         match compile(graph.clone(), options, calibration.clone(), None, false) {
             Ok(out) => return Ok((out.plan, preset)),
-            Err(CompileError::DepthExhausted { .. }) if preset == DEFAULT_PRESET => continue,
+            Err(e) if preset == DEFAULT_PRESET && is_depth_exhausted(&e) => continue,
             Err(e) => return Err(CliError::Usage(format!("{shown} (preset {preset}): {e}"))),
         }
     }
     Err(CliError::Usage(format!(
         "{shown}: no preset fits the circuit"
     )))
+}
+
+/// Whether compiling failed because the circuit is deeper than the parameters' levels (possibly inside
+/// a pass).
+fn is_depth_exhausted(e: &CompileError) -> bool {
+    match e {
+        CompileError::DepthExhausted { .. } => true,
+        CompileError::InPass { source, .. } => is_depth_exhausted(source),
+        _ => false,
+    }
 }
 
 /// Compiles `model` (calibration.npy next to it).
