@@ -11,27 +11,22 @@ const MAX_KEPT: usize = 12;
 
 static POOL: Mutex<Vec<Vec<u64>>> = Mutex::new(Vec::new());
 
-/// A buffer of exactly `len` words with unspecified contents (zeros where it had to grow).
+/// A buffer of exactly `len` words with unspecified contents (zeros if freshly allocated).
 pub fn take(len: usize) -> Vec<u64> {
     let found = POOL.lock().ok().and_then(|mut pool| {
-        // The smallest kept buffer that is long enough: no zeroing, least waste.
+        // The smallest kept allocation that is large enough (growing a smaller one would copy it: a
+        // fresh allocation is cheaper then).
         let best = pool
             .iter()
             .enumerate()
-            .filter(|(_, v)| v.len() >= len)
-            .min_by_key(|(_, v)| v.len())
-            .map(|(i, _)| i)
-            .or_else(|| {
-                // Else the longest one, grown (zeroes only the new part).
-                pool.iter()
-                    .enumerate()
-                    .max_by_key(|(_, v)| v.len())
-                    .map(|(i, _)| i)
-            })?;
+            .filter(|(_, v)| v.capacity() >= len)
+            .min_by_key(|(_, v)| v.capacity())
+            .map(|(i, _)| i)?;
         Some(pool.swap_remove(best))
     });
     match found {
         Some(mut v) => {
+            // Within the capacity: no reallocation; only words beyond the old length are zeroed.
             if v.len() >= len {
                 v.truncate(len);
             } else {
@@ -45,7 +40,7 @@ pub fn take(len: usize) -> Vec<u64> {
 
 /// Returns a buffer to the pool (the smallest kept one is dropped if the pool is full).
 pub fn give(v: Vec<u64>) {
-    if v.is_empty() {
+    if v.capacity() == 0 {
         return;
     }
     if let Ok(mut pool) = POOL.lock() {
@@ -54,12 +49,33 @@ pub fn give(v: Vec<u64>) {
         } else if let Some(min) = pool
             .iter()
             .enumerate()
-            .min_by_key(|(_, b)| b.len())
+            .min_by_key(|(_, b)| b.capacity())
             .map(|(i, _)| i)
         {
-            if pool[min].len() < v.len() {
+            if pool[min].capacity() < v.capacity() {
                 pool[min] = v;
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Buffers come back at exactly the asked length, smaller or larger than what was given back (the
+    /// pool is shared with concurrently running tests, so only lengths are checked).
+    #[test]
+    fn take_gives_the_asked_length() {
+        let mut v = take(1000);
+        assert_eq!(v.len(), 1000);
+        v.iter_mut().for_each(|x| *x = 7);
+        give(v);
+        assert_eq!(take(10).len(), 10);
+        let w = take(500);
+        assert_eq!(w.len(), 500);
+        give(w);
+        assert_eq!(take(900).len(), 900);
+        assert_eq!(take(5000).len(), 5000);
     }
 }
