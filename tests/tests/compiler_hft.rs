@@ -681,7 +681,10 @@ fn hft_and_packed_lowerings_chain_both_ways() {
         };
         b.plan.outputs = vec![out.signature("y", &[3, gb.out_h(), gb.out_w()])];
         let plan = b.finish();
-        let got = simulate(&plan, &[x.clone()]).unwrap().outputs.remove(0);
+        let got = simulate(&plan, std::slice::from_ref(&x))
+            .unwrap()
+            .outputs
+            .remove(0);
         for (a, w) in got.iter().zip(&want) {
             assert!(
                 (a - w).abs() <= REL_TOL * scale,
