@@ -693,3 +693,57 @@ fn hft_and_packed_lowerings_chain_both_ways() {
         }
     }
 }
+
+#[test]
+fn conv_hft_on_a_fixture_simulates_within_the_packed_error() {
+    // cnn_opset13 (3x24x32 -> conv 3x3 s1 -> ReLU -> conv 5x5 s2 -> ReLU -> conv 3x3 s2 -> ...)
+    // compiled with every convolution by HFT and by the packed lowering (bootstrapping declared, as
+    // the differential test does). The convolutions are exact in both; the error is the ReLU
+    // approximations', so HFT must land within the packed plan's error (x2 for the different ReLU
+    // scaling: packed divides the conv weights by the ReLU bound, HFT scales after the conv).
+    let fx = fhec_tests::load_model_fixture("cnn_opset13").unwrap();
+    let frames: Vec<Vec<Tensor>> = fhec_ir::split_frames(&fx.graph, &fx.input)
+        .unwrap()
+        .into_iter()
+        .map(|t| vec![t])
+        .collect();
+    let compile_with = |conv| {
+        let mut opts = fhec_compiler::testutil::options("N16_L30", 10).unwrap();
+        opts.bootstrap = Some(fhec_ir::plan::BootstrapSpec {
+            output_level: 24,
+            min_input_level: 0,
+            max_abs_input: 1.0,
+        });
+        opts.conv = conv;
+        fhec_compiler::compile(fx.graph.clone(), opts, frames.clone(), None, false).unwrap()
+    };
+    let hft = compile_with(fhec_compiler::ConvStrategy::Hft);
+    let packed = compile_with(fhec_compiler::ConvStrategy::Packed);
+    assert!(hft.report.convolutions.iter().all(|c| c.lowering == "hft"));
+    assert!(packed
+        .report
+        .convolutions
+        .iter()
+        .all(|c| c.lowering == "packed"));
+    let max_err = |out: &fhec_compiler::CompileOutput| {
+        frames.iter().fold(0.0f64, |m, f| {
+            let reference = fhec_ir::interpret(&fx.graph, f).unwrap();
+            let sim = simulate(&out.plan, &[f[0].data.clone()]).unwrap();
+            reference
+                .iter()
+                .zip(&sim.outputs)
+                .fold(m, |m, (r, s)| m.max(fhec_tests::max_abs_diff(&r.data, s)))
+        })
+    };
+    let (e_hft, e_packed) = (max_err(&hft), max_err(&packed));
+    println!(
+        "cnn_opset13: max error hft {e_hft:.3e} (depth {}, {} bootstraps), packed {e_packed:.3e} (depth {}, {} bootstraps)",
+        hft.report.depth_needed, hft.report.bootstraps, packed.report.depth_needed, packed.report.bootstraps
+    );
+    assert!(
+        e_hft <= 2.0 * e_packed + 1e-9,
+        "hft {e_hft:e} vs packed {e_packed:e}"
+    );
+    // Both within the bound the compiler predicts for them.
+    assert!(e_hft <= 2.0 * hft.report.predicted_output_max_abs_error + 1e-12);
+}
