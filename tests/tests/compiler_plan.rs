@@ -330,3 +330,23 @@ fn runs_constant_round_trips_and_is_verified() {
         assert!(matches!(verify(&p), Err(PlanError::ConstantRun { .. })));
     }
 }
+
+/// A real plan is simulated on f64 slots, a plan with a complex constant on complex slots; on the same
+/// real computation both give the same values to the bit (real inputs and constants keep every
+/// imaginary part exactly zero).
+#[test]
+fn real_and_complex_simulation_agree() {
+    let real = small_plan();
+    let mut complex = real.clone();
+    complex.constants.push(Constant {
+        label: "unused".into(),
+        data: ConstData::Complex {
+            re: vec![0.0; 8],
+            im: vec![1.0; 8],
+        },
+    });
+    let x: Vec<f64> = (0..8).map(|i| 0.1 * i as f64 - 0.3).collect();
+    let a = simulate(&real, std::slice::from_ref(&x)).unwrap();
+    let b = simulate(&complex, std::slice::from_ref(&x)).unwrap();
+    assert_eq!(a.outputs, b.outputs);
+}

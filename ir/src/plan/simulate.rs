@@ -9,6 +9,57 @@ use super::complex::C64;
 use super::error::PlanError;
 use super::format::{ConstData, CtId, CtOp, PackedCt, Plan, SlotRun, TensorSignature};
 
+/// What a slot holds in the simulation: complex in general, f64 when the plan is real throughout.
+trait Slot:
+    Copy
+    + std::ops::Add<Output = Self>
+    + std::ops::Sub<Output = Self>
+    + std::ops::Mul<Output = Self>
+    + std::ops::Neg<Output = Self>
+{
+    fn real(v: f64) -> Self;
+    fn from_c64(c: C64) -> Self;
+    fn scale(self, k: f64) -> Self;
+    fn conj(self) -> Self;
+    fn re(self) -> f64;
+}
+
+impl Slot for C64 {
+    fn real(v: f64) -> Self {
+        C64::real(v)
+    }
+    fn from_c64(c: C64) -> Self {
+        c
+    }
+    fn scale(self, k: f64) -> Self {
+        C64::scale(self, k)
+    }
+    fn conj(self) -> Self {
+        C64::conj(self)
+    }
+    fn re(self) -> f64 {
+        self.re
+    }
+}
+
+impl Slot for f64 {
+    fn real(v: f64) -> Self {
+        v
+    }
+    fn from_c64(c: C64) -> Self {
+        c.re
+    }
+    fn scale(self, k: f64) -> Self {
+        self * k
+    }
+    fn conj(self) -> Self {
+        self
+    }
+    fn re(self) -> f64 {
+        self
+    }
+}
+
 /// A slot value outside the domain an approximation was fitted for.
 #[derive(Clone, Debug, PartialEq)]
 pub struct DomainViolation {
@@ -50,12 +101,16 @@ pub fn encode_layout(ct: &PackedCt, values: &[f64], slots: usize) -> Vec<C64> {
 
 /// Reads the elements named by `runs` out of `slots` into `out` (real parts).
 pub fn decode_runs(runs: &[SlotRun], slots: &[C64], out: &mut [f64]) {
+    decode_runs_of(runs, slots, out);
+}
+
+fn decode_runs_of<T: Slot>(runs: &[SlotRun], slots: &[T], out: &mut [f64]) {
     for run in runs {
         for k in 0..run.count {
             let s = run.slot_start + k * run.slot_step;
             let e = run.element_start + k * run.element_step;
             if let (Some(dst), Some(v)) = (out.get_mut(e), slots.get(s)) {
-                *dst = v.re;
+                *dst = v.re();
             }
         }
     }
@@ -65,9 +120,9 @@ fn numel(shape: &[usize]) -> usize {
     shape.iter().product()
 }
 
-fn decode_tensor(
+fn decode_tensor<T: Slot>(
     sig: &TensorSignature,
-    values: &HashMap<CtId, Vec<C64>>,
+    values: &HashMap<CtId, Vec<T>>,
 ) -> Result<Vec<f64>, PlanError> {
     let mut out = vec![0.0; numel(&sig.shape)];
     for c in &sig.cts {
@@ -77,13 +132,29 @@ fn decode_tensor(
                 what: format!("tensor \"{}\"", sig.name),
                 value: c.value,
             })?;
-        decode_runs(&c.runs, v, &mut out);
+        decode_runs_of(&c.runs, v, &mut out);
     }
     Ok(out)
 }
 
 /// Runs `plan` on one frame: `inputs[i]` is the flat row-major tensor of model input i.
 pub fn simulate(plan: &Plan, inputs: &[Vec<f64>]) -> Result<SimOutput, PlanError> {
+    // A plan without complex constants or conjugations keeps every slot real: simulate in f64
+    // (half the memory traffic and a quarter of the multiplications of complex slots).
+    let real = !plan.needs_conjugation
+        && plan.constants.iter().all(|c| c.data.is_real())
+        && !plan
+            .instrs
+            .iter()
+            .any(|i| matches!(i.op, CtOp::Conjugate { .. }));
+    if real {
+        run::<f64>(plan, inputs)
+    } else {
+        run::<C64>(plan, inputs)
+    }
+}
+
+fn run<T: Slot>(plan: &Plan, inputs: &[Vec<f64>]) -> Result<SimOutput, PlanError> {
     if inputs.len() != plan.inputs.len() {
         return Err(PlanError::SimInputCount {
             expected: plan.inputs.len(),
@@ -109,16 +180,17 @@ pub fn simulate(plan: &Plan, inputs: &[Vec<f64>]) -> Result<SimOutput, PlanError
         .iter()
         .flat_map(|m| m.tensor.cts.iter().map(|c| c.value))
         .collect();
-    let mut pinned: HashMap<CtId, Vec<C64>> = HashMap::new();
+    let mut pinned: HashMap<CtId, Vec<T>> = HashMap::new();
     let mut domain_of: BTreeMap<CtId, Vec<usize>> = BTreeMap::new();
     for (d, c) in plan.domains.iter().enumerate() {
         domain_of.entry(c.value).or_default().push(d);
     }
     let mut violations = Vec::new();
     let mut bootstraps = 0usize;
-    let mut values: HashMap<CtId, Vec<C64>> = HashMap::new();
-    let mut pool: Vec<Vec<C64>> = Vec::new();
+    let mut values: HashMap<CtId, Vec<T>> = HashMap::new();
+    let mut pool: Vec<Vec<T>> = Vec::new();
     let mut scratch: Vec<C64> = Vec::new();
+    let mut typed: Vec<T> = Vec::new();
 
     for (index, ins) in plan.instrs.iter().enumerate() {
         let op = ins.op.name();
@@ -143,7 +215,7 @@ pub fn simulate(plan: &Plan, inputs: &[Vec<f64>]) -> Result<SimOutput, PlanError
         // allocation and page faults most of the simulation time).
         let mut out = pool.pop().unwrap_or_default();
         out.clear();
-        let zip = |out: &mut Vec<C64>, a: &[C64], b: &[C64], f: fn(C64, C64) -> C64| {
+        let zip = |out: &mut Vec<T>, a: &[T], b: &[T], f: fn(T, T) -> T| {
             out.extend(a.iter().zip(b).map(|(&x, &y)| f(x, y)));
         };
         match ins.op {
@@ -157,7 +229,11 @@ pub fn simulate(plan: &Plan, inputs: &[Vec<f64>]) -> Result<SimOutput, PlanError
                         op,
                         value: ins.out,
                     })?;
-                out = encode_layout(sig, &inputs[input as usize], slots);
+                out.extend(
+                    encode_layout(sig, &inputs[input as usize], slots)
+                        .into_iter()
+                        .map(T::from_c64),
+                );
             }
             CtOp::Rotate { x, steps, .. } => {
                 let v = get(x)?;
@@ -178,7 +254,7 @@ pub fn simulate(plan: &Plan, inputs: &[Vec<f64>]) -> Result<SimOutput, PlanError
                     let len = d.len();
                     out.extend(v.iter().enumerate().map(|(s, &x)| {
                         if add {
-                            x + C64::real(d[s % len])
+                            x + T::real(d[s % len])
                         } else {
                             x.scale(d[s % len])
                         }
@@ -186,18 +262,18 @@ pub fn simulate(plan: &Plan, inputs: &[Vec<f64>]) -> Result<SimOutput, PlanError
                 } else {
                     data.expand_into(&mut scratch);
                     let len = scratch.len();
+                    typed.clear();
+                    typed.extend(scratch.iter().map(|&c| T::from_c64(c)));
                     out.extend(v.iter().enumerate().map(|(s, &x)| {
                         if add {
-                            x + scratch[s % len]
+                            x + typed[s % len]
                         } else {
-                            x * scratch[s % len]
+                            x * typed[s % len]
                         }
                     }));
                 }
             }
-            CtOp::AddConst { x, value } => {
-                out.extend(get(x)?.iter().map(|&v| v + C64::real(value)))
-            }
+            CtOp::AddConst { x, value } => out.extend(get(x)?.iter().map(|&v| v + T::real(value))),
             CtOp::MulConst { x, value, .. } => out.extend(get(x)?.iter().map(|&v| v.scale(value))),
             CtOp::Relinearize { x } | CtOp::Rescale { x } | CtOp::DropLevel { x, .. } => {
                 out.extend_from_slice(get(x)?)
@@ -220,7 +296,7 @@ pub fn simulate(plan: &Plan, inputs: &[Vec<f64>]) -> Result<SimOutput, PlanError
                         .max()
                         .unwrap_or(0)
                 ];
-                decode_runs(&dc.runs, &values[&ins.out], &mut flat);
+                decode_runs_of(&dc.runs, &values[&ins.out], &mut flat);
                 let (min, max) = flat
                     .iter()
                     .filter(|v| !v.is_nan())
