@@ -37,6 +37,15 @@ pub enum ReluMethod {
     Minimax,
 }
 
+/// CompG, as issue #6 asks: measured on the small navigation model (BOOT_N16_L10, 10 bits) it is
+/// deeper (137 vs 101 levels) but needs fewer bootstraps (27 vs 32), is predicted faster (1182 s vs
+/// 1377 s) and simulates closer to the reference (action error 8.1e-4 vs 1.3e-3); docs/compiler.md.
+impl Default for ReluMethod {
+    fn default() -> Self {
+        Self::CompG
+    }
+}
+
 impl ReluMethod {
     pub fn parse(s: &str) -> Option<Self> {
         match s {
