@@ -717,6 +717,16 @@ fn conv_hft_on_a_fixture_simulates_within_the_packed_error() {
         opts.conv = conv;
         fhec_compiler::compile(fx.graph.clone(), opts, frames.clone(), None, false).unwrap()
     };
+    // Auto (bootstrapping declared) takes, per layer, the lowering its note predicts cheaper.
+    let auto = compile_with(fhec_compiler::ConvStrategy::Auto);
+    for c in &auto.report.convolutions {
+        println!("auto {}: {} ({})", c.node, c.lowering, c.note);
+        assert!(
+            c.note
+                .ends_with(&format!("predicted cheaper: {}", c.lowering)),
+            "{c:?}"
+        );
+    }
     let hft = compile_with(fhec_compiler::ConvStrategy::Hft);
     let packed = compile_with(fhec_compiler::ConvStrategy::Packed);
     assert!(hft.report.convolutions.iter().all(|c| c.lowering == "hft"));

@@ -19,7 +19,7 @@ use crate::lower::hft::lower_conv_hft;
 use crate::lower::layout::{ChannelPlace, GridLayout};
 use crate::pass::Pass;
 use crate::state::{CompileState, ConvChoice, ConvStrategy};
-use fhec_ir::Op;
+use fhec_ir::{Op, ValueId};
 
 #[derive(Debug)]
 pub struct SelectConv;
@@ -202,12 +202,6 @@ impl Pass for SelectConv {
             let params = &state.options.params;
             let packed = packed_cost(&g, weight, params, level, bias, &node.name);
             let hft = hft_cost(&g, weight, params, level, bias, &node.name);
-            let chosen = match state.options.conv {
-                ConvStrategy::Hft => ConvStrategy::Hft,
-                ConvStrategy::Packed => ConvStrategy::Packed,
-                // The lower pass does not emit HFT yet (the layout helper wires it): auto keeps packed.
-                ConvStrategy::Auto => ConvStrategy::Packed,
-            };
             // The levels a lowering consumes are paid later by bootstraps: each output ciphertext
             // needs depth / output_level of one.
             let per_level = state
@@ -236,14 +230,37 @@ impl Pass for SelectConv {
                 }
                 Err(e) => format!("{what} does not fit: {e}"),
             };
-            let effective = |r: &Result<(LoweringCost, usize), CompileError>| {
+            // A packed conv feeding only a ReLU takes the ReLU's 1/M into its weights; after HFT the
+            // ReLU spends a level on it.
+            let users = state.graph.users(ValueId::of(id));
+            let feeds_relu =
+                matches!(users.as_slice(), [(u, _)] if matches!(state.graph.op(*u)?, Op::Relu));
+            let effective = |r: &Result<(LoweringCost, usize), CompileError>, extra: u32| {
                 r.as_ref().ok().map(|(c, outs)| {
-                    c.seconds + per_level.map_or(0.0, |p| p * f64::from(c.depth) * *outs as f64)
+                    c.seconds
+                        + per_level.map_or(0.0, |p| p * f64::from(c.depth + extra) * *outs as f64)
                 })
             };
-            let cheaper = match (effective(&hft), effective(&packed)) {
-                (Some(h), Some(p)) if h < p => "hft",
-                (Some(_), None) => "hft",
+            let cheaper = match (
+                effective(&hft, u32::from(feeds_relu)),
+                effective(&packed, 0),
+            ) {
+                (Some(h), Some(p)) if h < p => ConvStrategy::Hft,
+                (Some(_), None) => ConvStrategy::Hft,
+                _ => ConvStrategy::Packed,
+            };
+            let chosen = match state.options.conv {
+                ConvStrategy::Hft => ConvStrategy::Hft,
+                ConvStrategy::Packed => ConvStrategy::Packed,
+                // With bootstrapping declared the levels have a price and the cheaper one is taken;
+                // without it HFT's depth (8-12 levels per layer against packed's 1) could exhaust the
+                // chain, so auto takes HFT only where packed does not fit.
+                ConvStrategy::Auto if per_level.is_some() => cheaper,
+                ConvStrategy::Auto if packed.is_err() && hft.is_ok() => ConvStrategy::Hft,
+                ConvStrategy::Auto => ConvStrategy::Packed,
+            };
+            let cheaper = match cheaper {
+                ConvStrategy::Hft => "hft",
                 _ => "packed",
             };
             let note = format!(
