@@ -757,3 +757,58 @@ fn conv_hft_on_a_fixture_simulates_within_the_packed_error() {
     // Both within the bound the compiler predicts for them.
     assert!(e_hft <= 2.0 * hft.report.predicted_output_max_abs_error + 1e-12);
 }
+
+#[test]
+fn hft_conv_runs_encrypted() {
+    // A 2x6x6 -> 3x6x6 (3x3, pad 1) convolution by HFT through the pipeline and the CKKS executor at
+    // TEST_INSECURE_N12_L8: real rotations, the conjugation key and complex plaintexts.
+    use fhec_runtime::ckks::Parameters;
+    use fhec_runtime::exec::{
+        encrypt_inputs, generate_keys, ExecOptions, PlanDecryptor, PlanExecutor,
+    };
+    let g = geom(2, 6, 6, 3, 3, 1, [1; 4]);
+    let w = Tensor::new(vec![3, 2, 3, 3], pseudo_random(21, 54)).unwrap();
+    let bias = pseudo_random(22, 3);
+    let mut graph = fhec_ir::Graph::new();
+    let xv = graph.add_input("x", vec![1, 2, 6, 6]);
+    let conv = fhec_ir::Op::Conv {
+        weight: w.clone(),
+        bias: bias.clone(),
+        strides: [1, 1],
+        pads: [1; 4],
+        dilations: [1, 1],
+    };
+    let yv = graph.add_node("conv", conv, &[xv]).unwrap();
+    graph.add_output("y", yv).unwrap();
+    let mut opts = fhec_compiler::testutil::options("TEST_INSECURE_N12_L8", 8).unwrap();
+    opts.conv = fhec_compiler::ConvStrategy::Hft;
+    let cal = fhec_compiler::testutil::frames(&[1, 2, 6, 6], 4, 5, 1.0).unwrap();
+    let out = fhec_compiler::compile(graph, opts, cal, None, false).unwrap();
+    let plan = &out.plan;
+    assert!(plan.needs_conjugation);
+    let params = Parameters::new(
+        &plan.params,
+        fhec_ir::ckks_params::AllowInsecure::YesForTestsOnly,
+    )
+    .unwrap();
+    let keys = generate_keys(plan, &params, None).unwrap();
+    let decryptor = PlanDecryptor::new(&params, keys.secret).unwrap();
+    let executor = PlanExecutor::new(plan, &params, keys.eval).unwrap();
+    let x = pseudo_random(23, 72);
+    let cts = encrypt_inputs(plan, &params, &keys.public, std::slice::from_ref(&x)).unwrap();
+    let run = executor.run(cts, &ExecOptions::default()).unwrap();
+    let got = decryptor
+        .decrypt_tensor(&plan.outputs[0], &run.outputs[0])
+        .unwrap();
+    let want = conv_direct(&g, &w, &bias, &x);
+    let err = got
+        .iter()
+        .zip(&want)
+        .fold(0.0f64, |m, (a, b)| m.max((a - b).abs()));
+    println!("hft conv encrypted at N=2^12: max error {err:.3e}");
+    // Encryption noise only: scale 2^40 at N = 2^12 leaves about 2^-25 per op; the DFTs sum a few
+    // hundred terms of magnitude up to ~10 through 6 levels of products and ~80 key switches (measured
+    // 5e-8, about 2^-24). 2^-18 (3.8e-6) leaves room for other keys and still catches a wrong
+    // rotation, twiddle or conjugation (errors of order 1).
+    assert!(err < 2f64.powi(-18), "decrypted vs direct: {err:e}");
+}
