@@ -67,8 +67,9 @@ pub struct CompileArgs {
     /// Target precision of the approximations, in bits.
     #[arg(long, default_value_t = 10)]
     pub precision: u32,
-    /// ReLU approximation: minimax (composite minimax sign) or compg.
-    #[arg(long, default_value = "minimax")]
+    /// ReLU approximation: compg (Cheon et al.'s composite comparison, the paper's method) or minimax
+    /// (composite minimax sign: shallower, more bootstraps on the bundled models; docs/compiler.md).
+    #[arg(long, default_value = "compg")]
     pub relu: String,
     /// CKKS parameter preset.
     #[arg(long, default_value = "N16_L30")]
