@@ -283,6 +283,9 @@ struct RunReport {
     max_alignment_rel: f64,
 }
 
+/// The ReLU approximation of `fhec compile`'s default (`--relu`), which `infer MODEL.onnx` uses too.
+pub const DEFAULT_RELU: &str = "compg";
+
 /// The bootstrapping preset `infer MODEL.onnx` falls back to when the model is deeper than
 /// [`DEFAULT_PRESET`]'s levels (128-bit secure, see docs/bootstrapping.md).
 pub const BOOTSTRAP_PRESET: &str = "BOOT_N16_L10";
@@ -370,12 +373,12 @@ fn compile_model(
             bootstrap,
             precision_bits: 10,
             conv: ConvStrategy::Auto,
-            relu: ReluMethod::Minimax,
+            relu: ReluMethod::parse(DEFAULT_RELU).unwrap_or_default(),
             range_margin: 1.25,
             model_name: model_name.clone(),
             // The same options text as `fhec compile` with its defaults (and --bootstrap-preset for the
             // fallback), so both give the same fingerprint.
-            fingerprint: fingerprint(bytes, &format!("{preset} auto 10 minimax None 1.25")),
+            fingerprint: fingerprint(bytes, &format!("{preset} auto 10 {DEFAULT_RELU} None 1.25")),
             source_model: source_model.clone(),
         };
         match compile(graph.clone(), options, calibration.clone(), None, false) {
