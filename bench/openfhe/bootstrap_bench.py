@@ -8,7 +8,8 @@ otherwise HEStd_NotSet with a note on stderr (at N=2^16 and 10 levels left it do
 
 The input is N/2 uniform reals in [-1, 1] encrypted with one level left. Reported: median time
 of --reps EvalBootstrap calls after one warm-up call; mean precision in bits, -log2 of the mean
-absolute error over all slots of all calls; peak RSS of the process (ru_maxrss) in bytes;
+absolute error over all slots of all calls; the median call's process CPU time (openfhe_cpu_ms);
+peak RSS of the process (ru_maxrss) in bytes;
 levels left for computation after bootstrapping.
 
 Run with bench/.venv-openfhe/bin/python (see bench/README.md for the --json contract):
@@ -103,6 +104,9 @@ def main():
 
     row = {"op": "bootstrap", "log_n": args.log_n, "levels": levels_left, "threads": args.threads,
            "openfhe_ms": round(statistics.median(times), 1),
+           # Process CPU time of the median call: on a loaded machine, close to the unloaded
+           # single-thread wall time (fhec's rows carry the same figure as ours_cpu_ms).
+           "openfhe_cpu_ms": round(statistics.median(cpu_times), 1),
            "precision_bits": round(-math.log2(float(np.mean(errors))), 2),
            "peak_rss_bytes": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024}
     if args.json:
@@ -112,8 +116,6 @@ def main():
           f"depth {depth}, {args.threads} thread(s), median of {args.reps}")
     for key, value in row.items():
         print(f"  {key:<15} {value}")
-    # Process CPU time: on a loaded machine, close to the unloaded single-thread wall time.
-    print(f"  {'cpu_ms':<15} {statistics.median(cpu_times):.1f}")
 
 
 if __name__ == "__main__":

@@ -13,6 +13,7 @@ use fhec_ir::ckks_params::AllowInsecure;
 use fhec_runtime::bench::{ckks_ours, merge_openfhe, BenchConfig, BenchRow};
 use fhec_runtime::bootstrap::bench::{bootstrap_ours, BootstrapRow};
 use fhec_runtime::bootstrap::params::BOOT_N16;
+use fhec_runtime::bootstrap::BootstrapPreset;
 
 use crate::error::CliError;
 
@@ -152,7 +153,27 @@ fn run_bootstrap(args: BootstrapArgs) -> Result<(), CliError> {
         AllowInsecure::No
     };
     let openfhe = openfhe_python(common)?;
-    let ours = bootstrap_ours(
+    // OpenFHE first, in its own process: its ~14 GB are returned when it exits, whereas our allocator
+    // may keep the freed key memory mapped, and both at once came within 2 GB of this machine's RAM.
+    let theirs: Vec<BootstrapRow> = match openfhe {
+        Some((python, dir)) => {
+            let log_n = BootstrapPreset::named(&args.preset)
+                .map_err(runtime_err)?
+                .literal
+                .log_n
+                .to_string();
+            // `--reps 0` (one timed run of ours, no warm-up) still needs one timed OpenFHE call.
+            let reps = common.reps.unwrap_or(3).max(1).to_string();
+            eprintln!("timing OpenFHE EvalBootstrap at log N {log_n} ...");
+            run_openfhe_script(
+                &python,
+                &dir.join("openfhe/bootstrap_bench.py"),
+                &["--log-n", &log_n, "--reps", &reps],
+            )?
+        }
+        None => Vec::new(),
+    };
+    let mut rows = bootstrap_ours(
         &args.preset,
         &common.threads,
         common.reps.unwrap_or(3),
@@ -160,28 +181,18 @@ fn run_bootstrap(args: BootstrapArgs) -> Result<(), CliError> {
         !common.json,
     )
     .map_err(runtime_err)?;
-    let mut rows = ours;
-    if let Some((python, dir)) = openfhe {
-        let log_n = rows.first().map_or(16, |r| r.log_n).to_string();
-        // `--reps 0` (one timed run of ours, no warm-up) still needs one timed OpenFHE call.
-        let reps = common.reps.unwrap_or(3).max(1).to_string();
-        eprintln!("timing OpenFHE EvalBootstrap at log N {log_n} ...");
-        let theirs: Vec<BootstrapRow> = run_openfhe_script(
-            &python,
-            &dir.join("openfhe/bootstrap_bench.py"),
-            &["--log-n", &log_n, "--reps", &reps],
-        )?;
-        // Every one of our rows is compared with OpenFHE on one thread, as the issue asks.
-        let single = theirs.iter().min_by_key(|r| r.threads).cloned();
+    // Every one of our rows is compared with OpenFHE on one thread, as the issue asks.
+    if let Some(single) = theirs.iter().min_by_key(|r| r.threads) {
         for r in &mut rows {
-            r.openfhe_ms = single.as_ref().and_then(|s| s.openfhe_ms);
+            r.openfhe_ms = single.openfhe_ms;
+            r.openfhe_cpu_ms = single.openfhe_cpu_ms;
             r.ratio = match (r.ours_ms, r.openfhe_ms) {
                 (Some(a), Some(b)) if b > 0.0 => Some((a / b * 1e4).round() / 1e4),
                 _ => None,
             };
         }
-        rows.extend(theirs);
     }
+    rows.extend(theirs);
     if common.json {
         print_json(&rows)
     } else {

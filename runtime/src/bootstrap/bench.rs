@@ -33,6 +33,9 @@ pub struct BootstrapRow {
     pub ours_cpu_ms: Option<f64>,
     #[serde(default)]
     pub openfhe_ms: Option<f64>,
+    /// OpenFHE's process CPU time of its median call (from its script; copied into our rows).
+    #[serde(default)]
+    pub openfhe_cpu_ms: Option<f64>,
     #[serde(default)]
     pub ratio: Option<f64>,
     // Defaults so that rows from other tools (OpenFHE's script) that lack a field still parse.
@@ -206,6 +209,7 @@ pub fn bootstrap_ours(
             ours_ms: median.map(|m| m.0),
             ours_cpu_ms: median.map(|m| m.1).filter(|c| c.is_finite()),
             openfhe_ms: None,
+            openfhe_cpu_ms: None,
             ratio: None,
             precision_bits: bits.iter().sum::<f64>() / bits.len().max(1) as f64,
             peak_rss_bytes: peak_rss_bytes(),
