@@ -24,7 +24,11 @@
 //! 4. the inverse 2-D DFT, decimation in time (bit-reversed in, natural order out), with the 0/1
 //!    mask of the valid (strided) output slots folded into its last level;
 //! 5. the real part `z + conj(z)` (one conjugation; the 1/2, like the DFT's 1/(lx*ly), is folded
-//!    into the spectra) and the bias on the valid slots.
+//!    into the spectra) and the bias on the valid slots;
+//! 6. stride by rotation: with stride s the valid outputs fill one of s_y * s_x interleaved lanes of
+//!    each block, so up to s_y * s_x output ciphertexts are rotated onto distinct lanes and added
+//!    into one (no level: every other slot is zero), which divides the ciphertexts that the next
+//!    layers process.
 //!
 //! Cyclic correlation over the grid equals the convolution at every valid output as long as the
 //! grid holds the padded image (`ly >= H + pad_top + pad_bottom`, `lx >= W + pad_left + pad_right`):
@@ -742,17 +746,43 @@ pub fn lower_conv_hft(
         }
         out_cts.push(z);
     }
+    // 6. Stride by rotation: a strided output leaves sy * sx interleaved lattices ("lanes") of each
+    //    block free, and every output ciphertext is zero off its valid slots, so groups of output
+    //    ciphertexts merge into one by rotating each onto its own lane and adding (no level).
+    let mut lanes = Vec::new();
+    for dy in 0..g.stride[0] {
+        for dx in 0..g.stride[1] {
+            if (oh.saturating_sub(1)) * g.stride[0] + dy < grid.ly
+                && (ow.saturating_sub(1)) * g.stride[1] + dx < grid.lx
+            {
+                lanes.push(grid.pos(dy, dx));
+            }
+        }
+    }
+    let n_lanes = lanes.len().max(1);
+    let mut merged = Vec::with_capacity(out_cts.len().div_ceil(n_lanes));
+    for group in out_cts.chunks(n_lanes) {
+        let shifted: Vec<CtId> = group
+            .iter()
+            .zip(&lanes)
+            .map(|(&ct, &lane)| b.rotate(ct, -(lane as i64), None))
+            .collect();
+        merged.extend(b.sum(shifted));
+    }
     let layout = GridLayout {
-        cts: out_cts,
+        cts: merged,
         channels: g.out_c,
         height: oh,
         width: ow,
         row_step: g.stride[0] * grid.row_step,
         col_step: g.stride[1] * grid.col_step,
         places: (0..g.out_c)
-            .map(|o| ChannelPlace {
-                ct: o / per,
-                base: (o % per) * block,
+            .map(|o| {
+                let j = o / per;
+                ChannelPlace {
+                    ct: j / n_lanes,
+                    base: (o % per) * block + lanes.get(j % n_lanes).copied().unwrap_or(0),
+                }
             })
             .collect(),
         replica_period: slots,
