@@ -181,10 +181,6 @@ pub fn conv_diagonals(
 /// Emits a convolution in the gapped, multiplexed layout (see [`GridLayout::conv_output`]): a sum of
 /// rotations of the input ciphertexts times the diagonals, BSGS over the rotations, and the bias at the
 /// valid slots. Weights and bias are multiplied by `scale`.
-#[expect(
-    clippy::too_many_arguments,
-    reason = "the convolution's geometry, weights and layouts are all needed"
-)]
 pub fn lower_conv_gapped(
     b: &mut CircuitBuilder,
     x: &GridLayout,

@@ -66,7 +66,7 @@ impl GridLayout {
                 self.channels
             ));
         }
-        if self.replica_period == 0 || slots % self.replica_period != 0 {
+        if self.replica_period == 0 || !slots.is_multiple_of(self.replica_period) {
             return Err(format!(
                 "replica period {} does not divide {slots} slots",
                 self.replica_period

@@ -270,8 +270,9 @@ pub fn emit_diagonal_sum(
         }
         baby.insert((i, s), b.rotate(x, s as i64, group));
     }
-    let mut by_giant: BTreeMap<(usize, usize), Vec<(usize, usize, Vec<ConstRun>)>> =
-        BTreeMap::new();
+    // (output ct, giant step) -> (input ct, rotation, diagonal) of its members.
+    type Member = (usize, usize, Vec<ConstRun>);
+    let mut by_giant: BTreeMap<(usize, usize), Vec<Member>> = BTreeMap::new();
     for ((j, i, d), runs) in diags {
         by_giant.entry((j, d / bs)).or_default().push((i, d, runs));
     }

@@ -215,7 +215,7 @@ impl ConstData {
                 let mut acc = 0.0;
                 for r in runs {
                     let d = (s + len - r.start % len) % len;
-                    if d % r.step == 0 && d / r.step < r.count {
+                    if r.step > 0 && d.is_multiple_of(r.step) && d / r.step < r.count {
                         acc += r.value(d / r.step);
                     }
                 }
