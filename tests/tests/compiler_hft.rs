@@ -717,15 +717,12 @@ fn conv_hft_on_a_fixture_simulates_within_the_packed_error() {
         opts.conv = conv;
         fhec_compiler::compile(fx.graph.clone(), opts, frames.clone(), None, false).unwrap()
     };
-    // Auto (bootstrapping declared) takes, per layer, the lowering its note predicts cheaper.
+    // Auto takes packed where it fits; the note still names the lowering predicted cheaper.
     let auto = compile_with(fhec_compiler::ConvStrategy::Auto);
     for c in &auto.report.convolutions {
         println!("auto {}: {} ({})", c.node, c.lowering, c.note);
-        assert!(
-            c.note
-                .ends_with(&format!("predicted cheaper: {}", c.lowering)),
-            "{c:?}"
-        );
+        assert_eq!(c.lowering, "packed", "{c:?}");
+        assert!(c.note.contains("predicted cheaper: "), "{c:?}");
     }
     let hft = compile_with(fhec_compiler::ConvStrategy::Hft);
     let packed = compile_with(fhec_compiler::ConvStrategy::Packed);

@@ -252,10 +252,11 @@ impl Pass for SelectConv {
             let chosen = match state.options.conv {
                 ConvStrategy::Hft => ConvStrategy::Hft,
                 ConvStrategy::Packed => ConvStrategy::Packed,
-                // With bootstrapping declared the levels have a price and the cheaper one is taken;
-                // without it HFT's depth (8-12 levels per layer against packed's 1) could exhaust the
-                // chain, so auto takes HFT only where packed does not fit.
-                ConvStrategy::Auto if per_level.is_some() => cheaper,
+                // Auto takes HFT only where packed does not fit. The prediction prices each layer
+                // alone: it misses what HFT's layout (one channel per grid block) costs the layers
+                // after it (on the small navigation model, HFT where "predicted cheaper" took the
+                // plan from ~350 to ~1800 rotations), and HFT's depth (8-12 levels against 1) can
+                // exhaust a chain without bootstrapping.
                 ConvStrategy::Auto if packed.is_err() && hft.is_ok() => ConvStrategy::Hft,
                 ConvStrategy::Auto => ConvStrategy::Packed,
             };
