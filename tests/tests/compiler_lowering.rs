@@ -353,3 +353,100 @@ fn hft_choice_is_lowered_by_the_pipeline() {
         assert!((a - b).abs() < 1e-9, "{a} vs {b}");
     }
 }
+
+/// The gapped layout through real CKKS (N = 2^12, 2048 slots): the first convolution's 3072 outputs
+/// span two ciphertexts, its diagonals are runs constants that the executor encodes through
+/// `ConstData::at`, and a Dense reads the gapped result. Decrypted outputs match the simulator.
+#[test]
+fn gapped_multi_ciphertext_plan_runs_encrypted() {
+    use fhec_ir::ckks_params::AllowInsecure;
+    use fhec_runtime::ckks::Parameters;
+    use fhec_runtime::exec::{
+        encrypt_inputs, generate_keys, ExecOptions, PlanDecryptor, PlanExecutor,
+    };
+
+    let mut g = Graph::new();
+    let x = g.add_input("x", vec![1, 3, 16, 16]);
+    let c1 = g
+        .add_node(
+            "conv1",
+            Op::Conv {
+                weight: Tensor::new(vec![12, 3, 3, 3], pseudo_random(11, 324)).unwrap(),
+                bias: pseudo_random(12, 12),
+                strides: [1, 1],
+                pads: [1; 4],
+                dilations: [1, 1],
+            },
+            &[x],
+        )
+        .unwrap();
+    let c2 = g
+        .add_node(
+            "conv2",
+            Op::Conv {
+                weight: Tensor::new(vec![4, 12, 2, 2], pseudo_random(13, 192)).unwrap(),
+                bias: pseudo_random(14, 4),
+                strides: [2, 2],
+                pads: [0; 4],
+                dilations: [1, 1],
+            },
+            &[c1],
+        )
+        .unwrap();
+    let f = g
+        .add_node(
+            "flat",
+            Op::Reshape {
+                shape: vec![1, 256],
+            },
+            &[c2],
+        )
+        .unwrap();
+    let y = g
+        .add_node(
+            "fc",
+            Op::Dense {
+                weight: Tensor::new(vec![3, 256], pseudo_random(15, 768)).unwrap(),
+                bias: pseudo_random(16, 3),
+            },
+            &[f],
+        )
+        .unwrap();
+    g.add_output("y", y).unwrap();
+    let out = compile(
+        g,
+        options("TEST_INSECURE_N12_L8", 8).unwrap(),
+        frames(&[1, 3, 16, 16], 2, 5, 1.0).unwrap(),
+        None,
+        false,
+    )
+    .unwrap();
+    let plan = &out.plan;
+    assert!(plan
+        .constants
+        .iter()
+        .any(|c| c.label.starts_with("conv1.d1.")));
+    let params = Parameters::new(&plan.params, AllowInsecure::YesForTestsOnly).unwrap();
+    let keys = generate_keys(plan, &params, None).unwrap();
+    let decryptor = PlanDecryptor::new(&params, keys.secret).unwrap();
+    let executor = PlanExecutor::new(plan, &params, keys.eval).unwrap();
+    let xv = pseudo_random(17, 768);
+    let cts = encrypt_inputs(plan, &params, &keys.public, std::slice::from_ref(&xv)).unwrap();
+    let run = executor.run(cts, &ExecOptions::default()).unwrap();
+    let got = decryptor
+        .decrypt_tensor(&plan.outputs[0], &run.outputs[0])
+        .unwrap();
+    let sim = simulate(plan, std::slice::from_ref(&xv))
+        .unwrap()
+        .outputs
+        .remove(0);
+    let magnitude = sim.iter().fold(1.0f64, |m, v| m.max(v.abs()));
+    for (a, b) in got.iter().zip(&sim) {
+        // Three levels of products at scale 2^40 and N = 2^12 leave about 2^-25 relative noise;
+        // 2^-14 of the output magnitude is a loose bound that a wrong diagonal (O(1) off) still fails.
+        assert!(
+            (a - b).abs() < magnitude * 2f64.powi(-14),
+            "{a} vs {b} (magnitude {magnitude})"
+        );
+    }
+}
