@@ -1,6 +1,7 @@
 //! The compile report: depth, levels, bootstraps, keys, operation counts, predicted error per block
 //! and predicted time and memory.
 
+use rayon::prelude::*;
 use serde::Serialize;
 
 use fhec_ir::plan::{simulate, Plan};
@@ -96,30 +97,43 @@ pub fn predict_errors(
             .into_iter()
             .find(|id| g.node(*id).map(|n| n.name == name).unwrap_or(false))
     };
-    let mut blocks = vec![(0.0f64, 0.0f64); plan.blocks.len()];
-    let mut out_err = 0.0f64;
-    let mut count = 0usize;
-    for frame in frames {
-        let trace = interpret_trace(g, frame)?;
-        let inputs: Vec<Vec<f64>> = frame.iter().map(|t| t.data.clone()).collect();
-        let sim = simulate(plan, &inputs)?;
-        for (k, (m, (_, got))) in plan.blocks.iter().zip(&sim.blocks).enumerate() {
-            if let Some(t) = by_name(&m.ir_node).and_then(|id| trace.get(ValueId::of(id))) {
-                let errs: Vec<f64> = t.data.iter().zip(got).map(|(a, b)| (a - b).abs()).collect();
-                let max = errs.iter().copied().fold(0.0, f64::max);
-                let mean = errs.iter().sum::<f64>() / errs.len().max(1) as f64;
-                blocks[k].0 = blocks[k].0.max(max);
-                blocks[k].1 += mean;
-            }
-        }
-        for (o, got) in g.outputs().iter().zip(&sim.outputs) {
-            if let Some(t) = trace.get(o.value) {
-                for (a, b) in t.data.iter().zip(got) {
-                    out_err = out_err.max((a - b).abs());
+    // Per frame: (per-block (max, mean) error, output max error); frames run in parallel.
+    let per_frame = frames
+        .par_iter()
+        .map(|frame| -> Result<(Vec<(f64, f64)>, f64), CompileError> {
+            let trace = interpret_trace(g, frame)?;
+            let inputs: Vec<Vec<f64>> = frame.iter().map(|t| t.data.clone()).collect();
+            let sim = simulate(plan, &inputs)?;
+            let mut blocks = vec![(0.0f64, 0.0f64); plan.blocks.len()];
+            for (k, (m, (_, got))) in plan.blocks.iter().zip(&sim.blocks).enumerate() {
+                if let Some(t) = by_name(&m.ir_node).and_then(|id| trace.get(ValueId::of(id))) {
+                    let errs: Vec<f64> =
+                        t.data.iter().zip(got).map(|(a, b)| (a - b).abs()).collect();
+                    let max = errs.iter().copied().fold(0.0, f64::max);
+                    let mean = errs.iter().sum::<f64>() / errs.len().max(1) as f64;
+                    blocks[k] = (max, mean);
                 }
             }
+            let mut out_err = 0.0f64;
+            for (o, got) in g.outputs().iter().zip(&sim.outputs) {
+                if let Some(t) = trace.get(o.value) {
+                    for (a, b) in t.data.iter().zip(got) {
+                        out_err = out_err.max((a - b).abs());
+                    }
+                }
+            }
+            Ok((blocks, out_err))
+        })
+        .collect::<Result<Vec<_>, CompileError>>()?;
+    let count = per_frame.len();
+    let mut blocks = vec![(0.0f64, 0.0f64); plan.blocks.len()];
+    let mut out_err = 0.0f64;
+    for (frame_blocks, frame_err) in per_frame {
+        for (b, f) in blocks.iter_mut().zip(frame_blocks) {
+            b.0 = b.0.max(f.0);
+            b.1 += f.1;
         }
-        count += 1;
+        out_err = out_err.max(frame_err);
     }
     for b in &mut blocks {
         b.1 /= count.max(1) as f64;

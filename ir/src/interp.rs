@@ -185,33 +185,46 @@ fn conv2d(
     let (n, c, h, w) = (x.shape[0], x.shape[1], x.shape[2], x.shape[3]);
     let (o, kh, kw) = (weight.shape[0], weight.shape[2], weight.shape[3]);
     let (oh, ow) = (out_shape[2], out_shape[3]);
+    // Tap-major order: for each (output channel, input channel, tap) the valid output range is
+    // computed once, so the inner loop over output columns has no padding branches (calibration
+    // and the compile report run this over many frames of the full model).
     let mut out = vec![0.0; n * o * oh * ow];
+    // Output positions p (along one axis) whose input index p*stride + k*dilation - pad is in [0, len).
+    let valid = |k: usize, stride: usize, dilation: usize, pad: usize, len: usize, outs: usize| {
+        let offset = (k * dilation) as isize - pad as isize;
+        let first = if offset >= 0 {
+            0
+        } else {
+            ((-offset) as usize).div_ceil(stride)
+        };
+        let last = if len as isize - offset <= 0 {
+            0
+        } else {
+            (((len as isize - offset - 1) as usize) / stride + 1).min(outs)
+        };
+        (first.min(last), last, offset)
+    };
     for b in 0..n {
         for oc in 0..o {
-            for y in 0..oh {
-                for xo in 0..ow {
-                    let mut acc = bias[oc];
-                    for ic in 0..c {
-                        for ky in 0..kh {
-                            // Position in the unpadded input; out of range means a zero pad.
-                            let iy =
-                                (y * strides[0] + ky * dilations[0]) as isize - pads[0] as isize;
-                            if iy < 0 || iy >= h as isize {
-                                continue;
-                            }
-                            for kx in 0..kw {
-                                let ix = (xo * strides[1] + kx * dilations[1]) as isize
-                                    - pads[1] as isize;
-                                if ix < 0 || ix >= w as isize {
-                                    continue;
-                                }
-                                let xv = x.data[((b * c + ic) * h + iy as usize) * w + ix as usize];
-                                let wv = weight.data[((oc * c + ic) * kh + ky) * kw + kx];
-                                acc += xv * wv;
+            let plane = &mut out[(b * o + oc) * oh * ow..(b * o + oc + 1) * oh * ow];
+            plane.fill(bias[oc]);
+            for ic in 0..c {
+                let image = &x.data[(b * c + ic) * h * w..(b * c + ic + 1) * h * w];
+                for ky in 0..kh {
+                    let (y0, y1, dy) = valid(ky, strides[0], dilations[0], pads[0], h, oh);
+                    for kx in 0..kw {
+                        let (x0, x1, dx) = valid(kx, strides[1], dilations[1], pads[1], w, ow);
+                        let wv = weight.data[((oc * c + ic) * kh + ky) * kw + kx];
+                        for y in y0..y1 {
+                            let iy = (y * strides[0]) as isize + dy;
+                            let row = &image[iy as usize * w..(iy as usize + 1) * w];
+                            let out_row = &mut plane[y * ow..(y + 1) * ow];
+                            for xo in x0..x1 {
+                                let ix = ((xo * strides[1]) as isize + dx) as usize;
+                                out_row[xo] += wv * row[ix];
                             }
                         }
                     }
-                    out[((b * o + oc) * oh + y) * ow + xo] = acc;
                 }
             }
         }
