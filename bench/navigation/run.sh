@@ -3,9 +3,11 @@
 #
 #   bench/navigation/run.sh [--model MODEL.onnx] [--frames N] [--schedule parallel|sequential]
 #                           [--input FRAMES.npy] [--calibration CAL.npy] [--preset NAME] [--out FILE.json]
+#                           [--precision BITS]
 #
 # Defaults: models/full/navigation.onnx, 1 frame (the first of the model's test.npy), parallel
-# schedule, preset BOOT_N16_L10, output bench/navigation/result-<model variant>-<frames>f.json.
+# schedule, preset BOOT_N16_L10, approximations at 12 bits (the full model needs 12 for an action
+# error under 2e-3; at 10 bits it simulates at 2.1e-3, docs/compiler.md), output bench/navigation/result-<model variant>-<frames>f.json.
 # --preset TEST_INSECURE_BOOT_N11 (with --allow-insecure passed on) only checks the script quickly.
 # 1. `fhec compile MODEL --bootstrap-preset BOOT_N16_L10` (N = 2^16, 128-bit secure, bootstrapping;
 #    calibration.npy next to the model), timed;
@@ -24,6 +26,7 @@ OUT=""
 INPUT=""
 CALIBRATION=()
 PRESET=BOOT_N16_L10
+PRECISION=12
 INSECURE=()
 while [ $# -gt 0 ]; do
   case "$1" in
@@ -34,6 +37,7 @@ while [ $# -gt 0 ]; do
     --input) INPUT="$2"; shift 2 ;;
     --calibration) CALIBRATION=(--calibration "$2"); shift 2 ;;
     --preset) PRESET="$2"; shift 2 ;;
+    --precision) PRECISION="$2"; shift 2 ;;
     *) echo "unknown argument $1" >&2; exit 2 ;;
   esac
 done
@@ -49,7 +53,7 @@ cargo build --release -q -j 2 -p fhec-cli --bin fhec --manifest-path "$ROOT/Carg
 
 PLAN="$WORK/navigation.fhecplan"
 start=$(date +%s.%N)
-if ! "$FHEC" compile "$MODEL" --bootstrap-preset "$PRESET" "${CALIBRATION[@]}" "${INSECURE[@]}" \
+if ! "$FHEC" compile "$MODEL" --bootstrap-preset "$PRESET" --precision "$PRECISION" "${CALIBRATION[@]}" "${INSECURE[@]}" \
     -o "$PLAN" > "$WORK/compile.txt" 2>&1; then
   echo "compile failed:" >&2
   tail -n 5 "$WORK/compile.txt" >&2

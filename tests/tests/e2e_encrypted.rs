@@ -2,7 +2,7 @@
 //! ciphertexts by the runtime's plan executor, decrypted and compared with the f64 reference interpreter
 //! and the cleartext plan simulator; then the same through the built `fhec` binary with the keys split
 //! between a client and a server directory. Uses the TEST_INSECURE_N12_L8 parameters for speed (the
-//! secure run is the benchmark's, bench/navigation.sh). Release mode only: key generation and the run
+//! secure run is the benchmark's, bench/navigation/run.sh). Release mode only: key generation and the run
 //! take seconds there and minutes in debug.
 #![cfg(not(debug_assertions))]
 #![allow(clippy::unwrap_used, clippy::panic, reason = "tests fail by panicking")]
