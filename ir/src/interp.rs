@@ -219,9 +219,9 @@ fn conv2d(
                             let iy = (y * strides[0]) as isize + dy;
                             let row = &image[iy as usize * w..(iy as usize + 1) * w];
                             let out_row = &mut plane[y * ow..(y + 1) * ow];
-                            for xo in x0..x1 {
+                            for (xo, acc) in (x0..x1).zip(&mut out_row[x0..x1]) {
                                 let ix = ((xo * strides[1]) as isize + dx) as usize;
-                                out_row[xo] += wv * row[ix];
+                                *acc += wv * row[ix];
                             }
                         }
                     }
