@@ -191,22 +191,7 @@ pub fn lower_matvec(
             b.mul_plain(x.ct, c)
         }
     };
-    if d_out < d_in {
-        let mut step = d_in / 2;
-        while step >= d_out {
-            let r = b.rotate(y, step as i64, None);
-            y = b.add(y, r);
-            step /= 2;
-        }
-    }
-    if let Some(bias) = bias {
-        if bias.iter().any(|v| *v != 0.0) {
-            let mut v = vec![0.0; d_out];
-            v[..bias.len().min(d_out)].copy_from_slice(&bias[..bias.len().min(d_out)]);
-            let c = b.constant(format!("{label}.bias"), ConstData::Real(v));
-            y = b.add_plain(y, c);
-        }
-    }
+    y = fold_and_add_bias(b, y, d_in, d_out, bias, label);
     Ok(Packed {
         ct: y,
         period: d_out,
@@ -403,6 +388,24 @@ pub fn lower_dense_layout(
             what: format!("matvec {label}"),
             message: "no output".into(),
         })?;
+    y = fold_and_add_bias(b, y, period, d_out, bias, label);
+    Ok(Packed {
+        ct: y,
+        period: d_out,
+        numel: rows,
+    })
+}
+
+/// Folds a diagonal sum whose products repeat every `period` slots down to period `d_out` by
+/// rotate-and-add (nothing to fold when `d_out >= period`), then adds the bias on the first `d_out` slots.
+fn fold_and_add_bias(
+    b: &mut CircuitBuilder,
+    mut y: CtId,
+    period: usize,
+    d_out: usize,
+    bias: Option<&[f64]>,
+    label: &str,
+) -> CtId {
     let mut step = period / 2;
     while step >= d_out {
         let r = b.rotate(y, step as i64, None);
@@ -417,9 +420,5 @@ pub fn lower_dense_layout(
             y = b.add_plain(y, c);
         }
     }
-    Ok(Packed {
-        ct: y,
-        period: d_out,
-        numel: rows,
-    })
+    y
 }
