@@ -10,7 +10,7 @@
 
 use std::collections::BTreeMap;
 
-use fhec_ir::plan::{BlockMarker, CtId, CtOp, Plan, PLAN_FORMAT_VERSION};
+use fhec_ir::plan::{BlockMarker, CtId, CtOp, Plan};
 use fhec_ir::{BinaryKind, NodeId, Op, Tensor, ValueId};
 
 use crate::error::CompileError;
@@ -23,6 +23,7 @@ use crate::lower::hft::lower_conv_hft;
 use crate::lower::layout::GridLayout;
 use crate::lower::linear::{lower_dense_layout, lower_matvec, SparseMatrix};
 use crate::pass::Pass;
+use crate::passes::select_conv::scratch_plan;
 use crate::state::{CompileState, ConvStrategy, Range};
 
 #[derive(Debug)]
@@ -176,22 +177,11 @@ impl Pass for Lower {
             relu: o.relu,
         };
         let plan = Plan {
-            format_version: PLAN_FORMAT_VERSION,
             model_name: o.model_name.clone(),
             model_fingerprint: o.fingerprint.clone(),
             source_model: o.source_model.clone(),
-            params: o.params.clone(),
             bootstrap: o.bootstrap.clone(),
-            slots,
-            inputs: Vec::new(),
-            outputs: Vec::new(),
-            constants: Vec::new(),
-            instrs: Vec::new(),
-            rotations: Vec::new(),
-            needs_conjugation: false,
-            blocks: Vec::new(),
-            domains: Vec::new(),
-            nodes: Vec::new(),
+            ..scratch_plan(&o.params)
         };
         let mut b = CircuitBuilder::new(plan);
         let g = &state.graph;

@@ -55,14 +55,18 @@ pub fn packed_cost(
         .collect();
     let input = layout.with_cts(cts);
     let out = lower_conv_gapped(&mut b, &input, g, weight, bias, 1.0, name)?;
+    Ok((scratch_cost(b, params, level), out.cts.len()))
+}
+
+/// The predicted cost of what was emitted into a scratch builder, from `level`.
+fn scratch_cost(b: CircuitBuilder, params: &CkksParamsLiteral, level: u32) -> LoweringCost {
     let plan = b.finish();
-    let cost = lowering_cost(
+    lowering_cost(
         &plan.instrs,
         &plan.constants,
         &CostTable::new(params),
         level,
-    );
-    Ok((cost, out.cts.len()))
+    )
 }
 
 /// An empty plan for the given parameters: what a lowering is emitted into to count its cost.
@@ -148,14 +152,7 @@ pub fn hft_cost(
             what: "one input channel".into(),
         })?;
     let out = lower_conv_hft(&mut b, &input, g, weight, bias, name)?;
-    let plan = b.finish();
-    let cost = lowering_cost(
-        &plan.instrs,
-        &plan.constants,
-        &CostTable::new(params),
-        level,
-    );
-    Ok((cost, out.cts.len()))
+    Ok((scratch_cost(b, params, level), out.cts.len()))
 }
 
 impl Pass for SelectConv {
