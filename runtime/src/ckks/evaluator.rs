@@ -552,6 +552,12 @@ impl Evaluator {
 
     // ---- rotations ----
 
+    /// The key and NTT-domain permutation held for Galois element `g`, for circuits (bootstrapping's
+    /// double-hoisted linear transforms) that run their own key switching.
+    pub(crate) fn galois_key(&self, g: u64) -> Option<(&SwitchingKey, &[u32])> {
+        Some((self.keys.galois.get(&g)?, self.perms.get(&g)?.as_slice()))
+    }
+
     fn galois(
         &self,
         op: &'static str,
