@@ -55,6 +55,18 @@ pub enum RuntimeError {
     },
     #[error("{op}: no Galois key for {what}; generate evaluation keys with this rotation")]
     MissingGaloisKey { op: &'static str, what: String },
+    /// A level-truncated switching key cannot switch a ciphertext above its own level.
+    #[error(
+        "{op}: the key for {what} was made for levels <= {key_level}, but the ciphertext is at level \
+         {ct_level}; regenerate the keys for this plan (`fhec keygen`, a key max level >= {ct_level}) \
+         or drop the ciphertext to level {key_level} first"
+    )]
+    KeyLevelTooLow {
+        op: &'static str,
+        what: String,
+        key_level: usize,
+        ct_level: usize,
+    },
     #[error("{op}: ciphertext has {degree} + 1 polynomials; relinearise it first")]
     Degree { op: &'static str, degree: usize },
     #[error("encode: {got} values do not fit {slots} slots")]

@@ -99,15 +99,11 @@ pub fn check_key_level(
     what: impl FnOnce() -> String,
 ) -> Result<(), RuntimeError> {
     if level > key.max_level() {
-        return Err(RuntimeError::MissingGaloisKey {
+        return Err(RuntimeError::KeyLevelTooLow {
             op,
-            what: format!(
-                "{} at level {level} (the key was made for levels <= {}; make it with a max level >= \
-                 {level}, or drop the ciphertext to level {} first)",
-                what(),
-                key.max_level(),
-                key.max_level()
-            ),
+            what: what(),
+            key_level: key.max_level(),
+            ct_level: level,
         });
     }
     Ok(())

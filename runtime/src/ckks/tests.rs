@@ -480,21 +480,23 @@ fn level_truncated_keys_switch_at_every_level_up_to_theirs() {
         let ct = k.eval.drop_level(&top, level).unwrap();
         let err = k.eval.rotate(&ct, 1).unwrap_err();
         assert!(
-            matches!(&err, RuntimeError::MissingGaloisKey { what, .. }
-                if what.contains(&format!("levels <= {max}"))),
+            matches!(&err, RuntimeError::KeyLevelTooLow { what, key_level, ct_level, .. }
+                if what == "rotation by 1" && *key_level == max && *ct_level == level)
+                && err.to_string().contains(&format!("levels <= {max}"))
+                && err.to_string().contains("regenerate the keys"),
             "{err}"
         );
         assert!(matches!(
             k.eval.mul_relin_rescale(&ct, &ct),
-            Err(RuntimeError::MissingGaloisKey { .. })
+            Err(RuntimeError::KeyLevelTooLow { .. })
         ));
         assert!(matches!(
             k.eval.mul(&ct, &ct),
-            Err(RuntimeError::MissingGaloisKey { .. })
+            Err(RuntimeError::KeyLevelTooLow { .. })
         ));
         assert!(matches!(
             k.eval.conjugate(&ct),
-            Err(RuntimeError::MissingGaloisKey { .. })
+            Err(RuntimeError::KeyLevelTooLow { .. })
         ));
     }
 }
