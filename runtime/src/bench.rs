@@ -196,13 +196,37 @@ pub fn merge_openfhe(ours: &[BenchRow], openfhe: &[BenchRow]) -> Vec<BenchRow> {
 /// product, ModDown (both halves), rescale of one ciphertext; then the scalar key inner product (paired
 /// with the IFMA one), and mul_relin_rescale's tensor product and fused ModDown+rescale (both halves).
 pub fn key_switch_profile(preset: &str, reps: usize) -> Result<Vec<(String, f64)>, RuntimeError> {
+    key_switch_profile_threads(preset, reps, 1)
+}
+
+/// `key_switch_profile` in a rayon pool of `threads` threads: with more than one thread the phases are
+/// timed by the wall clock (the calling thread's CPU time would miss the other threads' work), so run it
+/// on an idle machine. The last rows are whole operations: `rotate` and `mul_relin_rescale`.
+pub fn key_switch_profile_threads(
+    preset: &str,
+    reps: usize,
+    threads: usize,
+) -> Result<Vec<(String, f64)>, RuntimeError> {
     use crate::ckks::keyswitch::{key_inner_product, mod_down};
     use crate::ring::automorphism::{galois_element_for_rotation, ntt_permutation};
     use crate::ring::{Form, RnsPoly};
     use cpu_time::ThreadTime;
-    let ms = |t: Option<ThreadTime>| {
-        t.and_then(|t| t.try_elapsed().ok())
-            .map_or(f64::NAN, |d| d.as_secs_f64() * 1e3)
+    enum Stamp {
+        Cpu(Option<ThreadTime>),
+        Wall(Instant),
+    }
+    let stamp = || {
+        if threads > 1 {
+            Stamp::Wall(Instant::now())
+        } else {
+            Stamp::Cpu(ThreadTime::try_now().ok())
+        }
+    };
+    let ms = |t: Stamp| match t {
+        Stamp::Cpu(t) => t
+            .and_then(|t| t.try_elapsed().ok())
+            .map_or(f64::NAN, |d| d.as_secs_f64() * 1e3),
+        Stamp::Wall(t) => t.elapsed().as_secs_f64() * 1e3,
     };
     let params = Parameters::preset(preset, AllowInsecure::No)?;
     let mut kg = KeyGenerator::new(&params)?;
@@ -219,9 +243,9 @@ pub fn key_switch_profile(preset: &str, reps: usize) -> Result<Vec<(String, f64)
         params.default_scale(),
     )?;
     let ct = encryptor.encrypt(&pt)?;
-    let eval = Evaluator::new(&params, kg.evaluation_keys(&[], false))?;
+    let eval = Evaluator::new(&params, kg.evaluation_keys(&[1], false))?;
     let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(1)
+        .num_threads(threads)
         .build()
         .map_err(|_| RuntimeError::Internal {
             what: "could not build the rayon pool",
@@ -242,12 +266,14 @@ pub fn key_switch_profile(preset: &str, reps: usize) -> Result<Vec<(String, f64)
             "inner_product_scalar",
             "tensor",
             "moddown_rescale",
+            "rotate",
+            "mul_relin_rescale",
         ]
         .iter()
         .map(|s| (s.to_string(), Vec::new()))
         .collect();
         for _ in 0..reps.max(1) {
-            let t = ThreadTime::try_now().ok();
+            let t = stamp();
             let mut coeff = c1.clone();
             ring.to_coeff(&mut coeff);
             phases[0].1.push(ms(t));
@@ -258,7 +284,7 @@ pub fn key_switch_profile(preset: &str, reps: usize) -> Result<Vec<(String, f64)
                 let lo = d * alpha;
                 let hi = ((d + 1) * alpha).min(q_len);
                 let mut ext = RnsPoly::zero(n, q_len, params.p().len(), Form::Ntt);
-                let t = ThreadTime::try_now().ok();
+                let t = stamp();
                 let outs: Vec<&mut [u64]> = ext
                     .data_mut()
                     .chunks_mut(n)
@@ -270,7 +296,7 @@ pub fn key_switch_profile(preset: &str, reps: usize) -> Result<Vec<(String, f64)
                     .modup(level, d)
                     .convert(n, &coeff.data()[lo * n..hi * n], outs);
                 t_conv += ms(t);
-                let t = ThreadTime::try_now().ok();
+                let t = stamp();
                 for (i, limb) in ext.data_mut().chunks_mut(n).enumerate() {
                     if i < lo || i >= hi {
                         ring.plan(q_len, i).forward(limb);
@@ -282,18 +308,18 @@ pub fn key_switch_profile(preset: &str, reps: usize) -> Result<Vec<(String, f64)
             phases[1].1.push(t_conv);
             phases[2].1.push(t_ntt);
             let dec = crate::ckks::keyswitch::Decomposition { level, digits };
-            let t = ThreadTime::try_now().ok();
+            let t = stamp();
             let (a0, a1) = key_inner_product(&params, &dec, &key, Some(&perm));
             phases[3].1.push(ms(t));
-            let t = ThreadTime::try_now().ok();
+            let t = stamp();
             let _ = (mod_down(&params, a0), mod_down(&params, a1));
             phases[4].1.push(ms(t));
             let mut c = c1.clone();
-            let t = ThreadTime::try_now().ok();
+            let t = stamp();
             crate::ckks::evaluator::rescale_poly(&params, &mut c);
             phases[5].1.push(ms(t));
             // The scalar inner product in the same repetition, for a paired comparison.
-            let t = ThreadTime::try_now().ok();
+            let t = stamp();
             let _ = crate::ckks::keyswitch::key_inner_product_with(
                 &params,
                 &dec,
@@ -303,16 +329,22 @@ pub fn key_switch_profile(preset: &str, reps: usize) -> Result<Vec<(String, f64)
             );
             phases[6].1.push(ms(t));
             // mul_relin_rescale's own phases: the tensor product, and ModDown fused with the rescale.
-            let t = ThreadTime::try_now().ok();
+            let t = stamp();
             let _ = eval.mul_no_relin(&ct, &ct)?;
             phases[7].1.push(ms(t));
             let (a0, a1) = key_inner_product(&params, &dec, &key, None);
-            let t = ThreadTime::try_now().ok();
+            let t = stamp();
             let _ = (
                 crate::ckks::keyswitch::mod_down_rescale(&params, a0),
                 crate::ckks::keyswitch::mod_down_rescale(&params, a1),
             );
             phases[8].1.push(ms(t));
+            let t = stamp();
+            drop(eval.rotate(&ct, 1)?);
+            phases[9].1.push(ms(t));
+            let t = stamp();
+            drop(eval.mul_relin_rescale(&ct, &ct)?);
+            phases[10].1.push(ms(t));
         }
         Ok(phases
             .into_iter()

@@ -3,7 +3,8 @@
 //! Run: `cargo run --release -p fhec-runtime --bin ckks_bench -- [--presets N14_L5,N15_L14,N16_L30]
 //!       [--threads 1,2] [--reps 5] [--ops rotate,mul_relin_rescale] [--openfhe FILE.json]`
 //! With `--openfhe`, the rows of bench/openfhe/ckks_bench.py --json in FILE are merged in with ratios.
-//! `--profile [PRESET]` prints the per-phase times of one rotation's key switch; `--conversions [PRESET]`
+//! `--profile [PRESET [THREADS]]` prints the per-phase times of one rotation's key switch (wall time with
+//! more than one thread); `--conversions [PRESET]`
 //! the paired scalar/IFMA basis-conversion times.
 
 use fhec_runtime::bench::{ckks_ours, merge_openfhe, BenchConfig, BenchRow};
@@ -22,8 +23,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mut args = std::env::args().skip(1);
     if std::env::args().nth(1).as_deref() == Some("--profile") {
         let preset = std::env::args().nth(2).unwrap_or_else(|| "N16_L30".into());
-        for (phase, ms) in fhec_runtime::bench::key_switch_profile(&preset, 5)? {
-            println!("{phase:<14} {ms:>9.2} ms (thread CPU time)");
+        let threads: usize = std::env::args().nth(3).map_or(Ok(1), |t| t.parse())?;
+        let clock = if threads > 1 { "wall" } else { "thread CPU" };
+        for (phase, ms) in fhec_runtime::bench::key_switch_profile_threads(&preset, 5, threads)? {
+            println!("{phase:<20} {ms:>9.2} ms ({clock} time, {threads} threads)");
         }
         return Ok(());
     }

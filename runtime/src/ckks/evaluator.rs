@@ -29,7 +29,7 @@ use crate::error::RuntimeError;
 use crate::ring::automorphism::{
     galois_element_for_conjugation, galois_element_for_rotation, ntt_permutation,
 };
-use crate::ring::{Form, RnsPoly};
+use crate::ring::{limbs, Form, RnsPoly};
 
 /// Relative tolerance for "equal scales": scales are products and quotients of primes and powers of two
 /// in f64, so equal scales agree to about 1e-15; anything beyond 1e-9 is a real mismatch.
@@ -727,9 +727,8 @@ pub(crate) fn rescale_poly(params: &Parameters, p: &mut RnsPoly) {
             // x - [x]_{q_l} (centred) is divisible by q_l and (x - [x]_{q_l}) / q_l = round(x / q_l).
             let mut t: Vec<u64> = last.iter().map(|&v| m.reduce_i64(ql.center(v))).collect();
             plan.forward(&mut t);
-            let w = inv[i];
-            for (x, &y) in limb.iter_mut().zip(&t) {
-                *x = m.mul_shoup(m.sub(*x, y), w.w, w.shoup);
-            }
+            // limb = (limb - t) / q_l: the kernel works in place over its second operand.
+            limbs::sub_mul_const(m, limb, &mut t, inv[i]);
+            limb.copy_from_slice(&t);
         });
 }

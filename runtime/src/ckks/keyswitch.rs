@@ -8,7 +8,7 @@ use rayon::prelude::*;
 use crate::ckks::keys::SwitchingKey;
 use crate::ckks::params::Parameters;
 use crate::error::RuntimeError;
-use crate::ring::{scratch, Form, RnsPoly};
+use crate::ring::{limbs, scratch, Form, RnsPoly, ShoupConst};
 
 /// Coefficients per block of the key inner product (two u128 accumulators of this size stay in L1).
 const IP_BLOCK: usize = 512;
@@ -275,11 +275,7 @@ pub fn mod_down(params: &Parameters, mut x: RnsPoly) -> RnsPoly {
         .for_each(|(i, (ci, xi))| {
             let plan = ring.plan(q_len, i);
             plan.forward(ci);
-            let m = plan.modulus();
-            let w = p_inv[i];
-            for (c, &a) in ci.iter_mut().zip(xi) {
-                *c = m.mul_shoup(m.sub(a, *c), w.w, w.shoup);
-            }
+            limbs::sub_mul_const(plan.modulus(), xi, ci, p_inv[i]);
         });
     conv.set_form(Form::Ntt);
     scratch::give(x.into_data());
@@ -329,11 +325,7 @@ pub fn mod_down_rescale(params: &Parameters, mut x: RnsPoly) -> Option<RnsPoly> 
         .for_each(|(i, (ci, xi))| {
             let plan = ring.plan(level, i);
             plan.forward(ci);
-            let m = plan.modulus();
-            let w = inv[i];
-            for (c, &a) in ci.iter_mut().zip(xi) {
-                *c = m.mul_shoup(m.sub(a, *c), w.w, w.shoup);
-            }
+            limbs::sub_mul_const(plan.modulus(), xi, ci, inv[i]);
         });
     out.set_form(Form::Ntt);
     scratch::give(x.into_data());
@@ -352,10 +344,7 @@ pub fn lift_by_p(params: &Parameters, x: &mut RnsPoly, y: &RnsPoly) {
         .enumerate()
         .for_each(|(i, (xi, yi))| {
             let m = ring.modulus(q_len, i);
-            let w = m.shoup(p_mod_q[i]);
-            for (a, &b) in xi.iter_mut().zip(yi) {
-                *a = m.add(*a, m.mul_shoup(b, p_mod_q[i], w));
-            }
+            limbs::mul_add_const(m, xi, yi, ShoupConst::new(m, p_mod_q[i]));
         });
 }
 

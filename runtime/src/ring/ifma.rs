@@ -320,3 +320,50 @@ pub unsafe fn tensor_limb(
         _mm512_storeu_epi64(o2.as_mut_ptr().add(c) as *mut i64, r2);
     }
 }
+
+/// o[c] = (a[c] - o[c]) * w mod p, in place over `o` (ModDown's and the rescale's last step: the
+/// difference with the converted part, times the inverse of the dropped modulus). a, o < p < 2^51;
+/// `ws = shoup52(w, p)`. Equal to the scalar `mul_shoup(sub(a, o), w)` (both fully reduced).
+///
+/// # Safety
+/// As `scale_block`; `a.len() == o.len()`, a multiple of 8; every residue below p.
+#[target_feature(enable = "avx512f,avx512dq,avx512ifma")]
+pub unsafe fn sub_mul_const_limb(a: &[u64], o: &mut [u64], w: u64, ws: u64, p: u64) {
+    assert!(a.len() == o.len() && o.len().is_multiple_of(8) && p < 1 << 51 && w < p);
+    let (wv, wsv, pv) = (
+        _mm512_set1_epi64(w as i64),
+        _mm512_set1_epi64(ws as i64),
+        _mm512_set1_epi64(p as i64),
+    );
+    for c in (0..o.len()).step_by(8) {
+        let av = _mm512_loadu_epi64(a.as_ptr().add(c) as *const i64);
+        let ov = _mm512_loadu_epi64(o.as_ptr().add(c) as *const i64);
+        // a - o + p in [1, 2p) < 2^52.
+        let d = _mm512_sub_epi64(_mm512_add_epi64(av, pv), ov);
+        let r = sub_if_ge(mul_shoup52_lazy(d, wv, wsv, pv), pv);
+        _mm512_storeu_epi64(o.as_mut_ptr().add(c) as *mut i64, r);
+    }
+}
+
+/// x[c] = (x[c] + y[c] * w) mod p, in place (x + P y on a q limb). x, y < p < 2^51; `ws = shoup52(w, p)`.
+///
+/// # Safety
+/// As `scale_block`; `x.len() == y.len()`, a multiple of 8; every residue below p.
+#[target_feature(enable = "avx512f,avx512dq,avx512ifma")]
+pub unsafe fn mul_add_const_limb(x: &mut [u64], y: &[u64], w: u64, ws: u64, p: u64) {
+    assert!(x.len() == y.len() && x.len().is_multiple_of(8) && p < 1 << 51 && w < p);
+    let (wv, wsv, pv) = (
+        _mm512_set1_epi64(w as i64),
+        _mm512_set1_epi64(ws as i64),
+        _mm512_set1_epi64(p as i64),
+    );
+    let p2 = _mm512_set1_epi64((2 * p) as i64);
+    for c in (0..x.len()).step_by(8) {
+        let xv = _mm512_loadu_epi64(x.as_ptr().add(c) as *const i64);
+        let yv = _mm512_loadu_epi64(y.as_ptr().add(c) as *const i64);
+        // [0, 2p) + [0, p) = [0, 3p).
+        let r = _mm512_add_epi64(mul_shoup52_lazy(yv, wv, wsv, pv), xv);
+        let r = sub_if_ge(sub_if_ge(r, p2), pv);
+        _mm512_storeu_epi64(x.as_mut_ptr().add(c) as *mut i64, r);
+    }
+}

@@ -8,6 +8,7 @@ pub mod basis;
 pub mod harvey;
 #[cfg(target_arch = "x86_64")]
 pub mod ifma;
+pub mod limbs;
 pub mod modulus;
 pub mod ntt;
 pub mod poly;

@@ -6,6 +6,7 @@ use rayon::prelude::*;
 use crate::error::RuntimeError;
 use crate::ring::modulus::Modulus;
 use crate::ring::ntt::NttPlan;
+use crate::ring::scratch;
 
 /// Whether a polynomial holds coefficients or NTT evaluations.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -16,13 +17,47 @@ pub enum Form {
 
 /// A polynomial in RNS form: limbs for q_0..q_{q_len-1}, then for p_0..p_{p_len-1}, each of N words, stored
 /// limb after limb in one buffer.
-#[derive(Clone, Debug, PartialEq, Eq)]
+///
+/// Large buffers come from and go back to `ring::scratch` (clone and drop): at N = 2^16 every dropped
+/// ciphertext otherwise returned 16-20 MB to the allocator, and the next key switch paid fresh pages
+/// (page faults and kernel zeroing, ~15% of a rotation's time in a profile).
+#[derive(Debug, PartialEq, Eq)]
 pub struct RnsPoly {
     n: usize,
     q_len: usize,
     p_len: usize,
     form: Form,
     data: Vec<u64>,
+}
+
+/// Buffers of at least this many words are pooled (smaller ones are cheap for the allocator).
+const POOLED_WORDS: usize = 1 << 16;
+
+impl Clone for RnsPoly {
+    fn clone(&self) -> Self {
+        let data = if self.data.len() >= POOLED_WORDS {
+            let mut data = scratch::take(self.data.len());
+            data.copy_from_slice(&self.data);
+            data
+        } else {
+            self.data.clone()
+        };
+        Self {
+            n: self.n,
+            q_len: self.q_len,
+            p_len: self.p_len,
+            form: self.form,
+            data,
+        }
+    }
+}
+
+impl Drop for RnsPoly {
+    fn drop(&mut self) {
+        if self.data.capacity() >= POOLED_WORDS {
+            scratch::give(std::mem::take(&mut self.data));
+        }
+    }
 }
 
 impl RnsPoly {
@@ -76,8 +111,8 @@ impl RnsPoly {
         self.form = form;
     }
     /// The buffer, limb after limb (e.g. to hand it back to `ring::scratch`).
-    pub fn into_data(self) -> Vec<u64> {
-        self.data
+    pub fn into_data(mut self) -> Vec<u64> {
+        std::mem::take(&mut self.data)
     }
     pub fn data(&self) -> &[u64] {
         &self.data
