@@ -29,13 +29,6 @@ impl Drop for Decomposition {
     }
 }
 
-/// A copy of `c` in a pooled buffer.
-fn pooled_copy(c: &RnsPoly) -> RnsPoly {
-    let mut data = scratch::take(c.data().len());
-    data.copy_from_slice(c.data());
-    pooled(c.n(), c.q_len(), c.p_len(), c.form(), data)
-}
-
 /// An RnsPoly over a pooled buffer of the right size (contents unspecified: the caller overwrites all).
 fn pooled(n: usize, q_len: usize, p_len: usize, form: Form, data: Vec<u64>) -> RnsPoly {
     debug_assert_eq!(data.len(), n * (q_len + p_len));
@@ -49,6 +42,10 @@ fn pooled_uninit(n: usize, q_len: usize, p_len: usize, form: Form) -> RnsPoly {
 }
 
 /// ModUp: splits `c` (NTT form over q_0..q_l) into its digits and extends each to Q_l P.
+///
+/// Every pass is a parallel loop over limbs, each limb copied and transformed while it is in cache: the
+/// coefficient form of `c` (copy + INTT per limb), then per digit its own limbs (copied in NTT form) and
+/// the converted ones (NTT in place).
 pub fn decompose(params: &Parameters, c: &RnsPoly) -> Decomposition {
     let ring = params.ring();
     let n = params.n();
@@ -56,16 +53,22 @@ pub fn decompose(params: &Parameters, c: &RnsPoly) -> Decomposition {
     let level = q_len - 1;
     let p_len = params.p().len();
     let alpha = params.alpha();
-    let mut coeff = pooled_copy(c);
-    ring.to_coeff(&mut coeff);
+    let mut coeff = pooled_uninit(n, q_len, 0, Form::Coeff);
+    coeff
+        .data_mut()
+        .par_chunks_mut(n)
+        .zip(c.data().par_chunks(n))
+        .enumerate()
+        .for_each(|(i, (out, limb))| {
+            out.copy_from_slice(limb);
+            ring.plan(q_len, i).inverse(out);
+        });
     let digits = (0..params.digits_at(level))
         .map(|d| {
             let lo = d * alpha;
             let hi = ((d + 1) * alpha).min(q_len);
             // Every limb is written below: the digit's own ones copied, the others converted.
             let mut ext = pooled_uninit(n, q_len, p_len, Form::Ntt);
-            // The digit's own limbs are the input's limbs, already in NTT form.
-            ext.data_mut()[lo * n..hi * n].copy_from_slice(&c.data()[lo * n..hi * n]);
             let outs: Vec<&mut [u64]> = ext
                 .data_mut()
                 .chunks_mut(n)
@@ -79,9 +82,13 @@ pub fn decompose(params: &Parameters, c: &RnsPoly) -> Decomposition {
             ext.data_mut()
                 .par_chunks_mut(n)
                 .enumerate()
-                .filter(|(i, _)| *i < lo || *i >= hi)
                 .for_each(|(i, limb)| {
-                    ring.plan(q_len, i).forward(limb);
+                    if (lo..hi).contains(&i) {
+                        // The digit's own limbs are the input's limbs, already in NTT form.
+                        limb.copy_from_slice(c.limb(i));
+                    } else {
+                        ring.plan(q_len, i).forward(limb);
+                    }
                 });
             ext
         })
