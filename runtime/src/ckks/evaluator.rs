@@ -577,19 +577,48 @@ impl Evaluator {
         key: &SwitchingKey,
         perm: &[u32],
     ) -> Ciphertext {
+        let (d0, d1) = switch_key(&self.params, dec, key, Some(perm));
+        self.galois_result(a, d0, d1, perm)
+    }
+
+    /// One automorphism of `a` without hoisting: c_1 is permuted first (q_len limbs) and then decomposed,
+    /// so that the inner product reads the digits in order. (`apply_galois` permutes inside the inner
+    /// product instead, 3 x 41 gathered limbs at 2^16 against 31 here: the gathers were the costliest
+    /// part of the inner product.)
+    fn apply_galois_single(&self, a: &Ciphertext, key: &SwitchingKey, perm: &[u32]) -> Ciphertext {
+        let n = self.params.n();
+        let q_len = a.level + 1;
+        // Written in full below.
+        let mut c1 = RnsPoly::from_limbs(
+            n,
+            q_len,
+            0,
+            Form::Ntt,
+            crate::ring::scratch::take(n * q_len),
+        )
+        .unwrap_or_else(|_| self.params.ring().zero(q_len, 0, Form::Ntt));
+        c1.data_mut()
+            .par_chunks_mut(n)
+            .zip(a.polys[1].data().par_chunks(n))
+            .for_each(|(out, src)| limbs::permute(src, perm, out));
+        let dec = decompose(&self.params, &c1);
+        drop(c1);
+        let (d0, d1) = switch_key(&self.params, &dec, key, None);
+        self.galois_result(a, d0, d1, perm)
+    }
+
+    /// (d_0 + automorphism of c_0, d_1): the image of `a` after its c_1 was key-switched into (d_0, d_1).
+    fn galois_result(&self, a: &Ciphertext, d0: RnsPoly, d1: RnsPoly, perm: &[u32]) -> Ciphertext {
         let ring = self.params.ring();
         let n = self.params.n();
-        let (d0, d1) = switch_key(&self.params, dec, key, Some(perm));
         let mut c0 = d0;
         let src = &a.polys[0];
         c0.data_mut()
             .par_chunks_mut(n)
+            .zip(src.data().par_chunks(n))
             .enumerate()
-            .for_each(|(i, out)| {
-                let m = ring.modulus(a.level + 1, i);
-                for (o, &p) in out.iter_mut().zip(perm) {
-                    *o = m.add(*o, src.limb(i)[p as usize]);
-                }
+            .for_each(|(i, (out, s))| {
+                limbs::permute_add(ring.modulus(a.level + 1, i), s, perm, out)
             });
         Ciphertext {
             polys: vec![c0, d1],
@@ -631,6 +660,9 @@ impl Evaluator {
                 ))
             })
             .collect::<Result<Vec<_>, RuntimeError>>()?;
+        if let [(_, Some((key, perm)))] = keys.as_slice() {
+            return Ok(vec![self.apply_galois_single(a, key, perm)]);
+        }
         let dec = decompose(&self.params, &a.polys[1]);
         Ok(keys
             .into_iter()
@@ -648,8 +680,7 @@ impl Evaluator {
         let g = galois_element_for_conjugation(self.params.n());
         let (key, perm) = self.galois("conjugate", g, || "conjugation".into())?;
         check_key_level("conjugate", key, a.level, || "conjugation".into())?;
-        let dec = decompose(&self.params, &a.polys[1]);
-        Ok(self.apply_galois(a, &dec, key, perm))
+        Ok(self.apply_galois_single(a, key, perm))
     }
 
     /// Sum over `count` consecutive slots (a power of two): afterwards slot j holds sum_{t < count} a_{j+t}.

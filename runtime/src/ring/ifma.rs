@@ -367,3 +367,43 @@ pub unsafe fn mul_add_const_limb(x: &mut [u64], y: &[u64], w: u64, ws: u64, p: u
         _mm512_storeu_epi64(x.as_mut_ptr().add(c) as *mut i64, r);
     }
 }
+
+/// out[c] = src[perm[c]] (an automorphism in NTT form), by 8-lane gathers.
+///
+/// # Safety
+/// As `scale_block`; `perm.len() == out.len()`, a multiple of 8, every index below `src.len()`.
+#[target_feature(enable = "avx512f,avx512dq,avx512ifma")]
+pub unsafe fn permute_limb(src: &[u64], perm: &[u32], out: &mut [u64]) {
+    assert!(
+        perm.len() == out.len()
+            && out.len().is_multiple_of(8)
+            && perm.iter().all(|&i| (i as usize) < src.len())
+    );
+    for c in (0..out.len()).step_by(8) {
+        let idx = _mm256_loadu_si256(perm.as_ptr().add(c) as *const __m256i);
+        let x = _mm512_i32gather_epi64::<8>(idx, src.as_ptr() as *const i64);
+        _mm512_storeu_epi64(out.as_mut_ptr().add(c) as *mut i64, x);
+    }
+}
+
+/// o[c] = (o[c] + src[perm[c]]) mod p: adds the automorphic image of `src` (NTT form).
+///
+/// # Safety
+/// As `permute_limb`; residues below p < 2^63.
+#[target_feature(enable = "avx512f,avx512dq,avx512ifma")]
+pub unsafe fn permute_add_limb(src: &[u64], perm: &[u32], o: &mut [u64], p: u64) {
+    assert!(
+        perm.len() == o.len()
+            && o.len().is_multiple_of(8)
+            && p < 1 << 63
+            && perm.iter().all(|&i| (i as usize) < src.len())
+    );
+    let pv = _mm512_set1_epi64(p as i64);
+    for c in (0..o.len()).step_by(8) {
+        let idx = _mm256_loadu_si256(perm.as_ptr().add(c) as *const __m256i);
+        let x = _mm512_i32gather_epi64::<8>(idx, src.as_ptr() as *const i64);
+        let ov = _mm512_loadu_epi64(o.as_ptr().add(c) as *const i64);
+        let r = sub_if_ge(_mm512_add_epi64(ov, x), pv);
+        _mm512_storeu_epi64(o.as_mut_ptr().add(c) as *mut i64, r);
+    }
+}

@@ -58,6 +58,50 @@ pub fn mul_add_const_with(m: &Modulus, x: &mut [u64], y: &[u64], w: ShoupConst, 
     }
 }
 
+/// out[c] = src[perm[c]]: an automorphism in NTT form (`automorphism::ntt_permutation`).
+pub fn permute(src: &[u64], perm: &[u32], out: &mut [u64]) {
+    permute_with(src, perm, out, true);
+}
+
+/// `permute`, on the scalar path unless `simd`.
+pub fn permute_with(src: &[u64], perm: &[u32], out: &mut [u64], simd: bool) {
+    debug_assert_eq!(perm.len(), out.len());
+    #[cfg(target_arch = "x86_64")]
+    if simd && out.len().is_multiple_of(8) && crate::ring::ifma::available() {
+        // SAFETY: the CPU has the features (checked above); the kernel asserts lengths and indices.
+        #[expect(unsafe_code, reason = "AVX-512 gather after the run-time CPU check")]
+        unsafe {
+            crate::ring::ifma::permute_limb(src, perm, out)
+        };
+        return;
+    }
+    let _ = simd;
+    crate::ring::automorphism::permute_ntt(src, perm, out);
+}
+
+/// o[c] = o[c] + src[perm[c]] mod m: adds the automorphic image of `src` (NTT form).
+pub fn permute_add(m: &Modulus, src: &[u64], perm: &[u32], o: &mut [u64]) {
+    permute_add_with(m, src, perm, o, true);
+}
+
+/// `permute_add`, on the scalar path unless `simd`.
+pub fn permute_add_with(m: &Modulus, src: &[u64], perm: &[u32], o: &mut [u64], simd: bool) {
+    debug_assert_eq!(perm.len(), o.len());
+    #[cfg(target_arch = "x86_64")]
+    if simd && o.len().is_multiple_of(8) && crate::ring::ifma::available() {
+        // SAFETY: as in `permute_with`; every modulus of the ring is below 2^62.
+        #[expect(unsafe_code, reason = "AVX-512 gather after the run-time CPU check")]
+        unsafe {
+            crate::ring::ifma::permute_add_limb(src, perm, o, m.value())
+        };
+        return;
+    }
+    let _ = simd;
+    for (x, &i) in o.iter_mut().zip(perm) {
+        *x = m.add(*x, src[i as usize]);
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -103,6 +147,20 @@ mod tests {
             for c in 0..len {
                 let want = ((a[c] as u128 + b[c] as u128 * w.w as u128) % p as u128) as u64;
                 prop_assert_eq!(x_scalar[c], want);
+            }
+            // A permutation of the indices (reversal composed with a rotation), as an automorphism is.
+            let perm: Vec<u32> = (0..len).map(|c| ((len - 1 - c + (w_raw as usize % len)) % len) as u32).collect();
+            let (mut p_simd, mut p_scalar) = (vec![0u64; len], vec![0u64; len]);
+            permute_with(&a, &perm, &mut p_simd, true);
+            permute_with(&a, &perm, &mut p_scalar, false);
+            prop_assert_eq!(&p_simd, &p_scalar);
+            let (mut s_simd, mut s_scalar) = (b.clone(), b.clone());
+            permute_add_with(&m, &a, &perm, &mut s_simd, true);
+            permute_add_with(&m, &a, &perm, &mut s_scalar, false);
+            prop_assert_eq!(&s_simd, &s_scalar);
+            for c in 0..len {
+                prop_assert_eq!(p_scalar[c], a[perm[c] as usize]);
+                prop_assert_eq!(s_scalar[c], ((a[perm[c] as usize] as u128 + b[c] as u128) % p as u128) as u64);
             }
         }
     }
