@@ -3,6 +3,7 @@
 //! Run: `cargo run --release -p fhec-runtime --bin bootstrap_bench -- [--preset BOOT_N16_L10]
 //!       [--threads 1,2] [--reps 3] [--plan] [--profile]`
 //! `--profile` runs one bootstrap on the first thread count and prints the per-operation profile.
+//! `--encode` times one diagonal's encoding at the top level by each path (thread CPU, median of 7).
 //! `--plan` prints the circuit (depth, rotations, diagonals, key size) without generating keys. Test-only
 //! presets (`TEST_INSECURE_*`) are accepted here because a benchmark never protects data.
 
@@ -18,11 +19,13 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mut reps = 3usize;
     let mut plan_only = false;
     let mut profile = false;
+    let mut encode = false;
     let mut args = std::env::args().skip(1);
     while let Some(flag) = args.next() {
         match flag.as_str() {
             "--plan" => plan_only = true,
             "--profile" => profile = true,
+            "--encode" => encode = true,
             "--preset" => preset = args.next().ok_or("--preset needs a value")?,
             "--threads" => {
                 threads = args
@@ -62,6 +65,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         println!("rotations: {rotations:?}");
         return Ok(());
     }
+    if encode {
+        return encode_costs(&preset, allow, threads.first().copied().unwrap_or(1));
+    }
     if profile {
         let t = threads.first().copied().unwrap_or(1);
         let (phases, entries, bits) = bootstrap_profile(&preset, t, allow, true)?;
@@ -90,5 +96,67 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     }
     let rows = bootstrap_ours(&preset, &threads, reps, allow, true)?;
     println!("{}", serde_json::to_string(&rows)?);
+    Ok(())
+}
+
+/// Thread-CPU milliseconds of `f`, median of 7 runs (one-thread pool: the work stays on this thread).
+fn median_cpu_ms(mut f: impl FnMut()) -> f64 {
+    let mut v: Vec<f64> = (0..7)
+        .map(|_| {
+            let t = cpu_time::ThreadTime::now();
+            f();
+            t.elapsed().as_secs_f64() * 1e3
+        })
+        .collect();
+    v.sort_by(f64::total_cmp);
+    v[3]
+}
+
+/// The cost of one full-packing diagonal at the top level: the old per-use encoding against the FFT
+/// done once and the per-use rounding, reduction and NTTs (over Q_l and over Q_l P).
+fn encode_costs(
+    preset: &str,
+    allow: AllowInsecure,
+    threads: usize,
+) -> Result<(), Box<dyn std::error::Error>> {
+    use fhec_runtime::ckks::Encoder;
+    use num_complex::Complex64;
+    let p = BootstrapPreset::named(preset)?;
+    let params = Parameters::new(&p.literal, allow)?;
+    let encoder = Encoder::new(&params);
+    let slots = params.max_slots();
+    let level = params.max_level();
+    let scale = 2f64.powi(60);
+    let values: Vec<Complex64> = (0..slots)
+        .map(|i| Complex64::from_polar(0.5, i as f64 * 0.37))
+        .collect();
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()?;
+    pool.install(|| -> Result<(), fhec_runtime::error::RuntimeError> {
+        let coeffs = encoder.slot_coefficients(&values, slots)?;
+        let old = median_cpu_ms(|| {
+            let _ = encoder.encode_complex(&values, slots, level, scale);
+        });
+        let fft = median_cpu_ms(|| {
+            let _ = encoder.slot_coefficients(&values, slots);
+        });
+        let q = median_cpu_ms(|| {
+            let _ = encoder.encode_slot_coefficients(&coeffs, level, scale, false);
+        });
+        let qp = median_cpu_ms(|| {
+            let _ = encoder.encode_slot_coefficients(&coeffs, level, scale, true);
+        });
+        println!(
+            "{preset}, {threads} thread(s), N = {}, {} slots, level {level} ({} limbs, P {}), thread CPU ms \
+             (median of 7): encode_complex {old:.1}; special IFFT {fft:.1}; from coefficients over Q_l {q:.1}, \
+             over Q_l P {qp:.1}",
+            params.n(),
+            slots,
+            level + 1,
+            params.p().len()
+        );
+        Ok(())
+    })?;
     Ok(())
 }

@@ -180,6 +180,18 @@ pub fn slots_to_coeffs(layout: SlotLayout, levels: usize, factor: f64) -> Vec<Li
     out
 }
 
+/// The map to put before SlotsToCoeffs when the message slots are real (full packing): it halves the
+/// constant coefficient (slot 0 in bit-reversed order). Real slots make the coefficients antisymmetric,
+/// c_{N-k} = -c_k, so w_i = c_i + i c_{i+N/2} = r_i - i r_{N/2-i} is fixed by its real parts r; the
+/// embedding of that w is r_0 + 2 Re(sum_{k>=1} r_k xi_j^k) = 2 Re(E(r')) with r' = r but r'_0 = r_0 / 2,
+/// so SlotsToCoeffs on r' followed by y + conj(y) gives the slots from EvalMod on the real half alone.
+pub fn halve_constant_coefficient(layout: SlotLayout) -> LinearTransform {
+    let m = layout.view();
+    let mut d = vec![Complex64::new(1.0, 0.0); m];
+    d[0] = Complex64::new(0.5, 0.0);
+    LinearTransform::from_full_diagonals(m, [(0, d)])
+}
+
 /// The canonical embedding by its definition, for tests and plain references: slot j of the n-slot
 /// encoding of coefficient vector w (w_i = coeff_{i gap} + i coeff_{i gap + N/2}) is
 /// sum_i w_i xi^{(5^j mod 4n) i}, xi = exp(2 pi i / 4n).

@@ -189,6 +189,9 @@ pub struct BsgsPlan {
     giant_step: usize,
     scheme: GiantSteps,
     groups: BTreeMap<i64, Vec<(usize, Vec<Complex64>)>>,
+    /// Whether `groups` holds the diagonals' subring coefficients (`Encoder::slot_coefficients`, done once
+    /// by `with_slot_coefficients`) instead of their slot values: each use then skips the FFT.
+    coefficients: bool,
 }
 
 impl BsgsPlan {
@@ -214,7 +217,48 @@ impl BsgsPlan {
             giant_step: g,
             scheme,
             groups,
+            coefficients: false,
         }
+    }
+
+    /// The plan with every diagonal replaced by its subring coefficients, so that `apply` encodes a
+    /// diagonal with one rounding and one NTT per limb and no FFT (same memory: n complex values each).
+    pub fn with_slot_coefficients(mut self, encoder: &Encoder) -> Result<Self, RuntimeError> {
+        if self.coefficients {
+            return Ok(self);
+        }
+        let slots = self.slots;
+        self.groups
+            .par_iter_mut()
+            .flat_map(|(_, group)| group.par_iter_mut())
+            .try_for_each(|(_, diag)| -> Result<(), RuntimeError> {
+                *diag = encoder.slot_coefficients(diag, slots)?;
+                Ok(())
+            })?;
+        self.coefficients = true;
+        Ok(self)
+    }
+
+    /// A diagonal (as stored in `groups`) encoded at `level` and `scale`.
+    fn encode_diagonal(
+        &self,
+        encoder: &Encoder,
+        diag: &[Complex64],
+        level: usize,
+        scale: f64,
+    ) -> Result<Plaintext, RuntimeError> {
+        let poly = if self.coefficients {
+            encoder.encode_slot_coefficients(diag, level, scale, false)?
+        } else {
+            let coeffs = encoder.slot_coefficients(diag, self.slots)?;
+            encoder.encode_slot_coefficients(&coeffs, level, scale, false)?
+        };
+        Ok(Plaintext {
+            poly,
+            level,
+            scale,
+            slots: self.slots,
+        })
     }
 
     pub fn giant_step(&self) -> usize {
@@ -370,7 +414,7 @@ impl BsgsPlan {
             let mut terms = Vec::with_capacity(group.len());
             for (i, diag) in group {
                 let pt = profile::timed("diagonal encoding", level, 1, || {
-                    encoder.encode_complex(diag, self.slots, level, pt_scale)
+                    self.encode_diagonal(encoder, diag, level, pt_scale)
                 })?;
                 let x = *baby_of.get(i).ok_or(RuntimeError::Internal {
                     what: "BSGS baby rotation missing from the hoisted set",

@@ -17,6 +17,8 @@ pub mod keys;
 pub mod lintrans;
 pub mod params;
 pub mod profile;
+#[cfg(test)]
+mod tests;
 
 use num_complex::Complex64;
 
@@ -71,17 +73,23 @@ impl BootstrapCircuit {
                 needed: depth,
             });
         }
+        // Diagonals are kept as subring coefficients: every use is then one NTT per limb, no FFT.
+        let encoder = Encoder::new(params);
+        let prepare = |t: &LinearTransform| t.bsgs_plan().with_slot_coefficients(&encoder);
         // CoeffsToSlots output: half the coefficient vector (the conjugate sum doubles it).
         let c2s = dft::coeffs_to_slots(layout, boot.c2s_levels, 0.5)
             .iter()
-            .map(LinearTransform::bsgs_plan)
-            .collect();
+            .map(prepare)
+            .collect::<Result<_, _>>()?;
         // SlotsToCoeffs input: sin(2 pi t / q_0) ≈ 2 pi Delta m / q_0, at the reference Delta.
         let factor = params.q()[0] as f64 / (2.0 * std::f64::consts::PI * params.default_scale());
-        let s2c = dft::slots_to_coeffs(layout, boot.s2c_levels, factor)
-            .iter()
-            .map(LinearTransform::bsgs_plan)
-            .collect();
+        let mut s2c_maps = dft::slots_to_coeffs(layout, boot.s2c_levels, factor);
+        if boot.real_slots && layout.is_full() {
+            if let Some(first) = s2c_maps.first_mut() {
+                *first = first.after(&dft::halve_constant_coefficient(layout));
+            }
+        }
+        let s2c = s2c_maps.iter().map(prepare).collect::<Result<_, _>>()?;
         Ok(Self {
             params: params.clone(),
             boot: boot.clone(),
@@ -194,7 +202,8 @@ impl Bootstrapper {
     }
 
     /// Refreshes `ct` (any level; its slot count must be the circuit's; values |m| <= 1 for the stated
-    /// precision) into a ciphertext at `output_level()` with the default scale.
+    /// precision) into a ciphertext at `output_level()` with the default scale. With `real_slots` (all
+    /// presets) and full packing the output holds the real parts of the slots only.
     pub fn bootstrap(&self, ct: &Ciphertext) -> Result<Ciphertext, RuntimeError> {
         Ok(self.bootstrap_timed(ct)?.0)
     }
@@ -229,8 +238,19 @@ impl Bootstrapper {
                 degree: ct.degree(),
             });
         }
-        let input_scale = ct.scale;
-        let low = self.eval.drop_level(ct, 0)?;
+        let mut low = self.eval.drop_level(ct, 0)?;
+        if layout.is_full() && self.circuit.boot.real_slots {
+            // The real-slot circuit rebuilds the coefficients from their first half, which is exact for
+            // antisymmetric (real-slot) polynomials only: project onto the real parts first, at level 0 where
+            // the conjugation is cheapest. x + conj(x) at twice the scale decodes to Re(x).
+            let conj = profile::timed("conjugation (key switch)", 0, 1, || {
+                self.eval.conjugate(&low)
+            })?;
+            self.eval.add_assign(&mut low, &conj)?;
+            let doubled = 2.0 * low.scale;
+            self.eval.set_scale(&mut low, doubled)?;
+        }
+        let input_scale = low.scale;
         let mut x = self.mod_raise(&low)?;
         // Decoded values become t / (q_0 K) (times gap after the trace) by relabelling the scale.
         let gap = self.circuit.gap();
@@ -248,7 +268,10 @@ impl Bootstrapper {
             let target = params.q()[x.level - 1] as f64;
             x = plan.apply(&self.eval, &self.encoder, &x, target)?;
         }
-        let evalmod_phase = if layout.is_full() {
+        // Full packing of complex slots needs EvalMod on both halves of the coefficients; real slots need
+        // the real half only (`dft::halve_constant_coefficient`), sparse packing holds both in one.
+        let both_halves = layout.is_full() && !self.circuit.boot.real_slots;
+        let evalmod_phase = if both_halves {
             "eval_mod_real"
         } else {
             "eval_mod"
@@ -257,7 +280,7 @@ impl Bootstrapper {
         let conj = profile::timed("conjugation (key switch)", x.level, 1, || {
             self.eval.conjugate(&x)
         })?;
-        let y = if layout.is_full() {
+        let y = if both_halves {
             let re = self.eval.add(&x, &conj)?;
             let mut im = self.eval.sub(&x, &conj)?;
             self.mul_by_i(&mut im, true)?;
@@ -270,25 +293,41 @@ impl Bootstrapper {
             let y = self.eval.add(&x, &conj)?;
             self.circuit.evalmod.eval(&self.eval, &y)?
         };
-        let name = if layout.is_full() {
+        let name = if both_halves {
             "eval_mod_imag"
         } else {
             evalmod_phase
         };
         lap(name, "slots_to_coeffs", &mut phases);
         let mut z = y;
-        let last = self.circuit.s2c.len() - 1;
+        let stages = self.circuit.s2c.len();
         let reference = params.default_scale();
+        // The S2C factor assumed the reference scale; this final scale makes the label come out right.
+        let output_scale = reference * reference / input_scale;
         for (i, plan) in self.circuit.s2c.iter().enumerate() {
-            let target = if i == last {
-                // The S2C factor assumed the reference scale; this target makes the label come out right.
-                reference * reference / input_scale
+            // The diagonals' scales multiply to output_scale * (the primes rescaled away) / the input scale;
+            // giving every remaining stage the same share keeps each diagonal's rounding (relative
+            // 1 / scale) equally small. With q_l as the targets instead, the first stage's diagonals ran at
+            // 2^20 (EvalMod ends at 2^60 over 40-bit primes): 24.6 instead of 26.7 bits at N = 2^11.
+            let remaining = stages - i;
+            let primes: f64 = (0..remaining)
+                .map(|j| (params.q()[z.level - j] as f64).log2())
+                .sum();
+            let log_share = (output_scale.log2() + primes - z.scale.log2()) / remaining as f64;
+            let target = if remaining == 1 {
+                output_scale
             } else {
-                params.q()[z.level - 1] as f64
+                (log_share + z.scale.log2() - (params.q()[z.level] as f64).log2()).exp2()
             };
             z = plan.apply(&self.eval, &self.encoder, &z, target)?;
         }
         self.eval.set_scale(&mut z, reference)?;
+        if layout.is_full() && self.circuit.boot.real_slots {
+            let conj = profile::timed("conjugation (key switch)", z.level, 1, || {
+                self.eval.conjugate(&z)
+            })?;
+            self.eval.add_assign(&mut z, &conj)?;
+        }
         z.slots = layout.slots;
         lap("slots_to_coeffs", "", &mut phases);
         Ok((z, phases))

@@ -38,6 +38,10 @@ pub struct BootstrapParams {
     /// Hamming weight of the ephemeral sparse secret and bit size of its special prime p'.
     pub ephemeral_hamming_weight: usize,
     pub ephemeral_prime_bits: u32,
+    /// Whether the slots carry real values (fhec's circuits): with full packing EvalMod then runs once,
+    /// on the real half of the coefficients, instead of twice, and the imaginary parts of the input are
+    /// dropped (a bootstrapped ciphertext holds the real parts). With sparse packing it changes nothing.
+    pub real_slots: bool,
 }
 
 /// A named bootstrapping preset: the CKKS literal and the circuit shape.
@@ -80,6 +84,7 @@ fn circuit(log_slots: u32) -> BootstrapParams {
         arcsine: true,
         ephemeral_hamming_weight: 32,
         ephemeral_prime_bits: 61,
+        real_slots: true,
     }
 }
 

@@ -184,6 +184,109 @@ impl Encoder {
         Ok(poly)
     }
 
+    /// The subring coefficients of `values` (zero-padded to `slots`) before scaling: entry i holds the
+    /// coefficient of X^(i gap) in its real part and that of X^(i gap + N/2) in its imaginary part
+    /// (gap = N / (2 slots)). `encode_slot_coefficients` turns them into a plaintext at any level and scale
+    /// without another FFT, for a constant used at several levels or scales (the BSGS diagonals).
+    pub fn slot_coefficients(
+        &self,
+        values: &[Complex64],
+        slots: usize,
+    ) -> Result<Vec<Complex64>, RuntimeError> {
+        self.check_slots(slots)?;
+        if values.len() > slots {
+            return Err(RuntimeError::TooManyValues {
+                got: values.len(),
+                slots,
+            });
+        }
+        if let Some((index, v)) = values
+            .iter()
+            .enumerate()
+            .find(|(_, v)| !v.re.is_finite() || !v.im.is_finite())
+        {
+            return Err(RuntimeError::NonFiniteValue {
+                index,
+                value: if v.re.is_finite() { v.im } else { v.re },
+            });
+        }
+        let mut vals = vec![Complex64::new(0.0, 0.0); slots];
+        vals[..values.len()].copy_from_slice(values);
+        self.special_ifft(&mut vals);
+        Ok(vals)
+    }
+
+    /// The polynomial of `slot_coefficients` output at `scale`, in NTT form over q_0..q_level and, when
+    /// `with_p`, the special primes P as well (a plaintext for products in the extended basis Q_l P, as in
+    /// double-hoisted linear transforms). Over q_0..q_level it equals `encode_complex` of the original
+    /// values. Coefficients are rounded once and reduced from i64 (the usual case, |c| < 2^62), so the
+    /// cost is one NTT per limb.
+    pub fn encode_slot_coefficients(
+        &self,
+        coeffs: &[Complex64],
+        level: usize,
+        scale: f64,
+        with_p: bool,
+    ) -> Result<RnsPoly, RuntimeError> {
+        let slots = coeffs.len();
+        self.check_slots(slots)?;
+        if level > self.params.max_level() {
+            return Err(RuntimeError::LevelTooHigh {
+                op: "encode",
+                level,
+                current: self.params.max_level(),
+            });
+        }
+        if !scale.is_finite() || scale < 1.0 {
+            return Err(RuntimeError::BadScale { log2: scale.log2() });
+        }
+        let n = self.params.n();
+        let gap = n / 2 / slots;
+        let mut rounded = vec![0f64; n];
+        for (i, v) in coeffs.iter().enumerate() {
+            rounded[i * gap] = (v.re * scale).round();
+            rounded[i * gap + n / 2] = (v.im * scale).round();
+        }
+        if let Some((index, &value)) = rounded.iter().enumerate().find(|(_, c)| !c.is_finite()) {
+            return Err(RuntimeError::NonFiniteValue { index, value });
+        }
+        let ring = self.params.ring();
+        let p_len = if with_p { self.params.p().len() } else { 0 };
+        let mut poly = ring.zero(level + 1, p_len, Form::Coeff);
+        const SMALL: f64 = (1u64 << 62) as f64;
+        if rounded.iter().all(|c| c.abs() < SMALL) {
+            let small: Vec<i64> = rounded.iter().map(|&c| c as i64).collect();
+            ring.for_each_limb(&mut poly, |_, plan, limb| {
+                let m = plan.modulus();
+                limb.iter_mut()
+                    .zip(&small)
+                    .for_each(|(x, &c)| *x = m.reduce_i64(c));
+                plan.forward(limb);
+            });
+        } else if rounded.iter().all(|c| c.abs() < 2f64.powi(126)) {
+            // Beyond i64 but exact as i128 (an integer-valued f64 below 2^126 converts exactly).
+            let wide: Vec<i128> = rounded.iter().map(|&c| c as i128).collect();
+            ring.for_each_limb(&mut poly, |_, plan, limb| {
+                let m = plan.modulus();
+                limb.iter_mut().zip(&wide).for_each(|(x, &c)| {
+                    let r = m.reduce_u128(c.unsigned_abs());
+                    *x = if c < 0 { m.neg(r) } else { r };
+                });
+                plan.forward(limb);
+            });
+        } else {
+            ring.for_each_limb(&mut poly, |_, plan, limb| {
+                let m = plan.modulus();
+                limb.iter_mut()
+                    .zip(&rounded)
+                    .for_each(|(x, &c)| *x = reduce_f64_integer(m, c));
+                plan.forward(limb);
+            });
+        }
+        poly.set_form(Form::Ntt);
+        Ok(poly)
+    }
+
     /// Decodes all `plaintext.slots` values.
     pub fn decode_complex(&self, plaintext: &Plaintext) -> Result<Vec<Complex64>, RuntimeError> {
         self.check_slots(plaintext.slots)?;

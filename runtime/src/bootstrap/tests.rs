@@ -1,0 +1,178 @@
+//! Bootstrapping unit tests at N = 2^11 that need crate internals or compare two circuit variants on the
+//! same keys: the real-slot mode (one EvalMod) against the complex one (two), and the diagonal encoding
+//! from precomputed coefficients against the encoder.
+
+#![allow(clippy::unwrap_used)] // tests may unwrap
+
+use num_complex::Complex64;
+
+use crate::bootstrap::params::TEST_INSECURE_BOOT_N11;
+use crate::bootstrap::{
+    generate_keys, precision_bits, BootstrapCircuit, BootstrapPreset, Bootstrapper,
+};
+use crate::ckks::{Decryptor, Encoder, Encryptor, KeyGenerator, Parameters};
+use crate::ring::Form;
+use fhec_ir::ckks_params::AllowInsecure;
+
+fn sweep(slots: usize, imaginary: f64) -> Vec<Complex64> {
+    (0..slots)
+        .map(|i| {
+            let t = -1.0 + 2.0 * i as f64 / (slots - 1) as f64;
+            Complex64::new(t, imaginary * (1.0 - t * t))
+        })
+        .collect()
+}
+
+fn mean_abs(v: impl Iterator<Item = f64>) -> f64 {
+    let (sum, count) = v.fold((0.0, 0usize), |(s, c), x| (s + x.abs(), c + 1));
+    sum / count.max(1) as f64
+}
+
+/// Real-slot bootstrapping (EvalMod once) refreshes real values as precisely as the complex circuit (EvalMod
+/// on both halves), and on complex input it keeps exactly the real parts (the level-0 projection), while
+/// the complex circuit keeps both. Same keys, same ciphertexts. The bars: 20 bits is the issue's target;
+/// real mode must not be more than 1 bit behind the complex circuit on real values (measured: 27.1
+/// against 26.4 bits; without the projection, complex input gave 3 bits, i.e. a wrong reconstruction
+/// fails this by far).
+#[test]
+fn real_slot_bootstrap_matches_the_complex_circuit() {
+    let preset = BootstrapPreset::named(TEST_INSECURE_BOOT_N11).unwrap();
+    assert!(
+        preset.boot.real_slots,
+        "the presets run the real-slot circuit"
+    );
+    let params = Parameters::new(&preset.literal, AllowInsecure::YesForTestsOnly).unwrap();
+    let real_circuit = BootstrapCircuit::new(&params, &preset.boot).unwrap();
+    let mut complex_boot = preset.boot.clone();
+    complex_boot.real_slots = false;
+    let complex_circuit = BootstrapCircuit::new(&params, &complex_boot).unwrap();
+    assert_eq!(real_circuit.rotations(), complex_circuit.rotations());
+    assert_eq!(real_circuit.depth(), complex_circuit.depth());
+    let mut keygen = KeyGenerator::new(&params).unwrap();
+    let pk = keygen.public_key();
+    let keys = generate_keys(&real_circuit, &mut keygen, &[], false).unwrap();
+    let real = Bootstrapper::new(real_circuit, keys.clone()).unwrap();
+    let complex = Bootstrapper::new(complex_circuit, keys).unwrap();
+    let encoder = Encoder::new(&params);
+    let mut enc = Encryptor::new(&params, pk).unwrap();
+    let dec = Decryptor::new(keygen.into_secret_key()).unwrap();
+    let slots = 1usize << preset.boot.log_slots;
+    let mut run = |boot: &Bootstrapper, x: &[Complex64]| {
+        let pt = encoder
+            .encode_complex(x, slots, 0, params.default_scale())
+            .unwrap();
+        let ct = enc.encrypt(&pt).unwrap();
+        let out = boot.bootstrap(&ct).unwrap();
+        assert_eq!(out.level(), preset.compute_levels);
+        encoder.decode_complex(&dec.decrypt(&out).unwrap()).unwrap()
+    };
+    let x = sweep(slots, 0.0);
+    let got_real = run(&real, &x);
+    let got_complex = run(&complex, &x);
+    let bits_real = precision_bits(&got_real, &x);
+    let bits_complex = precision_bits(&got_complex, &x);
+    let im_real = mean_abs(got_real.iter().map(|c| c.im));
+    eprintln!(
+        "real values: real-slot circuit {bits_real:.2} bits (mean |imag| 2^{:.1}), complex circuit \
+         {bits_complex:.2} bits",
+        im_real.log2()
+    );
+    assert!(bits_real >= 20.0 && bits_complex >= 20.0);
+    assert!(bits_real > bits_complex - 1.0);
+    // A refreshed real ciphertext is real up to rounding (y + conj(y) is exactly self-conjugate).
+    assert!(
+        im_real < 2f64.powi(-30),
+        "imaginary parts 2^{}",
+        im_real.log2()
+    );
+
+    let z = sweep(slots, 0.5);
+    let got_real = run(&real, &z);
+    let got_complex = run(&complex, &z);
+    let re: Vec<Complex64> = z.iter().map(|c| Complex64::new(c.re, 0.0)).collect();
+    let bits_re = precision_bits(&got_real, &re);
+    let bits_z = precision_bits(&got_complex, &z);
+    eprintln!("complex values: real-slot circuit vs real parts {bits_re:.2} bits, complex circuit {bits_z:.2} bits");
+    assert!(bits_re >= 20.0, "real parts {bits_re:.2} bits");
+    assert!(bits_z >= 20.0, "complex circuit {bits_z:.2} bits");
+}
+
+/// Encoding from precomputed subring coefficients gives exactly the encoder's plaintext over Q_l, and over
+/// Q_l P the P limbs are the same integers reduced modulo P (the reference: `from_signed` of the rounded
+/// coefficients, an independent path).
+#[test]
+fn coefficient_encoding_matches_the_encoder() {
+    let preset = BootstrapPreset::named(TEST_INSECURE_BOOT_N11).unwrap();
+    let params = Parameters::new(&preset.literal, AllowInsecure::YesForTestsOnly).unwrap();
+    let encoder = Encoder::new(&params);
+    let ring = params.ring();
+    let n = params.n();
+    for slots in [params.max_slots(), 16] {
+        let values = sweep(slots, 0.7);
+        let coeffs = encoder.slot_coefficients(&values, slots).unwrap();
+        // 2^66 takes the i128 path (as CoeffsToSlots' first diagonals do), 2^140 the f64 one.
+        for (level, scale) in [
+            (params.max_level(), 2f64.powi(60)),
+            (3, 2f64.powi(40)),
+            (params.max_level(), 2f64.powi(66)),
+            (5, 2f64.powi(140)),
+        ] {
+            let want = encoder
+                .encode_complex(&values, slots, level, scale)
+                .unwrap();
+            let got = encoder
+                .encode_slot_coefficients(&coeffs, level, scale, false)
+                .unwrap();
+            assert_eq!(got, want.poly, "slots {slots}, level {level}");
+            if scale > 2f64.powi(62) {
+                continue;
+            }
+            let qp = encoder
+                .encode_slot_coefficients(&coeffs, level, scale, true)
+                .unwrap();
+            let gap = n / 2 / slots;
+            let mut ints = vec![0i64; n];
+            for (i, c) in coeffs.iter().enumerate() {
+                ints[i * gap] = (c.re * scale).round() as i64;
+                ints[i * gap + n / 2] = (c.im * scale).round() as i64;
+            }
+            let mut reference = ring.from_signed(&ints, level + 1, params.p().len());
+            ring.to_ntt(&mut reference);
+            assert_eq!(qp.form(), Form::Ntt);
+            assert_eq!(qp, reference, "slots {slots}, level {level}, over Q_l P");
+        }
+    }
+}
+
+/// In plain f64 arithmetic, SlotsToCoeffs on the real half of the bit-reversed coefficients with the
+/// constant coefficient halved, followed by y + conj(y), gives back real slot values exactly (up to f64
+/// rounding): the real-slot circuit loses nothing by dropping the imaginary half.
+#[test]
+fn real_half_reconstruction_is_exact_in_plain_arithmetic() {
+    use crate::bootstrap::dft::{bit_reversed, halve_constant_coefficient, slots_to_coeffs};
+    use crate::bootstrap::SlotLayout;
+    let preset = BootstrapPreset::named(TEST_INSECURE_BOOT_N11).unwrap();
+    let params = Parameters::new(&preset.literal, AllowInsecure::YesForTestsOnly).unwrap();
+    let encoder = Encoder::new(&params);
+    let slots = params.max_slots();
+    let layout = SlotLayout {
+        slots,
+        n_ring: params.n(),
+    };
+    let x: Vec<Complex64> = (0..slots)
+        .map(|i| Complex64::new(((i * 7919) % 1000) as f64 / 500.0 - 1.0, 0.0))
+        .collect();
+    let w = bit_reversed(&encoder.slot_coefficients(&x, slots).unwrap());
+    let mut v: Vec<Complex64> = w.iter().map(|c| Complex64::new(c.re, 0.0)).collect();
+    let mut maps = slots_to_coeffs(layout, 3, 1.0);
+    maps[0] = maps[0].after(&halve_constant_coefficient(layout));
+    for m in &maps {
+        v = m.apply_plain(&v);
+    }
+    let worst = v
+        .iter()
+        .zip(&x)
+        .map(|(y, want)| (y + y.conj() - want).norm())
+        .fold(0.0, f64::max);
+    assert!(worst < 1e-9, "worst error {worst:e}");
+}
