@@ -258,6 +258,49 @@ impl ConstData {
         }
     }
 
+    /// The period of a real constant (`Real` or `Runs`) as `len()` f64 values into `out` (cleared
+    /// first, allocation reused): runs summed in order from 0.0, exactly the real parts
+    /// [`ConstData::expand_into`] gives. A `Complex` constant gives its real parts.
+    pub fn expand_real_into(&self, out: &mut Vec<f64>) {
+        out.clear();
+        match self {
+            ConstData::Real(v) => out.extend_from_slice(v),
+            ConstData::Complex { re, .. } => out.extend_from_slice(re),
+            ConstData::Runs { len, runs } => {
+                if *len == 0 {
+                    return;
+                }
+                out.resize(*len, 0.0);
+                for r in runs {
+                    // A checked run does not wrap (`(count - 1) * step < len`), but only a slot past
+                    // the end wraps, so the modulo is needed only from there.
+                    let start = r.start % len;
+                    let direct = if r.step == 0 {
+                        r.count
+                    } else {
+                        ((len - start).div_ceil(r.step)).min(r.count)
+                    };
+                    match r.values.as_slice() {
+                        [v] => {
+                            for k in 0..direct {
+                                out[start + k * r.step] += *v;
+                            }
+                        }
+                        _ => {
+                            for k in 0..direct {
+                                out[start + k * r.step] += r.value(k);
+                            }
+                        }
+                    }
+                    for k in direct..r.count {
+                        let s = (r.start + k * r.step) % len;
+                        out[s] += r.value(k);
+                    }
+                }
+            }
+        }
+    }
+
     /// True if every value is real.
     pub fn is_real(&self) -> bool {
         matches!(self, ConstData::Real(_) | ConstData::Runs { .. })
@@ -488,4 +531,43 @@ impl Plan {
 pub fn normalize_rotation(steps: i64, slots: usize) -> i64 {
     let n = slots as i64;
     steps.rem_euclid(n)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn real_expansion_is_bitwise_the_complex_one() {
+        // Overlapping runs (values add in run order), a uniform run, and a run whose start is given
+        // past the period (wraps by the modulo): the real expansion must equal the real parts of the
+        // complex one bit for bit, since the simulator switched to it without changing any result.
+        let data = ConstData::Runs {
+            len: 16,
+            runs: vec![
+                ConstRun {
+                    start: 1,
+                    step: 3,
+                    count: 5,
+                    values: vec![0.1, -0.2, 0.3, 1e-17, -0.0],
+                },
+                ConstRun::uniform(4, 2, 6, 0.7),
+                ConstRun {
+                    start: 30,
+                    step: 5,
+                    count: 3,
+                    values: vec![1.0 / 3.0, 2.0, -1e300],
+                },
+            ],
+        };
+        let complex = data.expand();
+        let mut real = vec![99.0; 3];
+        data.expand_real_into(&mut real);
+        assert_eq!(real.len(), 16);
+        for (s, (r, c)) in real.iter().zip(&complex).enumerate() {
+            assert_eq!(r.to_bits(), c.re.to_bits(), "slot {s}");
+            assert_eq!(c.im, 0.0);
+        }
+        assert_eq!(real[4], -0.2 + 0.7, "slot 4 holds two runs");
+    }
 }

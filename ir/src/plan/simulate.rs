@@ -154,6 +154,28 @@ pub fn simulate(plan: &Plan, inputs: &[Vec<f64>]) -> Result<SimOutput, PlanError
     }
 }
 
+/// `out = f(a, b)` slot-wise (a generic closure, so the loop is inlined and vectorised).
+fn zip_into<T: Slot>(out: &mut Vec<T>, a: &[T], b: &[T], f: impl Fn(T, T) -> T) {
+    out.extend(a.iter().zip(b).map(|(&x, &y)| f(x, y)));
+}
+
+/// `out[s] = f(v[s], c[s % c.len()])`: a periodic constant applied to a slot vector. The period
+/// divides the slot count in a verified plan, so the vector is walked in whole periods (no division
+/// per slot); any other length falls back to the modulo.
+fn zip_periodic<T: Copy, K: Copy>(out: &mut Vec<T>, v: &[T], c: &[K], f: impl Fn(T, K) -> T) {
+    let len = c.len();
+    if len == 0 {
+        return;
+    }
+    if v.len().is_multiple_of(len) {
+        for chunk in v.chunks(len) {
+            out.extend(chunk.iter().zip(c).map(|(&x, &k)| f(x, k)));
+        }
+    } else {
+        out.extend(v.iter().enumerate().map(|(s, &x)| f(x, c[s % len])));
+    }
+}
+
 fn run<T: Slot>(plan: &Plan, inputs: &[Vec<f64>]) -> Result<SimOutput, PlanError> {
     if inputs.len() != plan.inputs.len() {
         return Err(PlanError::SimInputCount {
@@ -190,6 +212,7 @@ fn run<T: Slot>(plan: &Plan, inputs: &[Vec<f64>]) -> Result<SimOutput, PlanError
     let mut values: HashMap<CtId, Vec<T>> = HashMap::new();
     let mut pool: Vec<Vec<T>> = Vec::new();
     let mut scratch: Vec<C64> = Vec::new();
+    let mut real_scratch: Vec<f64> = Vec::new();
     let mut typed: Vec<T> = Vec::new();
 
     for (index, ins) in plan.instrs.iter().enumerate() {
@@ -215,9 +238,6 @@ fn run<T: Slot>(plan: &Plan, inputs: &[Vec<f64>]) -> Result<SimOutput, PlanError
         // allocation and page faults most of the simulation time).
         let mut out = pool.pop().unwrap_or_default();
         out.clear();
-        let zip = |out: &mut Vec<T>, a: &[T], b: &[T], f: fn(T, T) -> T| {
-            out.extend(a.iter().zip(b).map(|(&x, &y)| f(x, y)));
-        };
         match ins.op {
             CtOp::Input { input, ct } => {
                 let sig = plan
@@ -242,35 +262,39 @@ fn run<T: Slot>(plan: &Plan, inputs: &[Vec<f64>]) -> Result<SimOutput, PlanError
                 out.extend_from_slice(&v[..r]);
             }
             CtOp::Conjugate { x } => out.extend(get(x)?.iter().map(|c| c.conj())),
-            CtOp::Add { a, b } => zip(&mut out, get(a)?, get(b)?, |x, y| x + y),
-            CtOp::Sub { a, b } => zip(&mut out, get(a)?, get(b)?, |x, y| x - y),
-            CtOp::MulCt { a, b } => zip(&mut out, get(a)?, get(b)?, |x, y| x * y),
+            CtOp::Add { a, b } => zip_into(&mut out, get(a)?, get(b)?, |x, y| x + y),
+            CtOp::Sub { a, b } => zip_into(&mut out, get(a)?, get(b)?, |x, y| x - y),
+            CtOp::MulCt { a, b } => zip_into(&mut out, get(a)?, get(b)?, |x, y| x * y),
             CtOp::Neg { x } => out.extend(get(x)?.iter().map(|&c| -c)),
             CtOp::AddPlain { x, c } | CtOp::MulPlain { x, c, .. } => {
                 let data = &constant(c)?.data;
                 let v = get(x)?;
                 let add = matches!(ins.op, CtOp::AddPlain { .. });
-                if let ConstData::Real(d) = data {
-                    let len = d.len();
-                    out.extend(v.iter().enumerate().map(|(s, &x)| {
+                match data {
+                    ConstData::Real(d) if add => {
+                        zip_periodic(&mut out, v, d, |x, k| x + T::real(k))
+                    }
+                    ConstData::Real(d) => zip_periodic(&mut out, v, d, |x, k| x.scale(k)),
+                    ConstData::Runs { .. } => {
+                        // Expanded as real values (the product is the one with the slot as a
+                        // complex number of zero imaginary part, as when it was expanded complex).
+                        data.expand_real_into(&mut real_scratch);
                         if add {
-                            x + T::real(d[s % len])
+                            zip_periodic(&mut out, v, &real_scratch, |x, k| x + T::real(k));
                         } else {
-                            x.scale(d[s % len])
+                            zip_periodic(&mut out, v, &real_scratch, |x, k| x * T::real(k));
                         }
-                    }));
-                } else {
-                    data.expand_into(&mut scratch);
-                    let len = scratch.len();
-                    typed.clear();
-                    typed.extend(scratch.iter().map(|&c| T::from_c64(c)));
-                    out.extend(v.iter().enumerate().map(|(s, &x)| {
+                    }
+                    ConstData::Complex { .. } => {
+                        data.expand_into(&mut scratch);
+                        typed.clear();
+                        typed.extend(scratch.iter().map(|&c| T::from_c64(c)));
                         if add {
-                            x + typed[s % len]
+                            zip_periodic(&mut out, v, &typed, |x, k| x + k);
                         } else {
-                            x * typed[s % len]
+                            zip_periodic(&mut out, v, &typed, |x, k| x * k);
                         }
-                    }));
+                    }
                 }
             }
             CtOp::AddConst { x, value } => out.extend(get(x)?.iter().map(|&v| v + T::real(value))),
