@@ -42,6 +42,10 @@ struct SimdTables {
     row_shoup: Vec<Vec<u64>>,
     /// ceil(log2(2 k)): the reduction steps of a k-term lazy sum.
     steps: u32,
+    /// Per target prime, the constants of the folded dot product (`ifma::dot_block_fold`: two
+    /// multiply-adds per term instead of three), where its bound holds for every target (k terms of
+    /// products below max(q_i) p_j); `None` keeps `ifma::dot_block`.
+    fold: Option<Vec<crate::ring::ifma::FoldConsts>>,
 }
 
 impl BasisConverter {
@@ -92,6 +96,25 @@ impl BasisConverter {
                     })
                     .collect(),
                 steps: (2 * k).next_power_of_two().trailing_zeros(),
+                fold: {
+                    // y_i < q_i; a centred conversion's extra term u is at most k.
+                    let max_y = self
+                        .from
+                        .iter()
+                        .map(|m| m.value())
+                        .max()
+                        .unwrap_or(1)
+                        .max(k as u64);
+                    self.to
+                        .iter()
+                        .all(|p| crate::ring::ifma::dot_fold_fits(k, max_y, p.value()))
+                        .then(|| {
+                            self.to
+                                .iter()
+                                .map(|p| crate::ring::ifma::FoldConsts::new(p.value()))
+                                .collect()
+                        })
+                },
             })
         }
         #[cfg(not(target_arch = "x86_64"))]
@@ -335,6 +358,13 @@ impl BasisConverter {
             // SAFETY: as above.
             unsafe { ifma::round_quotient_block(ys, inv, &mut u[..block]) };
         }
+        if let Some(fold) = &simd.fold {
+            for ((row, consts), out) in self.hat_mod_to.iter().zip(fold).zip(outs.iter_mut()) {
+                // SAFETY: as above; `fold` exists only where `dot_fold_fits` holds for these terms.
+                unsafe { ifma::dot_block_fold(y, row, consts, out) };
+            }
+            return;
+        }
         for (((pj, row), row_shoup), out) in self
             .to
             .iter()
@@ -357,12 +387,13 @@ mod tests {
     proptest! {
         #![proptest_config(ProptestConfig::with_cases(32))]
         /// The IFMA path and the scalar path give the same residues, for plain and centred conversions,
-        /// block lengths with and without a tail (16, 48, 256 coefficients) and 1..=12 source primes.
+        /// block lengths with and without a tail (16, 48, 256 coefficients) and 1..=18 source primes.
         /// (The centred rounding could differ only within ~2^-40 of a half, never hit by random inputs.)
+        /// Up to 15 terms of 50-bit primes take the folded dot product, more take the lazy Shoup one.
         #[test]
         fn simd_and_scalar_conversions_agree(
             seed in any::<u64>(),
-            from_len in 1usize..=12,
+            from_len in 1usize..=18,
             to_len in 1usize..=6,
             n in prop::sample::select(vec![16usize, 48, 256]),
             bits in prop::sample::select(vec![40u32, 50]),

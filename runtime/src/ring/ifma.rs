@@ -407,3 +407,66 @@ pub unsafe fn permute_add_limb(src: &[u64], perm: &[u32], o: &mut [u64], p: u64)
         _mm512_storeu_epi64(o.as_mut_ptr().add(c) as *mut i64, r);
     }
 }
+
+/// Whether `dot_block_fold` may sum `k` products y w (y < max_y, w < p) as unreduced 52-bit halves: the
+/// high sum plus the low sums' carries must stay below 2^52 for `fold`, and p below 2^51.
+pub fn dot_fold_fits(k: usize, max_y: u64, p: u64) -> bool {
+    let k = k as u128;
+    p < 1 << 51
+        && max_y < 1 << 52
+        && k < 1 << 12
+        && k * ((max_y as u128 * p as u128) >> 52) + k < (1 << 52) - (1 << 12)
+}
+
+/// out[c] = sum_i y_i[c] * w[i] mod p for a block, as `dot_block`, but each product is split into its
+/// 52-bit halves (madd52lo/hi, two multiply-adds per term instead of the lazy Shoup product's three) and
+/// the sums are folded once per output (`fold`). Same residues as `dot_block` (both fully reduced).
+///
+/// # Safety
+/// As `scale_block`; `y.len() == w.len() * out.len()`, `out.len()` a multiple of 8, every y below the
+/// `max_y` and every w below the p of a `dot_fold_fits(w.len(), max_y, p)` that holds.
+#[target_feature(enable = "avx512f,avx512dq,avx512ifma")]
+pub unsafe fn dot_block_fold(y: &[u64], w: &[u64], k: &FoldConsts, out: &mut [u64]) {
+    let block = out.len();
+    let terms = w.len();
+    assert!(y.len() == terms * block && block.is_multiple_of(8) && w.iter().all(|&x| x < k.p));
+    let zero = _mm512_setzero_si512();
+    let mut c = 0;
+    while c + 32 <= block {
+        let (mut l0, mut l1, mut l2, mut l3) = (zero, zero, zero, zero);
+        let (mut h0, mut h1, mut h2, mut h3) = (zero, zero, zero, zero);
+        for i in 0..terms {
+            let wv = _mm512_set1_epi64(*w.get_unchecked(i) as i64);
+            let row = y.as_ptr().add(i * block + c) as *const i64;
+            let (y0, y1, y2, y3) = (
+                _mm512_loadu_epi64(row),
+                _mm512_loadu_epi64(row.add(8)),
+                _mm512_loadu_epi64(row.add(16)),
+                _mm512_loadu_epi64(row.add(24)),
+            );
+            l0 = _mm512_madd52lo_epu64(l0, y0, wv);
+            h0 = _mm512_madd52hi_epu64(h0, y0, wv);
+            l1 = _mm512_madd52lo_epu64(l1, y1, wv);
+            h1 = _mm512_madd52hi_epu64(h1, y1, wv);
+            l2 = _mm512_madd52lo_epu64(l2, y2, wv);
+            h2 = _mm512_madd52hi_epu64(h2, y2, wv);
+            l3 = _mm512_madd52lo_epu64(l3, y3, wv);
+            h3 = _mm512_madd52hi_epu64(h3, y3, wv);
+        }
+        for (off, h, l) in [(0, h0, l0), (8, h1, l1), (16, h2, l2), (24, h3, l3)] {
+            _mm512_storeu_epi64(out.as_mut_ptr().add(c + off) as *mut i64, fold(h, l, k));
+        }
+        c += 32;
+    }
+    while c < block {
+        let (mut l, mut h) = (zero, zero);
+        for i in 0..terms {
+            let wv = _mm512_set1_epi64(*w.get_unchecked(i) as i64);
+            let yv = _mm512_loadu_epi64(y.as_ptr().add(i * block + c) as *const i64);
+            l = _mm512_madd52lo_epu64(l, yv, wv);
+            h = _mm512_madd52hi_epu64(h, yv, wv);
+        }
+        _mm512_storeu_epi64(out.as_mut_ptr().add(c) as *mut i64, fold(h, l, k));
+        c += 8;
+    }
+}
