@@ -20,7 +20,9 @@ use fhec_ir::{interpret, Graph, Op};
 use fhec_runtime::bootstrap::params::TEST_INSECURE_BOOT_N11;
 use fhec_runtime::bootstrap::{BootstrapCircuit, BootstrapPreset};
 use fhec_runtime::ckks::Parameters;
-use fhec_runtime::exec::files::{read_container, write_container, FileKind};
+use fhec_runtime::exec::files::{
+    eval_keys_with_bootstrap_to_bytes, read_container, write_container, EvalKeyFile, FileKind,
+};
 use fhec_runtime::exec::{
     bootstrap_declaration, encrypt_inputs, generate_keys, key_counts, ExecOptions, PlanDecryptor,
     PlanExecutor, ProgressBar, Schedule,
@@ -101,6 +103,16 @@ fn bootstrapped_inference_matches_the_interpreter_and_the_simulator() {
     let public = keys.public;
     // Without the encapsulation keys the server refuses the plan.
     assert!(PlanExecutor::new(plan, &params, keys.eval.clone()).is_err());
+    // The server on the key file (as `fhec run` and `fhec infer` do): the bootstrapping keys resident,
+    // the plan's other rotation keys read at first use and dropped after the last.
+    let file =
+        eval_keys_with_bootstrap_to_bytes(plan, &params, &keys.eval, keys.bootstrap.as_ref());
+    let lazy = PlanExecutor::from_key_file(
+        plan,
+        &params,
+        EvalKeyFile::from_bytes(file, plan, &params, "eval.keys").unwrap(),
+    )
+    .unwrap();
     let executor = PlanExecutor::with_bootstrap(plan, &params, keys.eval, keys.bootstrap).unwrap();
     let test = frames(&[1, 8], 2, 999, 1.0).unwrap();
     let mut worst_vs_sim = 0.0f64;
@@ -117,7 +129,7 @@ fn bootstrapped_inference_matches_the_interpreter_and_the_simulator() {
         // is deterministic given its operands).
         let parallel = executor
             .run(
-                cts,
+                cts.clone(),
                 &ExecOptions {
                     schedule: Schedule::Parallel { width: 2 },
                     ..ExecOptions::default()
@@ -125,6 +137,31 @@ fn bootstrapped_inference_matches_the_interpreter_and_the_simulator() {
             )
             .unwrap();
         assert!(parallel.outputs == run.outputs, "the parallel run differs");
+        // Key liveness changes what is held, not what is computed: bit-identical ciphertexts.
+        for schedule in [Schedule::Sequential, Schedule::Parallel { width: 2 }] {
+            let from_file = lazy
+                .run(
+                    cts.clone(),
+                    &ExecOptions {
+                        schedule,
+                        ..ExecOptions::default()
+                    },
+                )
+                .unwrap();
+            assert!(
+                from_file.outputs == run.outputs,
+                "{schedule:?} from the key file differs"
+            );
+            let s = &from_file.stats;
+            assert!(
+                s.resident_key_bytes > 0 && s.resident_key_bytes <= run.stats.resident_key_bytes
+            );
+            eprintln!(
+                "{schedule:?} from the key file: {} keys loaded, at most {} held ({} bytes), resident {} of {} bytes",
+                s.key_loads, s.peak_window_keys, s.peak_window_key_bytes, s.resident_key_bytes,
+                run.stats.resident_key_bytes
+            );
+        }
         let got = decryptor
             .decrypt_tensor(&plan.outputs[0], &run.outputs[0])
             .unwrap();

@@ -19,7 +19,10 @@ use fhec_ir::npy::{read_npy, to_npy_f32};
 use fhec_ir::plan::{binary, simulate, Plan};
 use fhec_ir::{interpret, Graph, Op};
 use fhec_runtime::ckks::Parameters;
-use fhec_runtime::exec::{encrypt_inputs, generate_keys, ExecOptions, PlanDecryptor, PlanExecutor};
+use fhec_runtime::exec::files::{eval_keys_to_bytes, EvalKeyFile};
+use fhec_runtime::exec::{
+    encrypt_inputs, generate_keys, key_memory, ExecOptions, PlanDecryptor, PlanExecutor, Schedule,
+};
 
 const PRESET: &str = "TEST_INSECURE_N12_L8";
 
@@ -104,6 +107,71 @@ fn encrypted_inference_matches_the_interpreter_and_the_simulator() {
         worst_vs_ref < 5e-3,
         "decrypted vs reference: {worst_vs_ref:e}"
     );
+}
+
+/// Key liveness: the server reading each rotation key from the key file at first use and dropping it
+/// after the last computes exactly the ciphertexts of the server holding every key, in order and in
+/// parallel, and holds no more keys at once than `key_memory` predicts.
+#[test]
+fn lazily_loaded_keys_give_the_same_ciphertexts_as_keys_held_throughout() {
+    let (_, out) = compile_small("e2e-lazy");
+    let plan = &out.plan;
+    let params = Parameters::new(&plan.params, AllowInsecure::YesForTestsOnly).unwrap();
+    let keys = generate_keys(plan, &params, None).unwrap();
+    let file_bytes = eval_keys_to_bytes(plan, &keys.eval);
+    let window_keys = keys.eval.galois_elements().count();
+    let eager = PlanExecutor::new(plan, &params, keys.eval).unwrap();
+    let lazy = PlanExecutor::from_key_file(
+        plan,
+        &params,
+        EvalKeyFile::from_bytes(file_bytes, plan, &params, "eval.keys").unwrap(),
+    )
+    .unwrap();
+    let x = frames(&[1, 8], 1, 31, 1.0).unwrap().remove(0)[0]
+        .data
+        .clone();
+    let cts = encrypt_inputs(plan, &params, &keys.public, std::slice::from_ref(&x)).unwrap();
+    let want = eager.run(cts.clone(), &ExecOptions::default()).unwrap();
+    let predicted = key_memory(plan, &params).unwrap();
+    assert!(window_keys > 1, "the plan rotates with {window_keys} keys");
+    assert!(predicted.peak_window_keys <= window_keys, "{predicted:?}");
+    for schedule in [Schedule::Sequential, Schedule::Parallel { width: 2 }] {
+        let got = lazy
+            .run(
+                cts.clone(),
+                &ExecOptions {
+                    schedule,
+                    ..ExecOptions::default()
+                },
+            )
+            .unwrap();
+        assert!(got.outputs == want.outputs, "{schedule:?}: outputs differ");
+        let s = &got.stats;
+        // No bootstrapping, no conjugation: every rotation key is a window key, read once per run;
+        // only the relinearisation key stays resident.
+        assert_eq!(s.key_loads, window_keys, "{s:?}");
+        assert_eq!(
+            s.resident_key_bytes + predicted.all_window_bytes,
+            want.stats.resident_key_bytes,
+            "{s:?} {predicted:?}"
+        );
+        assert_eq!(s.resident_key_bytes, predicted.resident_bytes, "{s:?}");
+        // The window never holds more than the in-order liveness bound.
+        assert!(
+            s.peak_window_keys <= predicted.peak_window_keys,
+            "{s:?} {predicted:?}"
+        );
+        assert!(
+            s.peak_window_key_bytes <= predicted.peak_window_bytes,
+            "{s:?} {predicted:?}"
+        );
+        eprintln!(
+            "{schedule:?}: {} keys, at most {} held at once (predicted {})",
+            s.key_loads, s.peak_window_keys, predicted.peak_window_keys
+        );
+    }
+    // Eager holds them all from the start.
+    assert_eq!(want.stats.key_loads, 0);
 }
 
 // ---- the split commands through the built binary ----
@@ -257,6 +325,72 @@ fn split_commands_with_keys_on_separate_sides() {
         ]),
         "another plan",
     );
+
+    // A second keygen for the same plan makes another key set: its eval.keys are refused for inputs
+    // encrypted under the first one's public key, and its secret key for the first one's outputs.
+    let again = root.join("again");
+    ok(&fhec(&[
+        "keygen",
+        &plan,
+        "--out",
+        &s(&again),
+        "--allow-insecure",
+    ]));
+    fails(
+        &fhec(&[
+            "run",
+            &plan,
+            "--eval-keys",
+            &s(&again.join("eval.keys")),
+            "--input",
+            &in_ct,
+            "-o",
+            &s(&root.join("never.ct")),
+            "--allow-insecure",
+        ]),
+        "another keygen",
+    );
+    fails(
+        &fhec(&[
+            "decrypt",
+            &plan,
+            "--secret-key",
+            &s(&again.join("secret.key")),
+            "--input",
+            &out_ct,
+            "-o",
+            &s(&root.join("never.npy")),
+            "--allow-insecure",
+        ]),
+        "another keygen",
+    );
+    // Truncated or tampered evaluation keys are refused when the server opens them, before it runs.
+    let keys = std::fs::read(server.join("eval.keys")).unwrap();
+    let bad_keys = root.join("bad-eval.keys");
+    let mut flipped = keys.clone();
+    flipped[keys.len() / 2] ^= 0x04;
+    for (content, needle) in [
+        (flipped, "corrupt"),
+        (keys[..keys.len() - 1].to_vec(), "corrupt or truncated"),
+        (keys[..keys.len() / 2].to_vec(), "corrupt or truncated"),
+    ] {
+        std::fs::write(&bad_keys, content).unwrap();
+        fails(
+            &fhec(&[
+                "run",
+                &plan,
+                "--eval-keys",
+                &s(&bad_keys),
+                "--input",
+                &in_ct,
+                "-o",
+                &s(&root.join("never.ct")),
+                "--allow-insecure",
+            ]),
+            needle,
+        );
+    }
+    assert!(!root.join("never.ct").exists());
 
     // Tampered and truncated ciphertext files are errors, and nothing is written.
     let bytes = std::fs::read(&out_ct).unwrap();

@@ -5,7 +5,7 @@ use std::path::PathBuf;
 
 use fhec_ir::npy::to_npy_f32;
 use fhec_ir::Tensor;
-use fhec_runtime::exec::files::{ciphertexts_from_bytes, secret_key_from_bytes, FileKind};
+use fhec_runtime::exec::files::{ciphertexts_from_bytes_in, secret_key_from_bytes, FileKind};
 use fhec_runtime::exec::PlanDecryptor;
 
 use crate::encrypted_infer::{exec_err, write_atomic, BoundPlan};
@@ -32,15 +32,18 @@ pub struct Args {
 
 pub fn run(args: Args) -> Result<(), CliError> {
     let bound = BoundPlan::load(&args.plan, args.allow_insecure)?;
-    let secret = bound.read(&args.secret_key, "secret key", secret_key_from_bytes)?;
-    let cts = bound.read(
+    let (keyset, secret) = bound.read(&args.secret_key, "secret key", secret_key_from_bytes)?;
+    let (found, cts) = bound.read(
         &args.input,
         "encrypted outputs",
         |plan, params, bytes, file| {
-            ciphertexts_from_bytes(FileKind::OutputCiphertexts, plan, params, bytes, file)
+            ciphertexts_from_bytes_in(FileKind::OutputCiphertexts, plan, params, bytes, file)
         },
     )?;
     let input_file = args.input.display().to_string();
+    keyset
+        .check(&args.secret_key.display().to_string(), found, &input_file)
+        .map_err(exec_err)?;
     let BoundPlan { plan, params } = bound;
     let decryptor = PlanDecryptor::new(&params, secret).map_err(exec_err)?;
     let mut values = Vec::new();

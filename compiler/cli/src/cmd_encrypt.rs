@@ -4,7 +4,9 @@
 use std::path::PathBuf;
 
 use fhec_runtime::exec::encrypt_inputs;
-use fhec_runtime::exec::files::{ciphertexts_to_bytes, public_key_from_bytes, FileKind};
+use fhec_runtime::exec::files::{
+    ciphertexts_to_bytes_in, public_key_from_bytes, FileKind, KeySetId,
+};
 
 use crate::encrypted_infer::{exec_err, plan_frames, write_atomic, BoundPlan};
 use crate::error::CliError;
@@ -46,7 +48,12 @@ pub fn run(args: Args) -> Result<(), CliError> {
     })?;
     let cts =
         encrypt_inputs(&plan, &params, &public, std::slice::from_ref(frame)).map_err(exec_err)?;
-    let bytes = ciphertexts_to_bytes(FileKind::InputCiphertexts, &plan, &cts);
+    let bytes = ciphertexts_to_bytes_in(
+        FileKind::InputCiphertexts,
+        &plan,
+        KeySetId::of(&public),
+        &cts,
+    );
     write_atomic(&args.output, &bytes)?;
     println!(
         "frame {} of {} encrypted into {} ciphertext(s), {} bytes: {}",

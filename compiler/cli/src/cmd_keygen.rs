@@ -4,12 +4,12 @@
 
 use std::path::PathBuf;
 
-use fhec_runtime::exec::files::{
-    eval_keys_with_bootstrap_to_bytes, public_key_to_bytes, secret_key_to_bytes,
-};
-use fhec_runtime::exec::{generate_keys, key_counts, progress_bar};
+use fhec_runtime::exec::files::{public_key_to_bytes, secret_key_to_bytes};
+use fhec_runtime::exec::{key_counts, key_memory, progress_bar};
 
-use crate::encrypted_infer::{check_key_memory, exec_err, write_atomic, BoundPlan, KeysReport};
+use crate::encrypted_infer::{
+    check_key_memory, exec_err, write_atomic, write_keys, BoundPlan, KeysReport,
+};
 use crate::error::CliError;
 
 #[derive(Debug, clap::Args)]
@@ -32,25 +32,28 @@ pub fn run(args: Args) -> Result<(), CliError> {
             format!("creating {}: {e}", args.out.display()),
         ))
     })?;
-    let counts = KeysReport::from(&key_counts(&plan, &params).map_err(exec_err)?);
+    let counts = KeysReport::new(
+        &key_counts(&plan, &params).map_err(exec_err)?,
+        &key_memory(&plan, &params).map_err(exec_err)?,
+    );
+    // Keygen itself holds one key at a time; the check is for the server that will run the plan
+    // (usually this machine too), so that keys it cannot hold are not made.
     check_key_memory(&counts)?;
     let pb = progress_bar(counts.total, "keygen", false);
-    let keys = generate_keys(&plan, &params, Some(&pb)).map_err(exec_err)?;
+    // Each evaluation key is written as it is made, then dropped; a bootstrapping plan's
+    // encapsulation keys go into eval.keys too: they are public evaluation material.
+    let (keys, keyset, eval_size) = write_keys(&plan, &params, &args.out.join("eval.keys"), &pb)?;
     pb.finish_and_clear();
-    // A bootstrapping plan's encapsulation keys go into eval.keys too: they are public evaluation material.
-    let eval =
-        eval_keys_with_bootstrap_to_bytes(&plan, &params, &keys.eval, keys.bootstrap.as_ref());
     let public = public_key_to_bytes(&plan, &keys.public);
-    let secret = secret_key_to_bytes(&plan, &keys.secret);
-    write_atomic(&args.out.join("eval.keys"), &eval)?;
+    let secret = secret_key_to_bytes(&plan, keyset, &keys.secret);
     write_atomic(&args.out.join("public.key"), &public)?;
     write_atomic(&args.out.join("secret.key"), &secret)?;
     println!(
-        "keys for plan {} (fingerprint {}) in {}: {counts}; eval.keys {} bytes, public.key {} bytes, secret.key {} bytes (keep it on the client)",
+        "keys for plan {} (fingerprint {}, key set {keyset}) in {}: {counts}; eval.keys {} bytes, public.key {} bytes, secret.key {} bytes (keep it on the client)",
         args.plan.display(),
         plan.model_fingerprint,
         args.out.display(),
-        eval.len(),
+        eval_size,
         public.len(),
         secret.len()
     );

@@ -5,11 +5,13 @@
 use std::path::PathBuf;
 
 use fhec_runtime::exec::files::{
-    ciphertexts_from_bytes, ciphertexts_to_bytes, eval_keys_with_bootstrap_from_bytes, FileKind,
+    ciphertexts_from_bytes_in, ciphertexts_to_bytes_in, EvalKeyFile, FileKind,
 };
 use fhec_runtime::exec::{progress_bar, ExecOptions, PlanExecutor};
 
-use crate::encrypted_infer::{exec_err, peak_rss_bytes, write_atomic, BoundPlan, ScheduleArg};
+use crate::encrypted_infer::{
+    exec_err, key_load_line, peak_rss_bytes, write_atomic, BoundPlan, ScheduleArg,
+};
 use crate::error::CliError;
 
 #[derive(Debug, clap::Args)]
@@ -38,22 +40,22 @@ pub struct Args {
 
 pub fn run(args: Args) -> Result<(), CliError> {
     let bound = BoundPlan::load(&args.plan, args.allow_insecure)?;
-    // The bootstrapping keys, when the plan bootstraps (an error if the file lacks them).
-    let (keys, bootstrap) = bound.read(
-        &args.eval_keys,
-        "evaluation keys",
-        eval_keys_with_bootstrap_from_bytes,
-    )?;
-    let inputs = bound.read(
+    let (keyset, inputs) = bound.read(
         &args.input,
         "encrypted inputs",
         |plan, params, bytes, file| {
-            ciphertexts_from_bytes(FileKind::InputCiphertexts, plan, params, bytes, file)
+            ciphertexts_from_bytes_in(FileKind::InputCiphertexts, plan, params, bytes, file)
         },
     )?;
     let BoundPlan { plan, params } = bound;
-    let executor =
-        PlanExecutor::with_bootstrap(&plan, &params, keys, bootstrap).map_err(exec_err)?;
+    // The keys are checked whole here (index, every key's checksum, the bootstrapping section when the
+    // plan bootstraps); the plan's own rotation keys are then read when first needed and dropped after
+    // their last use.
+    let keys = EvalKeyFile::open(&args.eval_keys, &plan, &params).map_err(exec_err)?;
+    keys.keyset()
+        .check(keys.name(), keyset, &args.input.display().to_string())
+        .map_err(exec_err)?;
+    let executor = PlanExecutor::from_key_file(&plan, &params, keys).map_err(exec_err)?;
     let pb = progress_bar(plan.instrs.len() as u64, "run", args.json);
     let out = executor
         .run(
@@ -66,7 +68,7 @@ pub fn run(args: Args) -> Result<(), CliError> {
         )
         .map_err(exec_err)?;
     pb.finish_and_clear();
-    let bytes = ciphertexts_to_bytes(FileKind::OutputCiphertexts, &plan, &out.outputs);
+    let bytes = ciphertexts_to_bytes_in(FileKind::OutputCiphertexts, &plan, keyset, &out.outputs);
     write_atomic(&args.output, &bytes)?;
     let s = &out.stats;
     if args.json {
@@ -79,6 +81,11 @@ pub fn run(args: Args) -> Result<(), CliError> {
             "bootstraps": s.bootstraps,
             "plaintexts_encoded": s.plaintexts_encoded,
             "peak_live_ciphertexts": s.peak_live_ciphertexts,
+            "resident_key_bytes": s.resident_key_bytes,
+            "key_loads": s.key_loads,
+            "key_load_seconds": s.key_load_seconds,
+            "peak_window_keys": s.peak_window_keys,
+            "peak_window_key_bytes": s.peak_window_key_bytes,
             "schedule": format!("{:?}", args.schedule),
             "peak_rss_bytes": peak_rss_bytes(),
         });
@@ -94,6 +101,7 @@ pub fn run(args: Args) -> Result<(), CliError> {
             args.output.display(),
             bytes.len()
         );
+        println!("{}", key_load_line(s));
     }
     Ok(())
 }

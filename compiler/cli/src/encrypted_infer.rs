@@ -12,9 +12,11 @@ use fhec_ir::ckks_params::{AllowInsecure, CkksParamsLiteral};
 use fhec_ir::plan::{binary, Plan};
 use fhec_ir::{Graph, Tensor};
 use fhec_runtime::ckks::Parameters;
+use fhec_runtime::exec::files::{temporary_path, EvalKeyFile, EvalKeysWriter, KeySetId};
 use fhec_runtime::exec::{
-    bootstrap_declaration, encrypt_inputs, generate_keys, key_counts, progress_bar, ExecError,
-    ExecOptions, KeyCounts, PlanDecryptor, PlanExecutor, Schedule,
+    bootstrap_declaration, encrypt_inputs, generate_keys_with, key_counts, key_memory,
+    progress_bar, ClientKeys, ExecError, ExecOptions, ExecStats, KeyCounts, KeyMemory,
+    PlanDecryptor, PlanExecutor, ProgressBar, Schedule,
 };
 use serde::Serialize;
 
@@ -96,15 +98,7 @@ pub fn read_input(path: &Path, what: &str) -> Result<Vec<u8>, CliError> {
 /// Writes `bytes` to `path` through a temporary file in the same directory and a rename, so that a
 /// failure leaves nothing half-written.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), CliError> {
-    let dir = path
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().to_string())
-        .unwrap_or_else(|| "out".into());
-    let tmp = dir.join(format!(".{name}.tmp{}", std::process::id()));
+    let tmp = temporary_path(path);
     std::fs::write(&tmp, bytes).map_err(|e| {
         let _ = std::fs::remove_file(&tmp);
         CliError::Output(std::io::Error::new(
@@ -144,21 +138,102 @@ pub fn plan_frames(plan: &Plan, data: &Tensor, file: &str) -> Result<Vec<Vec<f64
 
 const GIB: f64 = (1u64 << 30) as f64;
 
-/// Refuses to generate keys that cannot fit: the evaluation keys alone would exceed the memory the
-/// system has available (MemAvailable), so the run would be killed hours in, or push others out.
+/// Refuses to run a plan whose keys cannot fit: the keys the server holds at once (the resident ones
+/// plus the widest window of the plan's rotation keys) would exceed the memory the system has
+/// available (MemAvailable), so the run would be killed hours in, or push others out.
 pub fn check_key_memory(keys: &KeysReport) -> Result<(), CliError> {
     let Some(available) = available_memory_bytes() else {
         return Ok(());
     };
-    if keys.bytes > available {
+    if keys.peak_bytes > available {
         return Err(CliError::Usage(format!(
-            "the plan's evaluation keys ({keys}) need {:.1} GiB, more than the {:.1} GiB of memory available; \
-             run on a machine with more memory, or compile a plan with fewer distinct rotations",
-            keys.bytes as f64 / GIB,
+            "the plan's evaluation keys ({keys}) need {:.1} GiB at once on the server, more than the \
+             {:.1} GiB of memory available; run on a machine with more memory, or compile a plan with \
+             fewer distinct rotations",
+            keys.peak_bytes as f64 / GIB,
             available as f64 / GIB
         )));
     }
     Ok(())
+}
+
+/// Makes the keys of one key set: the evaluation keys streamed into `eval_path` one key at a time
+/// (none is held after it is written), the secret and public keys returned to the client. Returns
+/// them with the key set id and the eval file's size.
+pub fn write_keys(
+    plan: &Plan,
+    params: &Parameters,
+    eval_path: &Path,
+    progress: &ProgressBar,
+) -> Result<(ClientKeys, KeySetId, u64), CliError> {
+    // The file is created when the public key (whose seed names the key set) exists.
+    let writer: std::cell::RefCell<Option<EvalKeysWriter>> = std::cell::RefCell::new(None);
+    let keys = generate_keys_with(
+        plan,
+        params,
+        Some(progress),
+        &mut |public| {
+            *writer.borrow_mut() = Some(EvalKeysWriter::create(
+                eval_path,
+                plan,
+                params,
+                KeySetId::of(public),
+            )?);
+            Ok(())
+        },
+        &mut |key| match writer.borrow_mut().as_mut() {
+            Some(w) => w.add(key),
+            None => Err(ExecError::Inputs {
+                what: "an evaluation key came before the public key".into(),
+            }),
+        },
+    )
+    .map_err(exec_err)?;
+    let writer = writer
+        .into_inner()
+        .ok_or_else(|| CliError::Usage("keygen made no public key".into()))?;
+    let size = writer.finish().map_err(exec_err)?;
+    let keyset = KeySetId::of(&keys.public);
+    Ok((keys, keyset, size))
+}
+
+/// The summary line of a run's key loading.
+pub fn key_load_line(stats: &ExecStats) -> String {
+    format!(
+        "keys: {:.2} GiB resident, {} loaded at first use ({:.1} s), at most {} ({:.2} GiB) held at once",
+        stats.resident_key_bytes as f64 / GIB,
+        stats.key_loads,
+        stats.key_load_seconds,
+        stats.peak_window_keys,
+        stats.peak_window_key_bytes as f64 / GIB
+    )
+}
+
+/// A directory removed (with what is in it) when dropped: infer's eval.keys between its client and
+/// server sides.
+struct ScratchDir(PathBuf);
+
+impl ScratchDir {
+    fn new() -> Result<Self, CliError> {
+        let nanos = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.subsec_nanos())
+            .unwrap_or(0);
+        let dir = std::env::temp_dir().join(format!("fhec-infer-{}-{nanos}", std::process::id()));
+        std::fs::create_dir_all(&dir).map_err(|e| {
+            CliError::Output(std::io::Error::new(
+                e.kind(),
+                format!("creating {}: {e}", dir.display()),
+            ))
+        })?;
+        Ok(Self(dir))
+    }
+}
+
+impl Drop for ScratchDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
 }
 
 /// MemAvailable from /proc/meminfo, in bytes.
@@ -209,12 +284,20 @@ pub struct KeysReport {
     pub encapsulation: usize,
     /// Memory of the switching keys (level-truncated where the plan allows).
     pub bytes: u64,
+    /// Of those, what the server holds at once reading them lazily: the resident keys plus the widest
+    /// window of the plan's own rotation keys.
+    pub peak_bytes: u64,
+    pub resident_bytes: u64,
+    pub peak_window_keys: usize,
 }
 
-impl From<&KeyCounts> for KeysReport {
-    fn from(c: &KeyCounts) -> Self {
+impl KeysReport {
+    pub fn new(c: &KeyCounts, m: &KeyMemory) -> Self {
         Self {
             bytes: c.bytes,
+            peak_bytes: m.peak_bytes(),
+            resident_bytes: m.resident_bytes,
+            peak_window_keys: m.peak_window_keys,
             total: c.total(),
             rotations: c.rotations,
             bootstrap_rotations: c.bootstrap_rotations,
@@ -241,7 +324,15 @@ impl std::fmt::Display for KeysReport {
         if self.encapsulation > 0 {
             write!(f, ", {} encapsulation", self.encapsulation)?;
         }
-        write!(f, " ({:.2} GiB)", self.bytes as f64 / GIB)
+        write!(
+            f,
+            " ({:.2} GiB; the server holds {:.2} GiB at once: {:.2} GiB resident, at most {} rotation \
+             keys of the plan's own)",
+            self.bytes as f64 / GIB,
+            self.peak_bytes as f64 / GIB,
+            self.resident_bytes as f64 / GIB,
+            self.peak_window_keys
+        )
     }
 }
 
@@ -281,6 +372,13 @@ struct RunReport {
     /// relative change of a value the alignment caused.
     scale_alignments: usize,
     max_alignment_rel: f64,
+    /// Key liveness: the keys held all run, and the plan's rotation keys read at first use and
+    /// dropped after the last (loads, seconds, the most held at once).
+    resident_key_bytes: u64,
+    key_loads: usize,
+    key_load_seconds: f64,
+    peak_window_keys: usize,
+    peak_window_key_bytes: u64,
 }
 
 /// The ReLU approximation of `fhec compile`'s default (`--relu`), which `infer MODEL.onnx` uses too.
@@ -496,20 +594,36 @@ pub fn run(target: InferTarget<'_>, settings: &InferSettings<'_>) -> Result<(), 
         frames.len()
     ));
 
-    // Client: keys. The server gets only the evaluation keys (moved into the executor).
+    // Client: keys. The evaluation keys go to a file as they are made, as `fhec keygen` writes them;
+    // the server side opens that file and reads each key when it first needs it, as `fhec run` does.
+    // The secret key stays here, with the decryptor.
     let keygen_start = Instant::now();
-    let counts = key_counts(&plan, &params).map_err(exec_err)?;
-    check_key_memory(&KeysReport::from(&counts))?;
-    status(format!("keygen: {} ...", KeysReport::from(&counts)));
-    let pb = progress_bar(counts.total(), "keygen", json);
-    let keys = generate_keys(&plan, &params, Some(&pb)).map_err(exec_err)?;
+    let keys_report = KeysReport::new(
+        &key_counts(&plan, &params).map_err(exec_err)?,
+        &key_memory(&plan, &params).map_err(exec_err)?,
+    );
+    check_key_memory(&keys_report)?;
+    status(format!("keygen: {keys_report} ..."));
+    let scratch = ScratchDir::new()?;
+    let eval_path = scratch.0.join("eval.keys");
+    let pb = progress_bar(keys_report.total, "keygen", json);
+    let (client, _, eval_size) = write_keys(&plan, &params, &eval_path, &pb)?;
     pb.finish_and_clear();
     let keygen_seconds = keygen_start.elapsed().as_secs_f64();
-    status(format!("keygen: done in {keygen_seconds:.1} s"));
-    let public = keys.public;
-    let decryptor = PlanDecryptor::new(&params, keys.secret).map_err(exec_err)?;
-    let executor = PlanExecutor::with_bootstrap(&plan, &params, keys.eval, keys.bootstrap)
-        .map_err(exec_err)?;
+    status(format!(
+        "keygen: done in {keygen_seconds:.1} s ({} of evaluation keys written to {})",
+        human_bytes(eval_size),
+        eval_path.display()
+    ));
+    let public = client.public;
+    let decryptor = PlanDecryptor::new(&params, client.secret).map_err(exec_err)?;
+    let open_start = Instant::now();
+    let key_file = EvalKeyFile::open(&eval_path, &plan, &params).map_err(exec_err)?;
+    let executor = PlanExecutor::from_key_file(&plan, &params, key_file).map_err(exec_err)?;
+    status(format!(
+        "server: keys opened and checked, resident keys read in {:.1} s",
+        open_start.elapsed().as_secs_f64()
+    ));
 
     let mut outputs = Vec::new();
     let mut reference = Vec::new();
@@ -538,17 +652,23 @@ pub fn run(target: InferTarget<'_>, settings: &InferSettings<'_>) -> Result<(), 
             .map_err(exec_err)?;
         pb.finish_and_clear();
         status(format!(
-            "frame {}/{}: {:.1} s on the server ({} bootstraps, peak {} live ciphertexts)",
+            "frame {}/{}: {:.1} s on the server ({} bootstraps, peak {} live ciphertexts); {}",
             k + 1,
             frames.len(),
             out.stats.seconds,
             out.stats.bootstraps,
-            out.stats.peak_live_ciphertexts
+            out.stats.peak_live_ciphertexts,
+            key_load_line(&out.stats)
         ));
         run_seconds += out.stats.seconds;
         bootstraps = out.stats.bootstraps;
         let st = &out.stats;
         run_report = RunReport {
+            key_loads: st.key_loads,
+            key_load_seconds: st.key_load_seconds,
+            resident_key_bytes: st.resident_key_bytes,
+            peak_window_keys: st.peak_window_keys,
+            peak_window_key_bytes: st.peak_window_key_bytes,
             instructions: st.instructions,
             rotations: st.rotations,
             hoisted_rotations: st.hoisted_rotations,
@@ -601,7 +721,7 @@ pub fn run(target: InferTarget<'_>, settings: &InferSettings<'_>) -> Result<(), 
     let report = InferReport {
         plan: shown.clone(),
         schedule: format!("{:?}", settings.schedule),
-        keys: KeysReport::from(&counts),
+        keys: keys_report,
         frames: frames.len(),
         r2: crate::cmd_simulate::r2_score(&outputs, &reference),
         outputs,
@@ -641,6 +761,10 @@ pub fn run(target: InferTarget<'_>, settings: &InferSettings<'_>) -> Result<(), 
     use std::io::Write;
     std::io::stdout().lock().write_all(text.as_bytes())?;
     Ok(())
+}
+
+fn human_bytes(b: u64) -> String {
+    format!("{:.2} GiB", b as f64 / GIB)
 }
 
 fn human_report(r: &InferReport) -> String {

@@ -19,6 +19,7 @@ use crate::ckks::{
     SecretKey, SwitchingKey,
 };
 use crate::exec::error::ExecError;
+use crate::exec::files::EvalKey;
 use crate::ring::automorphism::{galois_element_for_conjugation, galois_element_for_rotation};
 
 /// The three key sets of one plan.
@@ -215,10 +216,7 @@ impl KeyPlan {
             .into_iter()
             .filter(|&(g, _)| g != 1 && g != conjugation_element)
             .collect();
-        let key_bytes = |level: usize| -> u64 {
-            let q_len = level + 1;
-            (q_len.div_ceil(params.alpha()) * 2 * (q_len + params.p().len()) * n * 8) as u64
-        };
+        let key_bytes = |level: usize| Self::key_bytes_at(params, level);
         let mut bytes: u64 = rotations.iter().map(|&(_, l)| key_bytes(l)).sum();
         bytes += conjugation_level.map_or(0, key_bytes) + relin_level.map_or(0, key_bytes);
         if circuit.is_some() {
@@ -233,6 +231,12 @@ impl KeyPlan {
             relinearization: relin_level,
             bytes,
         })
+    }
+
+    /// Memory of one switching key at `level` (both halves expanded, as the server holds it).
+    fn key_bytes_at(params: &Parameters, level: usize) -> u64 {
+        let q_len = level + 1;
+        (q_len.div_ceil(params.alpha()) * 2 * (q_len + params.p().len()) * params.n() * 8) as u64
     }
 
     fn counts(&self) -> KeyCounts {
@@ -256,21 +260,118 @@ pub fn held_key_bytes(eval: &EvaluationKeys) -> u64 {
         .sum()
 }
 
+/// What the server holds of the keys while it runs the plan from its key file
+/// ([`crate::exec::PlanExecutor::from_key_file`]): the resident keys (the bootstrapping circuit's
+/// rotations, conjugation, relinearisation, the switch back from the sparse secret) for the whole run,
+/// and each other rotation key from its first to its last use in plan order.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct KeyMemory {
+    pub resident_bytes: u64,
+    /// The most bytes and keys of the plan's own rotation keys alive at once (in plan order; the
+    /// parallel schedule holds a subset of that at any time).
+    pub peak_window_bytes: u64,
+    pub peak_window_keys: usize,
+    /// The same window keys held for the whole run instead (what liveness saves).
+    pub all_window_bytes: u64,
+}
+
+impl KeyMemory {
+    pub fn peak_bytes(&self) -> u64 {
+        self.resident_bytes + self.peak_window_bytes
+    }
+}
+
+/// The server's key memory for `plan` (see [`KeyMemory`]).
+pub fn key_memory(plan: &Plan, params: &Parameters) -> Result<KeyMemory, ExecError> {
+    let key_plan = KeyPlan::new(plan, params)?;
+    let n = params.n();
+    let resident: std::collections::HashSet<u64> = key_plan
+        .circuit
+        .as_ref()
+        .map(|c| {
+            c.rotations()
+                .into_iter()
+                .map(|k| galois_element_for_rotation(k, n))
+                .collect()
+        })
+        .unwrap_or_default();
+    // First and last instruction rotating with each window key.
+    let mut span: BTreeMap<u64, (usize, usize)> = BTreeMap::new();
+    for (i, ins) in plan.instrs.iter().enumerate() {
+        if let CtOp::Rotate { steps, .. } = ins.op {
+            let g = galois_element_for_rotation(steps, n);
+            if g != 1 && !resident.contains(&g) {
+                let s = span.entry(g).or_insert((i, i));
+                s.1 = i;
+            }
+        }
+    }
+    let mut memory = KeyMemory::default();
+    // Size of each key as keygen makes it (level-truncated to its last-use level).
+    let mut events: Vec<(usize, bool, u64)> = Vec::new();
+    for &(g, level) in &key_plan.rotations {
+        let bytes = KeyPlan::key_bytes_at(params, level);
+        match span.get(&g) {
+            Some(&(first, last)) => {
+                memory.all_window_bytes += bytes;
+                events.push((first, true, bytes));
+                events.push((last, false, bytes));
+            }
+            // Resident (the circuit's), or declared but never used (never loaded).
+            None if resident.contains(&g) => memory.resident_bytes += bytes,
+            None => {}
+        }
+    }
+    memory.resident_bytes += key_plan.bytes
+        - key_plan
+            .rotations
+            .iter()
+            .map(|&(_, l)| KeyPlan::key_bytes_at(params, l))
+            .sum::<u64>();
+    // Loads before drops at the same instruction (a key used once is alive during it).
+    events.sort_by_key(|&(at, load, _)| (at, !load));
+    let (mut bytes, mut keys) = (0u64, 0usize);
+    for (_, load, b) in events {
+        if load {
+            bytes += b;
+            keys += 1;
+            memory.peak_window_bytes = memory.peak_window_bytes.max(bytes);
+            memory.peak_window_keys = memory.peak_window_keys.max(keys);
+        } else {
+            bytes -= b;
+            keys -= 1;
+        }
+    }
+    Ok(memory)
+}
+
 /// Every key `generate_keys` makes for `plan`, by kind.
 pub fn key_counts(plan: &Plan, params: &Parameters) -> Result<KeyCounts, ExecError> {
     Ok(KeyPlan::new(plan, params)?.counts())
 }
 
+/// The client's own keys of one key set (the evaluation keys went to the sink).
+#[derive(Debug)]
+pub struct ClientKeys {
+    pub secret: SecretKey,
+    pub public: PublicKey,
+}
+
 /// Generates a fresh secret key, the public key, and exactly the evaluation keys the plan uses: the
 /// relinearisation key if it multiplies ciphertexts, one Galois key per rotation step, and the
 /// conjugation key if it conjugates; for a bootstrapping plan also the circuit's rotation keys,
-/// conjugation, relinearisation and the two encapsulation keys. `progress` advances once per key
-/// (`key_counts(..).total()` in all).
-pub fn generate_keys(
+/// conjugation, relinearisation and the two encapsulation keys. Each evaluation key goes to `sink` as
+/// soon as it is made (so a caller that writes and drops it holds one key at a time; the
+/// encapsulation keys come last). `public` sees the public key before any evaluation key (a file
+/// writer takes its key set id from it). `progress` advances once per key (`key_counts(..).total()`
+/// in all).
+pub fn generate_keys_with(
     plan: &Plan,
     params: &Parameters,
     progress: Option<&ProgressBar>,
-) -> Result<PlanKeys, ExecError> {
+    public: &mut dyn FnMut(&PublicKey) -> Result<(), ExecError>,
+    sink: &mut dyn FnMut(EvalKey) -> Result<(), ExecError>,
+) -> Result<ClientKeys, ExecError> {
     let key_plan = KeyPlan::new(plan, params)?;
     let tick = |k: u64| {
         if let Some(pb) = progress {
@@ -278,11 +379,11 @@ pub fn generate_keys(
         }
     };
     let mut keygen = KeyGenerator::new(params)?;
-    let public = keygen.public_key();
+    let public_key = keygen.public_key();
+    public(&public_key)?;
     tick(1);
-    let mut galois = BTreeMap::new();
     for &(g, level) in &key_plan.rotations {
-        galois.insert(g, keygen.galois_key_up_to(g, level));
+        sink(EvalKey::Galois(g, keygen.galois_key_up_to(g, level)))?;
         tick(1);
     }
     if let Some(circuit) = &key_plan.circuit {
@@ -301,45 +402,64 @@ pub fn generate_keys(
             circuit.boot_params().ephemeral_prime_bits,
             false,
         )?;
-        tick(4);
         if let Some(pb) = progress {
             pb.set_message("");
         }
-        galois.extend(eval.galois);
-        return Ok(PlanKeys {
-            secret: keygen.into_secret_key(),
-            public,
-            eval: EvaluationKeys {
-                fingerprint: eval.fingerprint,
-                relin: eval.relin,
-                galois,
-            },
-            bootstrap: Some(EncapsulationKeys {
-                to_sparse,
-                from_sparse,
-            }),
-        });
+        if let Some(k) = eval.relin {
+            sink(EvalKey::Relinearization(k))?;
+        }
+        for (g, k) in eval.galois {
+            sink(EvalKey::Galois(g, k))?;
+        }
+        sink(EvalKey::Encapsulation(EncapsulationKeys {
+            to_sparse,
+            from_sparse,
+        }))?;
+        tick(4);
+    } else {
+        if let Some(level) = key_plan.conjugation {
+            let g = galois_element_for_conjugation(params.n());
+            sink(EvalKey::Galois(g, keygen.galois_key_up_to(g, level)))?;
+            tick(1);
+        }
+        if let Some(level) = key_plan.relinearization {
+            sink(EvalKey::Relinearization(keygen.relin_key_up_to(level)))?;
+            tick(1);
+        }
     }
-    if let Some(level) = key_plan.conjugation {
-        let g = galois_element_for_conjugation(params.n());
-        galois.insert(g, keygen.galois_key_up_to(g, level));
-        tick(1);
-    }
-    let relin = key_plan.relinearization.map(|level| {
-        let k = keygen.relin_key_up_to(level);
-        tick(1);
-        k
-    });
-    let eval = EvaluationKeys {
-        fingerprint: params.fingerprint(),
-        relin,
-        galois,
-    };
-    Ok(PlanKeys {
+    Ok(ClientKeys {
         secret: keygen.into_secret_key(),
-        public,
+        public: public_key,
+    })
+}
+
+/// [`generate_keys_with`], every key held in memory.
+pub fn generate_keys(
+    plan: &Plan,
+    params: &Parameters,
+    progress: Option<&ProgressBar>,
+) -> Result<PlanKeys, ExecError> {
+    let mut eval = EvaluationKeys {
+        fingerprint: params.fingerprint(),
+        relin: None,
+        galois: BTreeMap::new(),
+    };
+    let mut bootstrap = None;
+    let client = generate_keys_with(plan, params, progress, &mut |_| Ok(()), &mut |key| {
+        match key {
+            EvalKey::Relinearization(k) => eval.relin = Some(k),
+            EvalKey::Galois(g, k) => {
+                eval.galois.insert(g, k);
+            }
+            EvalKey::Encapsulation(e) => bootstrap = Some(e),
+        }
+        Ok(())
+    })?;
+    Ok(PlanKeys {
+        secret: client.secret,
+        public: client.public,
         eval,
-        bootstrap: None,
+        bootstrap,
     })
 }
 

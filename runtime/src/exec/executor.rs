@@ -21,6 +21,9 @@ use crate::error::RuntimeError;
 use crate::exec::client::{bootstrap_preset_of, EncapsulationKeys};
 use crate::exec::dataflow::Dataflow;
 use crate::exec::error::ExecError;
+use crate::exec::files::{EvalKeyFile, RELINEARIZATION_TAG};
+use crate::exec::keywindow::{rotate_hoisted_with, KeyWindow, LazyKeys};
+use crate::ring::automorphism::{galois_element_for_conjugation, galois_element_for_rotation};
 
 /// Relative tolerance on log2(scale) for values whose scale the executor sets exactly (products with a
 /// plaintext or constant): f64 rounding of products and quotients of scales stays far below it.
@@ -69,6 +72,15 @@ pub struct ExecStats {
     /// Plaintexts encoded, and the largest number cached at once.
     pub plaintexts_encoded: usize,
     pub peak_cached_plaintexts: usize,
+    /// Memory of the keys held for the whole run (all of them for an executor built from keys in
+    /// memory; the bootstrapping and other shared keys for one reading its key file lazily).
+    pub resident_key_bytes: u64,
+    /// Window keys (the plan's own rotation keys, read from the key file at first use and dropped
+    /// after the last): loads, seconds spent loading, and the most held at once.
+    pub key_loads: usize,
+    pub key_load_seconds: f64,
+    pub peak_window_keys: usize,
+    pub peak_window_key_bytes: u64,
 }
 
 impl ExecStats {
@@ -116,6 +128,7 @@ struct RunState {
     constant_remaining: HashMap<PtId, usize>,
     /// The oldest instruction not yet run.
     next: usize,
+    window: KeyWindow,
 }
 
 impl RunState {
@@ -198,6 +211,9 @@ pub struct PlanExecutor<'p> {
     product_scales: HashMap<usize, f64>,
     /// Which instructions wait for which (for parallel batches and out-of-order freeing).
     flow: Dataflow,
+    /// The keys read from the key file per run, when the executor was opened on one.
+    lazy: Option<LazyKeys>,
+    resident_key_bytes: u64,
 }
 
 /// What evaluates: an evaluator, or a bootstrapper (which holds the evaluator over the same keys).
@@ -235,39 +251,60 @@ impl<'p> PlanExecutor<'p> {
         keys: EvaluationKeys,
         bootstrap: Option<EncapsulationKeys>,
     ) -> Result<Self, ExecError> {
-        if params.literal() != &plan.params {
-            return Err(ExecError::Inputs {
-                what: "the CKKS parameters given to the executor are not the plan's".into(),
-            });
+        check_params(plan, params)?;
+        let circuit = bootstrap_circuit(plan, params)?;
+        Self::build(plan, params, keys, bootstrap, circuit, None)
+    }
+
+    /// The server on an evaluation-keys file (`fhec keygen`'s eval.keys): the bootstrapping circuit's
+    /// keys, conjugation and relinearisation are read now and held; each of the plan's other rotation
+    /// keys is read when a run first needs it and dropped after its last use (see `keywindow`).
+    pub fn from_key_file(
+        plan: &'p Plan,
+        params: &Parameters,
+        file: EvalKeyFile,
+    ) -> Result<Self, ExecError> {
+        check_params(plan, params)?;
+        let circuit = bootstrap_circuit(plan, params)?;
+        let n = params.n();
+        let mut resident: HashSet<u64> = [RELINEARIZATION_TAG, galois_element_for_conjugation(n)]
+            .into_iter()
+            .collect();
+        if let Some(c) = &circuit {
+            resident.extend(
+                c.rotations()
+                    .into_iter()
+                    .map(|k| galois_element_for_rotation(k, n)),
+            );
         }
-        if params.slots() < plan.slots && plan.slots > params.max_slots() {
-            return Err(ExecError::Inputs {
-                what: format!(
-                    "the plan uses {} slots, the parameters hold at most {}",
-                    plan.slots,
-                    params.max_slots()
-                ),
-            });
-        }
-        let first_bootstrap = plan
-            .instrs
-            .iter()
-            .position(|i| matches!(i.op, CtOp::Bootstrap { .. }));
-        let engine = match (first_bootstrap, bootstrap) {
+        let keys = file.load_set(resident.iter().copied())?;
+        let bootstrap = match circuit {
+            Some(_) => file.load_encapsulation()?,
+            None => None,
+        };
+        let flow = Dataflow::new(plan);
+        let lazy = LazyKeys::new(plan, params, &flow, &resident, file)?;
+        Self::build(plan, params, keys, bootstrap, circuit, Some(lazy))
+    }
+
+    fn build(
+        plan: &'p Plan,
+        params: &Parameters,
+        keys: EvaluationKeys,
+        bootstrap: Option<EncapsulationKeys>,
+        circuit: Option<BootstrapCircuit>,
+        lazy: Option<LazyKeys>,
+    ) -> Result<Self, ExecError> {
+        let resident_key_bytes = crate::exec::client::held_key_bytes(&keys);
+        let engine = match (circuit, bootstrap) {
             (None, _) => Engine::Plain(Evaluator::new(params, keys)?),
-            (Some(index), None) => {
+            (Some(_), None) => {
                 return Err(ExecError::BootstrapUnsupported {
-                    index,
+                    index: first_bootstrap(plan).unwrap_or(0),
                     node: ": no encapsulation keys were given".into(),
                 })
             }
-            (Some(index), Some(extra)) => {
-                let preset =
-                    bootstrap_preset_of(&plan.params).ok_or(ExecError::BootstrapUnsupported {
-                        index,
-                        node: ": the plan's parameters are no bootstrapping preset".into(),
-                    })?;
-                let circuit = BootstrapCircuit::new(params, &preset.boot)?;
+            (Some(circuit), Some(extra)) => {
                 Engine::Bootstrapping(Box::new(Bootstrapper::new(circuit, extra.join(keys))?))
             }
         };
@@ -291,6 +328,8 @@ impl<'p> PlanExecutor<'p> {
             drift_budget: 64.0 * drift,
             product_scales: exact_product_scales(plan, params),
             flow: Dataflow::new(plan),
+            lazy,
+            resident_key_bytes,
         })
     }
 
@@ -408,6 +447,7 @@ impl<'p> PlanExecutor<'p> {
             free_due: HashSet::new(),
             constant_remaining: flow.constant_uses.clone(),
             next: 0,
+            window: KeyWindow::new(self.lazy.as_ref()),
         };
         let mut stats = ExecStats::default();
 
@@ -435,15 +475,18 @@ impl<'p> PlanExecutor<'p> {
                 }
             }
             stats.widest_batch = stats.widest_batch.max(compute.len());
+            state
+                .window
+                .load_for(self.lazy.as_ref(), &self.params, &compute)?;
             let computed: Vec<Result<Step, ExecError>> = if compute.len() <= 1 {
                 compute
                     .iter()
-                    .map(|&i| self.step(i, &state.values, &state.cache))
+                    .map(|&i| self.step(i, &state.values, &state.cache, &state.window))
                     .collect()
             } else {
                 compute
                     .par_iter()
-                    .map(|&i| self.step(i, &state.values, &state.cache))
+                    .map(|&i| self.step(i, &state.values, &state.cache, &state.window))
                     .collect()
             };
             for step in computed {
@@ -479,6 +522,7 @@ impl<'p> PlanExecutor<'p> {
                 .max(state.values.len() + state.hoisted.len());
             for index in executed {
                 state.retire(plan, index);
+                state.window.release(self.lazy.as_ref(), index);
                 if let Some(pb) = &options.progress {
                     pb.inc(1);
                 }
@@ -534,6 +578,11 @@ impl<'p> PlanExecutor<'p> {
         stats.block_seconds = block_seconds;
         stats.instructions = plan.instrs.len();
         stats.sequential_peak_live_ciphertexts = flow.sequential_peak;
+        stats.resident_key_bytes = self.resident_key_bytes;
+        stats.key_loads = state.window.loads;
+        stats.key_load_seconds = state.window.load_seconds;
+        stats.peak_window_keys = state.window.peak_keys;
+        stats.peak_window_key_bytes = state.window.peak_bytes;
         stats.seconds = start.elapsed().as_secs_f64();
         Ok(ExecOutput {
             outputs,
@@ -561,6 +610,10 @@ impl<'p> PlanExecutor<'p> {
                 break;
             }
             if state.done[j] || !flow.deps[j].iter().all(|&d| state.done[d]) {
+                continue;
+            }
+            // Only the oldest instruction loads keys: the window grows in plan order.
+            if !state.window.ready(self.lazy.as_ref(), j) {
                 continue;
             }
             batch.push(j);
@@ -668,6 +721,7 @@ impl<'p> PlanExecutor<'p> {
         index: usize,
         values: &HashMap<CtId, Ciphertext>,
         cache: &HashMap<PtKey, Plaintext>,
+        window: &KeyWindow,
     ) -> Result<Step, ExecError> {
         let plan = self.plan;
         let ins = &plan.instrs[index];
@@ -699,7 +753,25 @@ impl<'p> PlanExecutor<'p> {
                 counts.rotations += 1;
                 let xv = get(x)?;
                 let members = &self.flow.followers[index];
-                if members.is_empty() {
+                let windowed = self
+                    .lazy
+                    .as_ref()
+                    .is_some_and(|l| !l.needs[index].is_empty());
+                if windowed {
+                    let mut ks = vec![steps];
+                    for &j in members {
+                        if let CtOp::Rotate { steps: s, .. } = plan.instrs[j].op {
+                            ks.push(s);
+                        }
+                    }
+                    let mut rs = rotate_hoisted_with(self.eval(), window, xv, &ks).map_err(wrap)?;
+                    let first = rs.remove(0);
+                    if !members.is_empty() {
+                        hoisted = members.iter().copied().zip(rs).collect();
+                        counts.hoisted_rotations += 1;
+                    }
+                    first
+                } else if members.is_empty() {
                     self.eval().rotate(xv, steps).map_err(wrap)?
                 } else {
                     let mut ks = vec![steps];
@@ -869,6 +941,47 @@ impl<'p> PlanExecutor<'p> {
         }
         Ok(())
     }
+}
+
+/// Refuses parameters that are not the plan's.
+fn check_params(plan: &Plan, params: &Parameters) -> Result<(), ExecError> {
+    if params.literal() != &plan.params {
+        return Err(ExecError::Inputs {
+            what: "the CKKS parameters given to the executor are not the plan's".into(),
+        });
+    }
+    if params.slots() < plan.slots && plan.slots > params.max_slots() {
+        return Err(ExecError::Inputs {
+            what: format!(
+                "the plan uses {} slots, the parameters hold at most {}",
+                plan.slots,
+                params.max_slots()
+            ),
+        });
+    }
+    Ok(())
+}
+
+fn first_bootstrap(plan: &Plan) -> Option<usize> {
+    plan.instrs
+        .iter()
+        .position(|i| matches!(i.op, CtOp::Bootstrap { .. }))
+}
+
+/// The bootstrapping circuit of a plan that bootstraps: the preset whose literal is the plan's
+/// parameters.
+fn bootstrap_circuit(
+    plan: &Plan,
+    params: &Parameters,
+) -> Result<Option<BootstrapCircuit>, ExecError> {
+    let Some(index) = first_bootstrap(plan) else {
+        return Ok(None);
+    };
+    let preset = bootstrap_preset_of(&plan.params).ok_or(ExecError::BootstrapUnsupported {
+        index,
+        node: ": the plan's parameters are no bootstrapping preset".into(),
+    })?;
+    Ok(Some(BootstrapCircuit::new(params, &preset.boot)?))
 }
 
 /// The factor scale that puts a product exactly on the plan's stated scale.

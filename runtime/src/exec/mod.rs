@@ -4,7 +4,9 @@
 //!   `EvaluationKeys` only, checking every value's level and scale against the plan.
 //! - [`client`]: the drone. Key generation for exactly the keys a plan needs, input packing and
 //!   encryption with the public key, decryption of outputs and block markers with the secret key.
-//! - [`files`]: key and ciphertext files bound to the plan's fingerprint.
+//! - [`files`]: key and ciphertext files bound to the plan's fingerprint and key set; the evaluation
+//!   keys indexed so that the server reads each key when it first needs it.
+//! - `keywindow`: key liveness, the plan's rotation keys held between first and last use.
 //! - [`synthetic`]: a plan of independent ciphertext chains for tests and the schedule benchmark.
 
 pub mod client;
@@ -12,12 +14,14 @@ mod dataflow;
 pub mod error;
 pub mod executor;
 pub mod files;
+mod keywindow;
 pub mod progress;
 pub mod synthetic;
 
 pub use client::{
-    bootstrap_declaration, bootstrap_preset_of, encrypt_inputs, generate_keys, held_key_bytes,
-    key_counts, EncapsulationKeys, KeyCounts, PlanDecryptor, PlanKeys,
+    bootstrap_declaration, bootstrap_preset_of, encrypt_inputs, generate_keys, generate_keys_with,
+    held_key_bytes, key_counts, key_memory, ClientKeys, EncapsulationKeys, KeyCounts, KeyMemory,
+    PlanDecryptor, PlanKeys,
 };
 pub use error::ExecError;
 pub use executor::{ExecOptions, ExecOutput, ExecStats, PlanExecutor, Schedule};

@@ -1,0 +1,265 @@
+//! Key liveness: the plan's own rotation keys are held only between their first and last use.
+//!
+//! The bootstrapping circuit's keys (its rotations, conjugation, relinearisation, encapsulation) are
+//! used by every bootstrap and stay resident in the evaluator. Every other rotation key is a *window*
+//! key: the executor reads it from the evaluation-keys file when the oldest instruction not yet run
+//! needs it, and drops it when the last instruction that needs it has run. Instructions further ahead
+//! join a parallel batch only if their window keys are already loaded, so the window grows in plan
+//! order and peak key memory is the resident keys plus the widest in-order window.
+
+use std::collections::{HashMap, HashSet};
+use std::time::Instant;
+
+use fhec_ir::plan::{CtOp, Plan};
+use rayon::prelude::*;
+
+use crate::ckks::keyswitch::{check_key_level, decompose, switch_key};
+use crate::ckks::{Ciphertext, Evaluator, Parameters, SwitchingKey};
+use crate::error::RuntimeError;
+use crate::exec::dataflow::Dataflow;
+use crate::exec::error::ExecError;
+use crate::exec::files::EvalKeyFile;
+use crate::ring::automorphism::{galois_element_for_rotation, ntt_permutation};
+use crate::ring::{limbs, Form, RnsPoly};
+
+/// Which keys a plan loads lazily from its key file, and who needs them.
+#[derive(Debug)]
+pub(crate) struct LazyKeys {
+    pub file: EvalKeyFile,
+    /// Per instruction, the window keys (Galois elements) its computation needs: a rotation's own, a
+    /// hoist leader's whole group's; empty for everything else.
+    pub needs: Vec<Vec<u64>>,
+    /// Per window key, how many instructions need it.
+    pub uses: HashMap<u64, usize>,
+}
+
+impl LazyKeys {
+    /// The window keys of `plan`: the Galois elements its rotations use that are not in `resident`.
+    /// Refuses a file that lacks one (at open, not mid-run).
+    pub fn new(
+        plan: &Plan,
+        params: &Parameters,
+        flow: &Dataflow,
+        resident: &HashSet<u64>,
+        file: EvalKeyFile,
+    ) -> Result<Self, ExecError> {
+        let n = params.n();
+        let element = |index: usize| match plan.instrs[index].op {
+            CtOp::Rotate { steps, .. } => Some(galois_element_for_rotation(steps, n)),
+            _ => None,
+        };
+        let mut needs = vec![Vec::new(); plan.instrs.len()];
+        let mut uses: HashMap<u64, usize> = HashMap::new();
+        for (index, need) in needs.iter_mut().enumerate() {
+            if flow.is_follower[index] {
+                continue;
+            }
+            let Some(g) = element(index) else { continue };
+            let mut group: Vec<u64> = std::iter::once(g)
+                .chain(flow.followers[index].iter().filter_map(|&j| element(j)))
+                .filter(|g| *g != 1 && !resident.contains(g))
+                .collect();
+            group.sort_unstable();
+            group.dedup();
+            for &g in &group {
+                if !file.has(g) {
+                    return Err(ExecError::BadFile {
+                        file: file.name().to_string(),
+                        what: format!(
+                            "holds no key for Galois element {g}, which instruction {index} \
+                             rotates with; re-run fhec keygen for this plan"
+                        ),
+                    });
+                }
+                *uses.entry(g).or_default() += 1;
+            }
+            *need = group;
+        }
+        Ok(Self { file, needs, uses })
+    }
+}
+
+/// A window key with its NTT-domain permutation.
+#[derive(Debug)]
+struct WindowKey {
+    key: SwitchingKey,
+    perm: Vec<u32>,
+}
+
+/// The window keys loaded in one run.
+#[derive(Debug, Default)]
+pub(crate) struct KeyWindow {
+    keys: HashMap<u64, WindowKey>,
+    /// Per key, instructions not yet run that need it.
+    remaining: HashMap<u64, usize>,
+    bytes: u64,
+    pub loads: usize,
+    pub load_seconds: f64,
+    pub peak_keys: usize,
+    pub peak_bytes: u64,
+}
+
+impl KeyWindow {
+    pub fn new(lazy: Option<&LazyKeys>) -> Self {
+        Self {
+            remaining: lazy.map(|l| l.uses.clone()).unwrap_or_default(),
+            ..Self::default()
+        }
+    }
+
+    /// Whether every window key instruction `index` needs is loaded.
+    pub fn ready(&self, lazy: Option<&LazyKeys>, index: usize) -> bool {
+        lazy.is_none_or(|l| l.needs[index].iter().all(|g| self.keys.contains_key(g)))
+    }
+
+    /// Loads the window keys the instructions of a batch need (in parallel: each load reads its item
+    /// and expands the seeded half).
+    pub fn load_for(
+        &mut self,
+        lazy: Option<&LazyKeys>,
+        params: &Parameters,
+        batch: &[usize],
+    ) -> Result<(), ExecError> {
+        let Some(lazy) = lazy else { return Ok(()) };
+        let mut wanted: Vec<u64> = batch
+            .iter()
+            .flat_map(|&i| lazy.needs[i].iter().copied())
+            .filter(|g| !self.keys.contains_key(g))
+            .collect();
+        if wanted.is_empty() {
+            return Ok(());
+        }
+        wanted.sort_unstable();
+        wanted.dedup();
+        let start = Instant::now();
+        let loaded = wanted
+            .into_par_iter()
+            .map(|g| {
+                let key = lazy.file.load(g)?;
+                let perm = ntt_permutation(params.eval_exponents(), g);
+                Ok((g, WindowKey { key, perm }))
+            })
+            .collect::<Result<Vec<_>, ExecError>>()?;
+        for (g, k) in loaded {
+            self.bytes += k.key.size_bytes() as u64;
+            self.keys.insert(g, k);
+            self.loads += 1;
+        }
+        self.load_seconds += start.elapsed().as_secs_f64();
+        self.peak_keys = self.peak_keys.max(self.keys.len());
+        self.peak_bytes = self.peak_bytes.max(self.bytes);
+        Ok(())
+    }
+
+    /// Instruction `index` has run: drops the keys nothing still needs.
+    pub fn release(&mut self, lazy: Option<&LazyKeys>, index: usize) {
+        let Some(lazy) = lazy else { return };
+        for g in &lazy.needs[index] {
+            if let Some(n) = self.remaining.get_mut(g) {
+                *n = n.saturating_sub(1);
+                if *n == 0 {
+                    if let Some(k) = self.keys.remove(g) {
+                        self.bytes -= k.key.size_bytes() as u64;
+                    }
+                }
+            }
+        }
+    }
+
+    fn get(&self, g: u64) -> Option<(&SwitchingKey, &[u32])> {
+        self.keys.get(&g).map(|k| (&k.key, k.perm.as_slice()))
+    }
+}
+
+/// Rotations of `a` by each of `ks` sharing one decomposition, with keys from the window or, for the
+/// resident ones, from `eval`. The same kernels as `Evaluator::rotate_hoisted` (one rotation: permute
+/// c1, decompose, switch; several: decompose once, switch each with the permuted key; then add the
+/// permuted c0), so the results are the same ciphertexts as the evaluator's (tested bit for bit).
+pub(crate) fn rotate_hoisted_with(
+    eval: &Evaluator,
+    window: &KeyWindow,
+    a: &Ciphertext,
+    ks: &[i64],
+) -> Result<Vec<Ciphertext>, RuntimeError> {
+    let params = eval.params();
+    if a.fingerprint != params.fingerprint() {
+        return Err(RuntimeError::ForeignOperand {
+            expected: params.fingerprint(),
+            found: a.fingerprint,
+        });
+    }
+    if a.degree() != 1 {
+        return Err(RuntimeError::Degree {
+            op: "rotate",
+            degree: a.degree(),
+        });
+    }
+    let n = params.n();
+    let keys = ks
+        .iter()
+        .map(|&k| {
+            let g = galois_element_for_rotation(k, n);
+            if g == 1 {
+                return Ok(None);
+            }
+            let (key, perm) = window
+                .get(g)
+                .or_else(|| eval.galois_key(g))
+                .ok_or_else(|| RuntimeError::MissingGaloisKey {
+                    op: "rotate",
+                    what: format!("rotation by {k}"),
+                })?;
+            check_key_level("rotate", key, a.level, || format!("rotation by {k}"))?;
+            Ok(Some((key, perm)))
+        })
+        .collect::<Result<Vec<_>, RuntimeError>>()?;
+    if let [Some((key, perm))] = keys.as_slice() {
+        let q_len = a.level + 1;
+        let mut c1 = params.ring().zero(q_len, 0, Form::Ntt);
+        c1.data_mut()
+            .par_chunks_mut(n)
+            .zip(a.polys[1].data().par_chunks(n))
+            .for_each(|(out, src)| limbs::permute(src, perm, out));
+        let dec = decompose(params, &c1);
+        drop(c1);
+        let (d0, d1) = switch_key(params, &dec, key, None);
+        return Ok(vec![galois_result(params, a, d0, d1, perm)]);
+    }
+    let dec = decompose(params, &a.polys[1]);
+    Ok(keys
+        .into_iter()
+        .map(|key| match key {
+            None => a.clone(),
+            Some((key, perm)) => {
+                let (d0, d1) = switch_key(params, &dec, key, Some(perm));
+                galois_result(params, a, d0, d1, perm)
+            }
+        })
+        .collect())
+}
+
+/// (d_0 + automorphism of c_0, d_1). A copy of the evaluator's private kernel until it takes keys it
+/// does not own (requested in /work/notes/e2e-requests.md); then this module calls it instead.
+fn galois_result(
+    params: &Parameters,
+    a: &Ciphertext,
+    d0: RnsPoly,
+    d1: RnsPoly,
+    perm: &[u32],
+) -> Ciphertext {
+    let ring = params.ring();
+    let n = params.n();
+    let mut c0 = d0;
+    c0.data_mut()
+        .par_chunks_mut(n)
+        .zip(a.polys[0].data().par_chunks(n))
+        .enumerate()
+        .for_each(|(i, (out, s))| limbs::permute_add(ring.modulus(a.level + 1, i), s, perm, out));
+    Ciphertext {
+        polys: vec![c0, d1],
+        level: a.level,
+        scale: a.scale,
+        slots: a.slots,
+        fingerprint: a.fingerprint,
+    }
+}
