@@ -63,11 +63,14 @@ pub fn decompose(params: &Parameters, c: &RnsPoly) -> Decomposition {
             out.copy_from_slice(limb);
             ring.plan(q_len, i).inverse(out);
         });
-    let digits = (0..params.digits_at(level))
-        .map(|d| {
-            let lo = d * alpha;
-            let hi = ((d + 1) * alpha).min(q_len);
-            // Every limb is written below: the digit's own ones copied, the others converted.
+    let ranges: Vec<(usize, usize)> = (0..params.digits_at(level))
+        .map(|d| (d * alpha, ((d + 1) * alpha).min(q_len)))
+        .collect();
+    // Every limb is written below: each digit's own ones copied, the others converted.
+    let mut digits: Vec<RnsPoly> = ranges
+        .iter()
+        .enumerate()
+        .map(|(d, &(lo, hi))| {
             let mut ext = pooled_uninit(n, q_len, p_len, Form::Ntt);
             let outs: Vec<&mut [u64]> = ext
                 .data_mut()
@@ -79,20 +82,28 @@ pub fn decompose(params: &Parameters, c: &RnsPoly) -> Decomposition {
             params
                 .modup(level, d)
                 .convert(n, &coeff.data()[lo * n..hi * n], outs);
-            ext.data_mut()
-                .par_chunks_mut(n)
-                .enumerate()
-                .for_each(|(i, limb)| {
-                    if (lo..hi).contains(&i) {
-                        // The digit's own limbs are the input's limbs, already in NTT form.
-                        limb.copy_from_slice(c.limb(i));
-                    } else {
-                        ring.plan(q_len, i).forward(limb);
-                    }
-                });
             ext
         })
         .collect();
+    // Then limb by limb across the digits, so that the digits' transforms of one prime run back to back
+    // (its twiddle tables, as large as two limbs, stay in cache).
+    let mut per_limb: Vec<Vec<&mut [u64]>> = (0..q_len + p_len).map(|_| Vec::new()).collect();
+    for ext in digits.iter_mut() {
+        for (i, limb) in ext.data_mut().chunks_mut(n).enumerate() {
+            per_limb[i].push(limb);
+        }
+    }
+    per_limb.into_par_iter().enumerate().for_each(|(i, limbs)| {
+        let plan = ring.plan(q_len, i);
+        for (limb, &(lo, hi)) in limbs.into_iter().zip(&ranges) {
+            if (lo..hi).contains(&i) {
+                // The digit's own limbs are the input's limbs, already in NTT form.
+                limb.copy_from_slice(c.limb(i));
+            } else {
+                plan.forward(limb);
+            }
+        }
+    });
     scratch::give(coeff.into_data());
     Decomposition { level, digits }
 }
