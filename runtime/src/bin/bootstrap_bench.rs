@@ -70,8 +70,18 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     }
     if profile {
         let t = threads.first().copied().unwrap_or(1);
-        let (phases, entries, bits) = bootstrap_profile(&preset, t, allow, true)?;
+        let (phases, entries, bits, memory) = bootstrap_profile(&preset, t, allow, true)?;
         println!("{preset}, {t} thread(s), precision {bits:.2} bits");
+        let gib = |b: u64| b as f64 / (1u64 << 30) as f64;
+        println!(
+            "memory GiB: keys {:.2}, stored diagonals {:.2}, key generation peak {:.2}, resident before \
+             the bootstrap {:.2}, peak during the bootstrap {:.2}",
+            gib(memory.keys),
+            gib(memory.diagonals),
+            gib(memory.keygen_peak),
+            gib(memory.before_bootstrap),
+            gib(memory.bootstrap_peak)
+        );
         for (name, s) in &phases {
             println!("phase {name:<18} {:>9.1} ms", s * 1e3);
         }

@@ -57,17 +57,47 @@ pub struct BootstrapRow {
     pub phase_ms: Vec<(String, f64)>,
 }
 
-/// Peak resident set size of this process (Linux VmHWM), 0 where unavailable.
-pub fn peak_rss_bytes() -> u64 {
+/// A field of /proc/self/status in bytes (Linux), 0 where unavailable.
+fn status_bytes(field: &str) -> u64 {
     std::fs::read_to_string("/proc/self/status")
         .ok()
         .and_then(|s| {
             s.lines()
-                .find(|l| l.starts_with("VmHWM:"))
+                .find(|l| l.starts_with(field))
                 .and_then(|l| l.split_whitespace().nth(1))
                 .and_then(|kb| kb.parse::<u64>().ok())
         })
         .map_or(0, |kb| kb * 1024)
+}
+
+/// Peak resident set size of this process (Linux VmHWM), 0 where unavailable.
+pub fn peak_rss_bytes() -> u64 {
+    status_bytes("VmHWM:")
+}
+
+/// Current resident set size (Linux VmRSS), 0 where unavailable.
+pub fn rss_bytes() -> u64 {
+    status_bytes("VmRSS:")
+}
+
+/// Resets the peak resident set size to the current one (Linux `clear_refs` 5); false where unsupported.
+fn reset_peak_rss() -> bool {
+    std::fs::write("/proc/self/clear_refs", "5").is_ok()
+}
+
+/// Where the memory of a profiled bootstrap goes, in bytes.
+#[derive(Clone, Debug, PartialEq)]
+pub struct MemoryReport {
+    /// The bootstrapping keys as counted by `BootstrappingKeys::size_bytes`.
+    pub keys: u64,
+    /// The plans' stored diagonals (subring coefficients, 16 bytes per slot).
+    pub diagonals: u64,
+    /// Peak during key generation (keys, the client's secret and public keys, key-generation temporaries).
+    pub keygen_peak: u64,
+    /// Resident right before the bootstrap (keys, plans, the client's decryptor, freed-but-kept memory).
+    pub before_bootstrap: u64,
+    /// Peak during the bootstrap alone (0 where the peak could not be reset).
+    pub bootstrap_peak: u64,
 }
 
 fn pool(threads: usize) -> Result<rayon::ThreadPool, RuntimeError> {
@@ -149,11 +179,28 @@ pub fn bootstrap_profile(
     threads: usize,
     allow: AllowInsecure,
     progress: bool,
-) -> Result<(crate::bootstrap::PhaseTimes, Vec<ProfileEntry>, f64), RuntimeError> {
+) -> Result<
+    (
+        crate::bootstrap::PhaseTimes,
+        Vec<ProfileEntry>,
+        f64,
+        MemoryReport,
+    ),
+    RuntimeError,
+> {
     let s = Setup::new(preset_name, threads, allow, progress)?;
+    let before_bootstrap = rss_bytes();
+    let reset = reset_peak_rss();
     let (out, phases, entries) = pool(threads)?.install(|| s.boot.bootstrap_profiled(&s.ct))?;
+    let memory = MemoryReport {
+        keys: s.key_bytes,
+        diagonals: s.boot.circuit().diagonal_bytes() as u64,
+        keygen_peak: s.keygen_peak_rss_bytes,
+        before_bootstrap,
+        bootstrap_peak: if reset { peak_rss_bytes() } else { 0 },
+    };
     let got = s.encoder.decode_complex(&s.dec.decrypt(&out)?)?;
-    Ok((phases, entries, precision_bits(&got, &s.x)))
+    Ok((phases, entries, precision_bits(&got, &s.x), memory))
 }
 
 /// Runs the benchmark for a preset (see `BootstrapPreset::named`). Key generation shows a progress bar

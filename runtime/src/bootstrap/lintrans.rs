@@ -10,12 +10,14 @@
 //! This engine serves CoeffsToSlots/SlotsToCoeffs here, and the compiler's HFT convolution later.
 
 use std::collections::BTreeMap;
+use std::sync::Arc;
 
 use rayon::prelude::*;
 
 use num_complex::Complex64;
 
 use crate::bootstrap::profile;
+use crate::bootstrap::subring::{self, SubringNtt};
 use crate::ckks::{Ciphertext, Encoder, Evaluator, Plaintext};
 use crate::error::RuntimeError;
 
@@ -190,8 +192,21 @@ pub struct BsgsPlan {
     scheme: GiantSteps,
     groups: BTreeMap<i64, Vec<(usize, Vec<Complex64>)>>,
     /// Whether `groups` holds the diagonals' subring coefficients (`Encoder::slot_coefficients`, done once
-    /// by `with_slot_coefficients`) instead of their slot values: each use then skips the FFT.
+    /// by `with_slot_coefficients`) instead of their slot values: each use then skips the FFT. A diagonal
+    /// that repeats with period p is kept as its p coefficients (the subring of X^(N / 2p)).
     coefficients: bool,
+    /// Direct NTT-form evaluation of the short-period diagonals (set with `coefficients`).
+    subring: Option<Arc<SubringNtt>>,
+}
+
+/// The smallest power-of-two period of `d` (exact equality: the DFT factors are exactly periodic, their
+/// entries computed from s mod len by the same floating-point operations).
+fn period(d: &[Complex64]) -> usize {
+    let mut p = 1;
+    while p < d.len() && (p..d.len()).any(|s| d[s] != d[s % p]) {
+        p <<= 1;
+    }
+    p
 }
 
 impl BsgsPlan {
@@ -218,23 +233,33 @@ impl BsgsPlan {
             scheme,
             groups,
             coefficients: false,
+            subring: None,
         }
     }
 
-    /// The plan with every diagonal replaced by its subring coefficients, so that `apply` encodes a
-    /// diagonal with one rounding and one NTT per limb and no FFT (same memory: n complex values each).
+    /// The plan with every diagonal replaced by its subring coefficients over its period, so that `apply`
+    /// encodes a diagonal with one rounding and one NTT per limb and no FFT, and a short-period one
+    /// (2 p <= `subring::MAX_TERMS`) without an NTT either. Memory: p complex values per diagonal.
     pub fn with_slot_coefficients(mut self, encoder: &Encoder) -> Result<Self, RuntimeError> {
         if self.coefficients {
             return Ok(self);
         }
-        let slots = self.slots;
         self.groups
             .par_iter_mut()
             .flat_map(|(_, group)| group.par_iter_mut())
             .try_for_each(|(_, diag)| -> Result<(), RuntimeError> {
-                *diag = encoder.slot_coefficients(diag, slots)?;
+                let p = period(diag);
+                *diag = encoder.slot_coefficients(&diag[..p], p)?;
                 Ok(())
             })?;
+        let short = self
+            .groups
+            .values()
+            .flatten()
+            .any(|(_, c)| 2 * c.len() <= subring::MAX_TERMS);
+        if short {
+            self.subring = Some(Arc::new(SubringNtt::new(encoder.params())?));
+        }
         self.coefficients = true;
         Ok(self)
     }
@@ -247,7 +272,13 @@ impl BsgsPlan {
         level: usize,
         scale: f64,
     ) -> Result<Plaintext, RuntimeError> {
-        let poly = if self.coefficients {
+        let direct = match (&self.subring, self.coefficients) {
+            (Some(sub), true) => sub.encode(diag, level, scale)?,
+            _ => None,
+        };
+        let poly = if let Some(poly) = direct {
+            poly
+        } else if self.coefficients {
             encoder.encode_slot_coefficients(diag, level, scale, false)?
         } else {
             let coeffs = encoder.slot_coefficients(diag, self.slots)?;
@@ -357,6 +388,15 @@ impl BsgsPlan {
         self.baby_rotations().len() as f64 * BABY_COST
             + self.giant_count() as f64 * GIANT_COST
             + self.rotations().len() as f64 * KEY_COST
+    }
+
+    /// Bytes held by the stored diagonals (slot values or subring coefficients, 16 bytes each).
+    pub fn diagonal_bytes(&self) -> usize {
+        self.groups
+            .values()
+            .flatten()
+            .map(|(_, d)| d.len() * std::mem::size_of::<Complex64>())
+            .sum()
     }
 
     /// Number of plaintext diagonals.

@@ -17,6 +17,7 @@ pub mod keys;
 pub mod lintrans;
 pub mod params;
 pub mod profile;
+pub mod subring;
 #[cfg(test)]
 mod tests;
 
@@ -147,6 +148,15 @@ impl BootstrapCircuit {
         v.sort_unstable();
         v.dedup();
         v
+    }
+
+    /// Bytes of the stored diagonals of all DFT plans.
+    pub fn diagonal_bytes(&self) -> usize {
+        self.c2s
+            .iter()
+            .chain(&self.s2c)
+            .map(BsgsPlan::diagonal_bytes)
+            .sum()
     }
 
     /// Plaintext diagonals per bootstrap (encoded on the fly).

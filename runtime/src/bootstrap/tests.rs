@@ -176,3 +176,31 @@ fn real_half_reconstruction_is_exact_in_plain_arithmetic() {
         .fold(0.0, f64::max);
     assert!(worst < 1e-9, "worst error {worst:e}");
 }
+
+/// The direct NTT-form evaluation of short subring plaintexts equals the encoder's NTT path exactly, for
+/// every period it takes (1 to MAX_TERMS / 2 slots) and at several levels; longer ones are declined.
+#[test]
+fn subring_evaluation_matches_the_ntt() {
+    use crate::bootstrap::subring::{SubringNtt, MAX_TERMS};
+    let preset = BootstrapPreset::named(TEST_INSECURE_BOOT_N11).unwrap();
+    let params = Parameters::new(&preset.literal, AllowInsecure::YesForTestsOnly).unwrap();
+    let encoder = Encoder::new(&params);
+    let sub = SubringNtt::new(&params).unwrap();
+    let mut p = 1;
+    while 2 * p <= MAX_TERMS {
+        let values = sweep(p.max(2), 0.6)[..p].to_vec();
+        let coeffs = encoder.slot_coefficients(&values, p).unwrap();
+        for (level, scale) in [(params.max_level(), 2f64.powi(60)), (2, 2f64.powi(40))] {
+            let want = encoder
+                .encode_slot_coefficients(&coeffs, level, scale, false)
+                .unwrap();
+            let got = sub.encode(&coeffs, level, scale).unwrap().unwrap();
+            assert_eq!(got, want, "period {p}, level {level}");
+        }
+        p <<= 1;
+    }
+    let long = encoder
+        .slot_coefficients(&sweep(MAX_TERMS, 0.1), MAX_TERMS)
+        .unwrap();
+    assert!(sub.encode(&long, 3, 2f64.powi(40)).unwrap().is_none());
+}
