@@ -157,10 +157,18 @@ fn encode_costs(
         let qp = median_cpu_ms(|| {
             let _ = encoder.encode_slot_coefficients(&coeffs, level, scale, true);
         });
+        let sub = fhec_runtime::bootstrap::subring::SubringNtt::new(&params)?;
+        let short = encoder.slot_coefficients(&values[..32], 32)?;
+        let direct = median_cpu_ms(|| {
+            let _ = sub.encode(&short, level, scale);
+        });
+        let short_ntt = median_cpu_ms(|| {
+            let _ = encoder.encode_slot_coefficients(&short, level, scale, false);
+        });
         println!(
             "{preset}, {threads} thread(s), N = {}, {} slots, level {level} ({} limbs, P {}), thread CPU ms \
              (median of 7): encode_complex {old:.1}; special IFFT {fft:.1}; from coefficients over Q_l {q:.1}, \
-             over Q_l P {qp:.1}",
+             over Q_l P {qp:.1}; period-32 diagonal by NTT {short_ntt:.1}, evaluated directly {direct:.1}",
             params.n(),
             slots,
             level + 1,

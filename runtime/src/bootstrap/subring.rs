@@ -94,15 +94,17 @@ impl SubringNtt {
                 powers.push(x);
                 x = m.mul(x, w);
             }
-            // values[e] = g(w^e) for odd e < 2t (even entries unused: NTT exponents are odd).
+            // values[e] = g(w^e) for odd e < 2t (even entries unused: NTT exponents are odd). 2t is a
+            // power of two: exponents are reduced by a mask (a division per slot cost as much as an NTT).
+            let mask = 2 * t - 1;
             let mut values = vec![0u64; 2 * t];
             for e in (1..2 * t).step_by(2) {
                 values[e] = gm.iter().enumerate().fold(0u64, |acc, (k, &gk)| {
-                    m.add(acc, m.mul(gk, powers[e * k % (2 * t)]))
+                    m.add(acc, m.mul(gk, powers[(e * k) & mask]))
                 });
             }
             for (out, &e) in limb.iter_mut().zip(exponents) {
-                *out = values[e as usize % (2 * t)];
+                *out = values[e as usize & mask];
             }
         });
         Ok(Some(poly))
