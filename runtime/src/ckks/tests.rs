@@ -500,3 +500,70 @@ fn level_truncated_keys_switch_at_every_level_up_to_theirs() {
         ));
     }
 }
+
+/// The fused ModDown + rescale of `mul_relin_rescale` against `mul` then `rescale` at 60-bit primes and
+/// scales near 2^60 (bootstrapping's EvalMod runs there; its A/B once saw 19.7 against 20.2 bits):
+/// paired on the same ciphertexts over several operand pairs, the fused path must not be less precise.
+/// The set-up makes the rescale's rounding the dominant error: secret-key encryption (fresh noise ~2^6.7
+/// in the slots against a 2^45 scale) and a product at 2^90 divided by a 60-bit q_l, so the rounding
+/// polynomial r_0 + r_1 s (|r| <= 1/2, slot std ~N/6 ~ 2^8.4) against the 2^30 result scale leaves ~19
+/// bits at the worst slot. The unfused path rounds twice (ModDown, then the rescale), the fused one once (by P q_l, centred),
+/// so the fused error is at most the unfused one. Tolerance: 0.3 bit on the mean over 8 pairs (the max
+/// error over 1024 slots moves by ~0.2 bit between pairs).
+#[test]
+fn fused_rescale_matches_unfused_at_60_bit_primes() {
+    use fhec_ir::ckks_params::{CkksParamsLiteral, SecretDistribution};
+    let literal = CkksParamsLiteral {
+        log_n: 11,
+        log_q: vec![61, 60, 60, 60],
+        log_p: vec![60, 60],
+        log_default_scale: 60,
+        log_slots: 10,
+        secret: SecretDistribution::UniformTernary,
+        error_std_dev: 3.2,
+        dnum: 2,
+    };
+    let params = Parameters::new(&literal, AllowInsecure::YesForTestsOnly).unwrap();
+    let mut kg = KeyGenerator::new(&params).unwrap();
+    let keys = kg.evaluation_keys(&[], false);
+    let encoder = Encoder::new(&params);
+    let mut decryptor = Decryptor::new(kg.into_secret_key()).unwrap();
+    let eval = Evaluator::new(&params, keys).unwrap();
+    let slots = params.slots();
+    let level = params.max_level();
+    let scale = 2f64.powi(45);
+    let (mut fused_sum, mut unfused_sum) = (0.0, 0.0);
+    let pairs = 8;
+    for pair in 0..pairs {
+        let (a, b) = (values(slots, 100 + pair), values(slots, 200 + pair));
+        let mut enc = |v: &[Complex64]| {
+            decryptor
+                .encrypt_symmetric(&encoder.encode_complex(v, slots, level, scale).unwrap())
+                .unwrap()
+        };
+        let (ca, cb) = (enc(&a), enc(&b));
+        let prod: Vec<_> = a.iter().zip(&b).map(|(x, y)| x * y).collect();
+        let dec = |c: &Ciphertext| {
+            encoder
+                .decode_complex(&decryptor.decrypt(c).unwrap())
+                .unwrap()
+        };
+        let unfused = bits(
+            &dec(&eval.rescale(&eval.mul(&ca, &cb).unwrap()).unwrap()),
+            &prod,
+        );
+        let fused = bits(&dec(&eval.mul_relin_rescale(&ca, &cb).unwrap()), &prod);
+        fused_sum += fused;
+        unfused_sum += unfused;
+    }
+    let (fused, unfused) = (fused_sum / pairs as f64, unfused_sum / pairs as f64);
+    eprintln!(
+        "60-bit primes, mean bits over {pairs} pairs: fused {fused:.2}, unfused {unfused:.2}"
+    );
+    assert!(
+        fused > unfused - 0.3,
+        "fused {fused:.2} bits, unfused {unfused:.2}"
+    );
+    // The maximum over 1024 slots sits ~3.7 standard deviations out: ~19 bits measured; ask for 17.
+    assert!(fused > 17.0, "fused {fused:.2} bits");
+}
