@@ -20,8 +20,8 @@ use rayon::prelude::*;
 use crate::ckks::encoder::reduce_f64_integer;
 use crate::ckks::keys::{EvaluationKeys, SwitchingKey};
 use crate::ckks::keyswitch::{
-    check_key_level, decompose, key_inner_product, lift_by_p, mod_down_rescale, switch_key,
-    Decomposition,
+    check_key_level, decompose, decompose_permuted, key_inner_product, lift_by_p, mod_down_rescale,
+    switch_key, Decomposition,
 };
 use crate::ckks::params::Parameters;
 use crate::ckks::{Ciphertext, Plaintext};
@@ -581,28 +581,12 @@ impl Evaluator {
         self.galois_result(a, d0, d1, perm)
     }
 
-    /// One automorphism of `a` without hoisting: c_1 is permuted first (q_len limbs) and then decomposed,
-    /// so that the inner product reads the digits in order. (`apply_galois` permutes inside the inner
+    /// One automorphism of `a` without hoisting: the image of c_1 is decomposed (the permutation applied
+    /// to its q_len limbs on the way), so that the inner product reads the digits in order. (`apply_galois` permutes inside the inner
     /// product instead, 3 x 41 gathered limbs at 2^16 against 31 here: the gathers were the costliest
     /// part of the inner product.)
     fn apply_galois_single(&self, a: &Ciphertext, key: &SwitchingKey, perm: &[u32]) -> Ciphertext {
-        let n = self.params.n();
-        let q_len = a.level + 1;
-        // Written in full below.
-        let mut c1 = RnsPoly::from_limbs(
-            n,
-            q_len,
-            0,
-            Form::Ntt,
-            crate::ring::scratch::take(n * q_len),
-        )
-        .unwrap_or_else(|_| self.params.ring().zero(q_len, 0, Form::Ntt));
-        c1.data_mut()
-            .par_chunks_mut(n)
-            .zip(a.polys[1].data().par_chunks(n))
-            .for_each(|(out, src)| limbs::permute(src, perm, out));
-        let dec = decompose(&self.params, &c1);
-        drop(c1);
+        let dec = decompose_permuted(&self.params, &a.polys[1], perm);
         let (d0, d1) = switch_key(&self.params, &dec, key, None);
         self.galois_result(a, d0, d1, perm)
     }

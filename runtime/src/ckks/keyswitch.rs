@@ -47,6 +47,23 @@ fn pooled_uninit(n: usize, q_len: usize, p_len: usize, form: Form) -> RnsPoly {
 /// coefficient form of `c` (copy + INTT per limb), then per digit its own limbs (copied in NTT form) and
 /// the converted ones (NTT in place).
 pub fn decompose(params: &Parameters, c: &RnsPoly) -> Decomposition {
+    decompose_image(params, c, None)
+}
+
+/// ModUp of the automorphic image of `c` (NTT form) under the NTT permutation `perm`: the same as
+/// `decompose` of the permuted polynomial, with the permutation applied where `decompose` copies `c`'s
+/// limbs anyway (no separate pass over a permuted copy).
+pub fn decompose_permuted(params: &Parameters, c: &RnsPoly, perm: &[u32]) -> Decomposition {
+    decompose_image(params, c, Some(perm))
+}
+
+/// `decompose` of c, or of its image under `perm`.
+fn decompose_image(params: &Parameters, c: &RnsPoly, perm: Option<&[u32]>) -> Decomposition {
+    // Copies a limb of c (NTT form) into `out`, through the permutation if given.
+    let copy = |src: &[u64], out: &mut [u64]| match perm {
+        Some(p) => limbs::permute(src, p, out),
+        None => out.copy_from_slice(src),
+    };
     let ring = params.ring();
     let n = params.n();
     let q_len = c.q_len();
@@ -60,7 +77,7 @@ pub fn decompose(params: &Parameters, c: &RnsPoly) -> Decomposition {
         .zip(c.data().par_chunks(n))
         .enumerate()
         .for_each(|(i, (out, limb))| {
-            out.copy_from_slice(limb);
+            copy(limb, out);
             ring.plan(q_len, i).inverse(out);
         });
     let ranges: Vec<(usize, usize)> = (0..params.digits_at(level))
@@ -98,7 +115,7 @@ pub fn decompose(params: &Parameters, c: &RnsPoly) -> Decomposition {
         for (limb, &(lo, hi)) in limbs.into_iter().zip(&ranges) {
             if (lo..hi).contains(&i) {
                 // The digit's own limbs are the input's limbs, already in NTT form.
-                limb.copy_from_slice(c.limb(i));
+                copy(c.limb(i), limb);
             } else {
                 plan.forward(limb);
             }
@@ -373,6 +390,26 @@ mod tests {
     use crate::ckks::KeyGenerator;
     use crate::ring::automorphism::{galois_element_for_rotation, ntt_permutation};
     use fhec_ir::ckks_params::AllowInsecure;
+
+    /// ModUp of the automorphic image equals ModUp of the permuted polynomial, limb for limb.
+    #[test]
+    fn decompose_permuted_is_decompose_of_the_image() {
+        let params =
+            Parameters::preset("TEST_INSECURE_N11_L6", AllowInsecure::YesForTestsOnly).unwrap();
+        let g = galois_element_for_rotation(5, params.n());
+        let perm = ntt_permutation(params.eval_exponents(), g);
+        let mut rng = crate::ckks::sampling::os_seeded_rng().unwrap();
+        for level in [6, 3] {
+            let c = uniform_poly(params.ring(), &mut rng, level + 1, 0);
+            let mut image = c.clone();
+            for i in 0..=level {
+                crate::ring::automorphism::permute_ntt(c.limb(i), &perm, image.limb_mut(i));
+            }
+            let want = decompose(&params, &image);
+            let got = decompose_permuted(&params, &c, &perm);
+            assert_eq!(got.digits, want.digits, "level {level}");
+        }
+    }
 
     /// The IFMA and the scalar key inner products agree exactly, with and without the automorphism, at
     /// the top level and at a lower one (fewer digits, truncated key limbs).
