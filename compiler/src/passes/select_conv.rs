@@ -20,6 +20,7 @@ use crate::lower::layout::{ChannelPlace, GridLayout};
 use crate::pass::Pass;
 use crate::state::{CompileState, ConvChoice, ConvStrategy};
 use fhec_ir::{Op, ValueId};
+use rayon::prelude::*;
 
 #[derive(Debug)]
 pub struct SelectConv;
@@ -166,6 +167,9 @@ impl Pass for SelectConv {
         let t = CostTable::new(&state.options.params);
         let level = state.options.params.log_q.len().saturating_sub(1) as u32;
         state.conv_choices.clear();
+        // Every convolution's geometry first, then both lowerings of every layer priced on the
+        // threads (each on its own scratch builder; they share nothing), then the choices in order.
+        let mut convs = Vec::new();
         for id in state.graph.topo_order()? {
             let node = state.graph.node(id)?;
             let Op::Conv {
@@ -196,9 +200,27 @@ impl Pass for SelectConv {
                 pads: *pads,
                 dilation: *dilations,
             };
-            let params = &state.options.params;
-            let packed = packed_cost(&g, weight, params, level, bias, &node.name);
-            let hft = hft_cost(&g, weight, params, level, bias, &node.name);
+            convs.push((id, node, weight, bias, g));
+        }
+        let params = &state.options.params;
+        let priced: Vec<_> = convs
+            .par_iter()
+            .flat_map_iter(|(_, node, weight, bias, g)| {
+                [false, true].map(|hft| (hft, *node, *weight, *bias, g))
+            })
+            .map(|(hft, node, weight, bias, g)| {
+                if hft {
+                    hft_cost(g, weight, params, level, bias, &node.name)
+                } else {
+                    packed_cost(g, weight, params, level, bias, &node.name)
+                }
+            })
+            .collect();
+        let mut priced = priced.into_iter();
+        for (id, node, _, _, _) in convs {
+            let (Some(packed), Some(hft)) = (priced.next(), priced.next()) else {
+                break;
+            };
             // The levels a lowering consumes are paid later by bootstraps: each output ciphertext
             // needs depth / output_level of one.
             let per_level = state
