@@ -20,7 +20,7 @@ use rayon::prelude::*;
 use crate::ckks::encoder::reduce_f64_integer;
 use crate::ckks::keys::{EvaluationKeys, SwitchingKey};
 use crate::ckks::keyswitch::{
-    check_key_level, decompose, decompose_permuted, key_inner_product, lift_by_p, mod_down_rescale,
+    check_key_level, decompose, decompose_permuted, key_inner_product_lifted, mod_down_rescale,
     switch_key, Decomposition,
 };
 use crate::ckks::params::Parameters;
@@ -468,10 +468,9 @@ impl Evaluator {
         })?;
         let dec = decompose(&self.params, &c2);
         crate::ring::scratch::give(c2.into_data());
-        let (mut acc0, mut acc1) = key_inner_product(&self.params, &dec, key, None);
+        let (acc0, acc1) =
+            key_inner_product_lifted(&self.params, &dec, key, &t.polys[0], &t.polys[1]);
         drop(dec);
-        lift_by_p(&self.params, &mut acc0, &t.polys[0]);
-        lift_by_p(&self.params, &mut acc1, &t.polys[1]);
         for p in t.polys.drain(..) {
             crate::ring::scratch::give(p.into_data());
         }

@@ -163,6 +163,45 @@ pub fn key_inner_product_with(
     perm: Option<&[u32]>,
     simd: bool,
 ) -> (RnsPoly, RnsPoly) {
+    inner_product(params, dec, key, perm, None, simd)
+}
+
+/// The key inner product plus P (t0, t1) on its q limbs, for `mod_down_rescale` (t0, t1: the tensor's
+/// (d_0, d_1) over the decomposition's q limbs, NTT form): the same as `key_inner_product` followed by
+/// `lift_by_p` on each half, in one pass (P t is one more term of each output's sum).
+pub fn key_inner_product_lifted(
+    params: &Parameters,
+    dec: &Decomposition,
+    key: &SwitchingKey,
+    t0: &RnsPoly,
+    t1: &RnsPoly,
+) -> (RnsPoly, RnsPoly) {
+    key_inner_product_lifted_with(params, dec, key, t0, t1, true)
+}
+
+/// `key_inner_product_lifted`, on the scalar path only unless `simd` (for the paired tests).
+pub fn key_inner_product_lifted_with(
+    params: &Parameters,
+    dec: &Decomposition,
+    key: &SwitchingKey,
+    t0: &RnsPoly,
+    t1: &RnsPoly,
+    simd: bool,
+) -> (RnsPoly, RnsPoly) {
+    inner_product(params, dec, key, None, Some((t0, t1)), simd)
+}
+
+/// The key inner product, through `perm` if given, plus P (t0, t1) on the q limbs if `lift` is given.
+fn inner_product(
+    params: &Parameters,
+    dec: &Decomposition,
+    key: &SwitchingKey,
+    perm: Option<&[u32]>,
+    lift: Option<(&RnsPoly, &RnsPoly)>,
+    simd: bool,
+) -> (RnsPoly, RnsPoly) {
+    debug_assert!(perm.is_none() || lift.is_none());
+    let p_mod_q = params.p_mod_q();
     let ring = params.ring();
     let n = params.n();
     let q_len = dec.level + 1;
@@ -181,12 +220,18 @@ pub fn key_inner_product_with(
         .for_each(|(i, (o0, o1))| {
             let m = ring.modulus(q_len, i);
             let ki = if i < q_len { i } else { key_q + (i - q_len) };
-            if simd && ip_limb_simd(dec, key, ki, i, n, m.value(), perm, o0, o1) {
+            // P t on the q limbs only (P = 0 mod the p limbs).
+            let lift_i = lift
+                .filter(|_| i < q_len)
+                .map(|(t0, t1)| (t0.limb(i), t1.limb(i), p_mod_q[i]));
+            if simd && ip_limb_simd(dec, key, ki, i, n, m.value(), perm, lift_i, o0, o1) {
                 return;
             }
-            // Digit and key residues are below this limb's prime: the sum stays below digits * q^2.
+            // Digit, key and lifted residues are below this limb's prime: the sum stays below
+            // (digits + 1) q^2.
             let q = m.value() as u128;
-            let fast = m.can_reduce_sum(digits as u128 * q * q);
+            let terms = digits as u128 + lift_i.is_some() as u128;
+            let fast = m.can_reduce_sum(terms * q * q);
             let mut acc0 = [0u128; IP_BLOCK];
             let mut acc1 = [0u128; IP_BLOCK];
             for start in (0..n).step_by(IP_BLOCK) {
@@ -213,6 +258,13 @@ pub fn key_inner_product_with(
                                 *s1 += xv as u128 * av as u128;
                             }
                         }
+                    }
+                }
+                if let Some((t0, t1, w)) = lift_i {
+                    let ts = t0[start..start + len].iter().zip(&t1[start..start + len]);
+                    for ((s0, s1), (&a, &b)) in acc0.iter_mut().zip(acc1.iter_mut()).zip(ts) {
+                        *s0 += a as u128 * w as u128;
+                        *s1 += b as u128 * w as u128;
                     }
                 }
                 if fast {
@@ -254,19 +306,27 @@ fn ip_limb_simd(
     n: usize,
     p: u64,
     perm: Option<&[u32]>,
+    lift: Option<(&[u64], &[u64], u64)>,
     o0: &mut [u64],
     o1: &mut [u64],
 ) -> bool {
     use crate::ring::ifma;
     let digits = dec.digits.len();
-    if !n.is_multiple_of(8) || !ifma::inner_product_fits(digits, p) || !ifma::available() {
+    let terms = digits + lift.is_some() as usize;
+    if !n.is_multiple_of(8) || !ifma::inner_product_fits(terms, p) || !ifma::available() {
         return false;
     }
     let xs: Vec<&[u64]> = dec.digits.iter().map(|x| x.limb(i)).collect();
     let bs: Vec<&[u64]> = key.b[..digits].iter().map(|b| b.limb(ki)).collect();
     let as_: Vec<&[u64]> = key.a[..digits].iter().map(|a| a.limb(ki)).collect();
-    // SAFETY: the CPU has IFMA (checked above); the kernel asserts the lengths and the bound.
-    unsafe { ifma::inner_product_limb(&xs, &bs, &as_, perm, &ifma::FoldConsts::new(p), o0, o1) };
+    let consts = ifma::FoldConsts::new(p);
+    // SAFETY: the CPU has IFMA (checked above); the kernels assert the lengths and the bound.
+    match lift {
+        Some((t0, t1, w)) => unsafe {
+            ifma::inner_product_limb_lifted(&xs, &bs, &as_, t0, t1, w, &consts, o0, o1)
+        },
+        None => unsafe { ifma::inner_product_limb(&xs, &bs, &as_, perm, &consts, o0, o1) },
+    }
     true
 }
 
@@ -280,6 +340,7 @@ fn ip_limb_simd(
     _: usize,
     _: u64,
     _: Option<&[u32]>,
+    _: Option<(&[u64], &[u64], u64)>,
     _: &mut [u64],
     _: &mut [u64],
 ) -> bool {
@@ -429,6 +490,20 @@ mod tests {
                 let simd = key_inner_product_with(&params, &dec, &key, p, true);
                 let scalar = key_inner_product_with(&params, &dec, &key, p, false);
                 assert_eq!(simd, scalar, "level {level}, automorphism {}", p.is_some());
+            }
+            // With P (t0, t1) summed in: both paths equal the inner product followed by lift_by_p.
+            let t0 = uniform_poly(params.ring(), &mut rng, level + 1, 0);
+            let t1 = uniform_poly(params.ring(), &mut rng, level + 1, 0);
+            let (mut want0, mut want1) = key_inner_product_with(&params, &dec, &key, None, false);
+            lift_by_p(&params, &mut want0, &t0);
+            lift_by_p(&params, &mut want1, &t1);
+            for simd in [true, false] {
+                let got = key_inner_product_lifted_with(&params, &dec, &key, &t0, &t1, simd);
+                assert_eq!(
+                    got,
+                    (want0.clone(), want1.clone()),
+                    "level {level}, simd {simd}"
+                );
             }
         }
     }

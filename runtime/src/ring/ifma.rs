@@ -232,17 +232,68 @@ pub unsafe fn inner_product_limb(
     o0: &mut [u64],
     o1: &mut [u64],
 ) {
+    assert!(inner_product_fits(xs.len(), k.p));
+    inner_product_core(xs, bs, as_, perm, None, k, o0, o1);
+}
+
+/// `inner_product_limb` without a permutation, plus w (t0, t1) as one more term of each output:
+/// o0 = sum_d x_d b_d + w t0, o1 = sum_d x_d a_d + w t1 mod p (mul_relin_rescale's P times the tensor's
+/// (d_0, d_1), summed with the key inner product instead of in a separate pass).
+///
+/// # Safety
+/// As `inner_product_limb`; t0, t1 of the outputs' length, residues below p, w < p, and
+/// `inner_product_fits(digits + 1, p)`.
+#[target_feature(enable = "avx512f,avx512dq,avx512ifma")]
+#[expect(
+    clippy::too_many_arguments,
+    reason = "the digits, the key halves, the lifted pair and the outputs of one limb"
+)]
+pub unsafe fn inner_product_limb_lifted(
+    xs: &[&[u64]],
+    bs: &[&[u64]],
+    as_: &[&[u64]],
+    t0: &[u64],
+    t1: &[u64],
+    w: u64,
+    k: &FoldConsts,
+    o0: &mut [u64],
+    o1: &mut [u64],
+) {
+    assert!(
+        inner_product_fits(xs.len() + 1, k.p)
+            && w < k.p
+            && t0.len() == o0.len()
+            && t1.len() == o0.len()
+    );
+    inner_product_core(xs, bs, as_, None, Some((t0, t1, w)), k, o0, o1);
+}
+
+#[inline(always)]
+#[expect(
+    clippy::too_many_arguments,
+    reason = "shared body of the two kernels above"
+)]
+unsafe fn inner_product_core(
+    xs: &[&[u64]],
+    bs: &[&[u64]],
+    as_: &[&[u64]],
+    perm: Option<&[u32]>,
+    lift: Option<(&[u64], &[u64], u64)>,
+    k: &FoldConsts,
+    o0: &mut [u64],
+    o1: &mut [u64],
+) {
     let n = o0.len();
     let digits = xs.len();
     assert!(
-        inner_product_fits(digits, k.p)
-            && bs.len() == digits
+        bs.len() == digits
             && as_.len() == digits
             && o1.len() == n
             && n.is_multiple_of(8)
             && xs.iter().chain(bs).chain(as_).all(|s| s.len() == n)
             && perm.is_none_or(|p| p.len() == n && p.iter().all(|&i| (i as usize) < n))
     );
+    let lift_w = lift.map(|(_, _, w)| _mm512_set1_epi64(w as i64));
     for c in (0..n).step_by(8) {
         let zero = _mm512_setzero_si512();
         let (mut lo0, mut hi0, mut lo1, mut hi1) = (zero, zero, zero, zero);
@@ -260,6 +311,14 @@ pub unsafe fn inner_product_limb(
             hi0 = _mm512_madd52hi_epu64(hi0, x, b);
             lo1 = _mm512_madd52lo_epu64(lo1, x, a);
             hi1 = _mm512_madd52hi_epu64(hi1, x, a);
+        }
+        if let (Some((t0, t1, _)), Some(w)) = (lift, lift_w) {
+            let t0v = _mm512_loadu_epi64(t0.as_ptr().add(c) as *const i64);
+            let t1v = _mm512_loadu_epi64(t1.as_ptr().add(c) as *const i64);
+            lo0 = _mm512_madd52lo_epu64(lo0, t0v, w);
+            hi0 = _mm512_madd52hi_epu64(hi0, t0v, w);
+            lo1 = _mm512_madd52lo_epu64(lo1, t1v, w);
+            hi1 = _mm512_madd52hi_epu64(hi1, t1v, w);
         }
         _mm512_storeu_epi64(o0.as_mut_ptr().add(c) as *mut i64, fold(hi0, lo0, k));
         _mm512_storeu_epi64(o1.as_mut_ptr().add(c) as *mut i64, fold(hi1, lo1, k));
