@@ -527,10 +527,20 @@ impl BsgsPlan {
 }
 
 /// sum_t x_t ⊙ pt_t over ciphertexts at one level and scale and plaintexts at one scale: products summed in
-/// u128 and reduced once per coefficient (a full reduction per product cost as much as the product).
+/// u128 and reduced once per coefficient (a full reduction per product cost as much as the product); limbs
+/// of primes below 2^51 (SlotsToCoeffs' 40-bit ones) on the AVX-512 IFMA kernel where the CPU has it.
 fn multiply_accumulate(
     eval: &Evaluator,
     terms: &[(&Ciphertext, Plaintext)],
+) -> Result<Ciphertext, RuntimeError> {
+    multiply_accumulate_with(eval, terms, true)
+}
+
+/// `multiply_accumulate`, on the scalar path only unless `simd` (for the paired test).
+pub(crate) fn multiply_accumulate_with(
+    eval: &Evaluator,
+    terms: &[(&Ciphertext, Plaintext)],
+    simd: bool,
 ) -> Result<Ciphertext, RuntimeError> {
     let (first, first_pt) = terms.first().ok_or(RuntimeError::Internal {
         what: "BSGS giant group without diagonals",
@@ -562,6 +572,11 @@ fn multiply_accumulate(
         slots: first.slots,
         fingerprint: first.fingerprint,
     };
+    let done = if simd {
+        ifma_multiply_accumulate(ring, terms, &mut out, q_len, n)
+    } else {
+        vec![false; q_len]
+    };
     // Residues are below q < 2^61, so each product is below 2^122: 32 of them plus a reduced carry fit in
     // a u128.
     const CHUNK: usize = 32;
@@ -570,6 +585,7 @@ fn multiply_accumulate(
             .data_mut()
             .par_chunks_mut(n)
             .enumerate()
+            .filter(|(limb, _)| !done[*limb])
             .for_each(|(limb, o)| {
                 let m = ring.modulus(q_len, limb);
                 let mut acc = vec![0u128; n];
@@ -591,4 +607,61 @@ fn multiply_accumulate(
             });
     }
     Ok(out)
+}
+
+/// The limbs of a degree-1 `multiply_accumulate` whose prime allows the IFMA inner-product kernel (both
+/// output polynomials at once: o0 = sum pt_t x_t0, o1 = sum pt_t x_t1); returns which limbs it wrote.
+#[cfg(target_arch = "x86_64")]
+#[expect(
+    unsafe_code,
+    reason = "calls the IFMA kernel after checking the CPU, the prime and the lengths"
+)]
+fn ifma_multiply_accumulate(
+    ring: &crate::ring::RingContext,
+    terms: &[(&Ciphertext, Plaintext)],
+    out: &mut Ciphertext,
+    q_len: usize,
+    n: usize,
+) -> Vec<bool> {
+    use crate::ring::ifma;
+    let usable: Vec<bool> = (0..q_len)
+        .map(|limb| {
+            out.polys.len() == 2
+                && n.is_multiple_of(8)
+                && ifma::inner_product_fits(terms.len(), ring.modulus(q_len, limb).value())
+        })
+        .collect();
+    if !usable.iter().any(|&u| u) || !ifma::available() {
+        return vec![false; q_len];
+    }
+    let (first, second) = out.polys.split_at_mut(1);
+    first[0]
+        .data_mut()
+        .par_chunks_mut(n)
+        .zip(second[0].data_mut().par_chunks_mut(n))
+        .enumerate()
+        .filter(|(limb, _)| usable[*limb])
+        .for_each(|(limb, (o0, o1))| {
+            let p = ring.modulus(q_len, limb).value();
+            let pts: Vec<&[u64]> = terms.iter().map(|(_, pt)| pt.poly.limb(limb)).collect();
+            let c0: Vec<&[u64]> = terms.iter().map(|(x, _)| x.polys[0].limb(limb)).collect();
+            let c1: Vec<&[u64]> = terms.iter().map(|(x, _)| x.polys[1].limb(limb)).collect();
+            // SAFETY: the CPU has IFMA and the sum fits (checked above); all limbs have n residues below
+            // p (reduced NTT-form polynomials at one level); the kernel asserts the lengths again.
+            unsafe {
+                ifma::inner_product_limb(&pts, &c0, &c1, None, &ifma::FoldConsts::new(p), o0, o1)
+            };
+        });
+    usable
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+fn ifma_multiply_accumulate(
+    _: &crate::ring::RingContext,
+    _: &[(&Ciphertext, Plaintext)],
+    _: &mut Ciphertext,
+    q_len: usize,
+    _: usize,
+) -> Vec<bool> {
+    vec![false; q_len]
 }

@@ -75,7 +75,8 @@ impl SubringNtt {
             .chain(coeffs.iter().map(|c| (c.im * scale).round()))
             .collect();
         const SMALL: f64 = (1u64 << 62) as f64;
-        if rounded.iter().any(|c| !(c.abs() < SMALL)) {
+        // NaN and infinities fail `is_finite`; finite values must be below 2^62 for the i64 path.
+        if rounded.iter().any(|c| !c.is_finite() || c.abs() >= SMALL) {
             return Ok(None);
         }
         let g: Vec<i64> = rounded.iter().map(|&c| c as i64).collect();

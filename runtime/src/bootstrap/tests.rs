@@ -204,3 +204,48 @@ fn subring_evaluation_matches_the_ntt() {
         .unwrap();
     assert!(sub.encode(&long, 3, 2f64.powi(40)).unwrap().is_none());
 }
+
+/// The IFMA and the scalar BSGS multiply-accumulate agree exactly, at a level whose chain mixes primes
+/// below 2^51 (IFMA) and 60-bit ones (scalar), for one and for eight terms.
+#[test]
+fn simd_and_scalar_multiply_accumulate_agree() {
+    use crate::bootstrap::lintrans::multiply_accumulate_with;
+    use crate::ckks::Evaluator;
+    let preset = BootstrapPreset::named(TEST_INSECURE_BOOT_N11).unwrap();
+    let params = Parameters::new(&preset.literal, AllowInsecure::YesForTestsOnly).unwrap();
+    let level = 8;
+    assert!(params.q()[..=level].iter().any(|&q| q < 1 << 51));
+    assert!(params.q()[..=level].iter().any(|&q| q >= 1 << 51));
+    let encoder = Encoder::new(&params);
+    let mut keygen = KeyGenerator::new(&params).unwrap();
+    let pk = keygen.public_key();
+    let eval = Evaluator::new(&params, keygen.evaluation_keys(&[], false)).unwrap();
+    let mut enc = Encryptor::new(&params, pk).unwrap();
+    let slots = params.max_slots();
+    let cts: Vec<_> = (0..8)
+        .map(|i| {
+            let pt = encoder
+                .encode_complex(&sweep(slots, 0.1 * i as f64), slots, level, 2f64.powi(40))
+                .unwrap();
+            enc.encrypt(&pt).unwrap()
+        })
+        .collect();
+    let terms: Vec<_> = cts
+        .iter()
+        .enumerate()
+        .map(|(i, ct)| {
+            let d = sweep(slots, 0.3 - 0.05 * i as f64);
+            (
+                ct,
+                encoder
+                    .encode_complex(&d, slots, level, 2f64.powi(50))
+                    .unwrap(),
+            )
+        })
+        .collect();
+    for count in [1, 8] {
+        let simd = multiply_accumulate_with(&eval, &terms[..count], true).unwrap();
+        let scalar = multiply_accumulate_with(&eval, &terms[..count], false).unwrap();
+        assert_eq!(simd.polys, scalar.polys, "{count} terms");
+    }
+}
