@@ -165,10 +165,15 @@ fn encode_costs(
         let short_ntt = median_cpu_ms(|| {
             let _ = encoder.encode_slot_coefficients(&short, level, scale, false);
         });
+        let medium = encoder.slot_coefficients(&values[..1024], 1024)?;
+        let medium_direct = median_cpu_ms(|| {
+            let _ = sub.encode(&medium, level, scale);
+        });
         println!(
             "{preset}, {threads} thread(s), N = {}, {} slots, level {level} ({} limbs, P {}), thread CPU ms \
              (median of 7): encode_complex {old:.1}; special IFFT {fft:.1}; from coefficients over Q_l {q:.1}, \
-             over Q_l P {qp:.1}; period-32 diagonal by NTT {short_ntt:.1}, evaluated directly {direct:.1}",
+             over Q_l P {qp:.1}; period-32 diagonal by NTT {short_ntt:.1}, evaluated directly {direct:.1}; \
+             period-1024 evaluated directly {medium_direct:.1}",
             params.n(),
             slots,
             level + 1,

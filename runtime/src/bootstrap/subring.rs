@@ -1,8 +1,8 @@
 //! NTT form of subring plaintexts without an NTT. A plaintext whose slot vector repeats with period p is
 //! a polynomial g(X^gap) with t = 2p coefficients (gap = N / t): at the NTT point psi^e it is g(w^e) with
-//! w = psi^gap of order 2t, so its N NTT values take only t distinct values per prime. Evaluating those
-//! directly costs t^2 multiplications per limb plus N lookups, against N log N for the NTT: worth it
-//! for small t (the DFT factors made of the short butterfly stages have period 32, t = 64).
+//! w = psi^gap of order 2t, so its N NTT values take only t distinct values per prime: a t-point
+//! transform (twist by w^k, cyclic NTT with root w^2) plus N lookups per limb, against the N-point NTT.
+//! The DFT factors made of the short butterfly stages have period 32 or 1024 (t = 64 or 2048).
 
 use num_complex::Complex64;
 
@@ -10,8 +10,8 @@ use crate::ckks::Parameters;
 use crate::error::RuntimeError;
 use crate::ring::{Form, RnsPoly};
 
-/// The largest coefficient count evaluated directly (t^2 = 2^16 products per limb, well under one NTT).
-pub const MAX_TERMS: usize = 256;
+/// The largest coefficient count transformed directly: the N lookups stay the main cost up to here.
+pub const MAX_TERMS: usize = 4096;
 
 /// Per-prime roots and the NTT slot order, to evaluate subring polynomials in NTT form.
 #[derive(Clone, Debug)]
@@ -89,25 +89,55 @@ impl SubringNtt {
             let m = plan.modulus();
             let gm: Vec<u64> = g.iter().map(|&c| m.reduce_i64(c)).collect();
             let w = m.pow(psi[i], gap);
-            let mut powers = Vec::with_capacity(2 * t);
-            let mut x = 1u64;
-            for _ in 0..2 * t {
-                powers.push(x);
-                x = m.mul(x, w);
+            // values[i] = g(w^(2i + 1)): twist by w^k, then the cyclic transform with root w^2.
+            let mut values: Vec<u64> = Vec::with_capacity(t);
+            let mut wk = 1u64;
+            for &gk in &gm {
+                values.push(m.mul(gk, wk));
+                wk = m.mul(wk, w);
             }
-            // values[e] = g(w^e) for odd e < 2t (even entries unused: NTT exponents are odd). 2t is a
-            // power of two: exponents are reduced by a mask (a division per slot cost as much as an NTT).
+            cyclic_ntt(m, &mut values, m.mul(w, w));
             let mask = 2 * t - 1;
-            let mut values = vec![0u64; 2 * t];
-            for e in (1..2 * t).step_by(2) {
-                values[e] = gm.iter().enumerate().fold(0u64, |acc, (k, &gk)| {
-                    m.add(acc, m.mul(gk, powers[(e * k) & mask]))
-                });
-            }
+            // NTT exponents are odd: e mod 2t = 2i + 1. 2t is a power of two, so a mask reduces it (a
+            // division per slot cost as much as the NTT this replaces).
             for (out, &e) in limb.iter_mut().zip(exponents) {
-                *out = values[e as usize & mask];
+                *out = values[(e as usize & mask) >> 1];
             }
         });
         Ok(Some(poly))
+    }
+}
+
+/// a <- (sum_k a_k r^(i k))_i for r of order a.len() (a power of two): radix-2 decimation in time after a
+/// bit-reversal permutation.
+fn cyclic_ntt(m: &crate::ring::Modulus, a: &mut [u64], r: u64) {
+    let t = a.len();
+    let bits = t.trailing_zeros();
+    if bits == 0 {
+        return;
+    }
+    for i in 0..t {
+        let j = i.reverse_bits() >> (usize::BITS - bits);
+        if i < j {
+            a.swap(i, j);
+        }
+    }
+    let mut len = 2;
+    while len <= t {
+        let root = m.pow(r, (t / len) as u64);
+        let half = len / 2;
+        let twiddles: Vec<u64> = std::iter::successors(Some(1u64), |&x| Some(m.mul(x, root)))
+            .take(half)
+            .collect();
+        for block in a.chunks_mut(len) {
+            let (lo, hi) = block.split_at_mut(half);
+            for ((u, v), &tw) in lo.iter_mut().zip(hi.iter_mut()).zip(&twiddles) {
+                let x = *u;
+                let y = m.mul(*v, tw);
+                *u = m.add(x, y);
+                *v = m.sub(x, y);
+            }
+        }
+        len <<= 1;
     }
 }

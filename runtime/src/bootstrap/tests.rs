@@ -177,8 +177,9 @@ fn real_half_reconstruction_is_exact_in_plain_arithmetic() {
     assert!(worst < 1e-9, "worst error {worst:e}");
 }
 
-/// The direct NTT-form evaluation of short subring plaintexts equals the encoder's NTT path exactly, for
-/// every period it takes (1 to MAX_TERMS / 2 slots) and at several levels; longer ones are declined.
+/// The direct NTT-form evaluation of subring plaintexts equals the encoder's NTT path exactly, for every
+/// period from 1 slot to the full slot count (t = 2 to N coefficients) and at several levels; coefficients
+/// beyond i64 are declined (the caller then takes the NTT path).
 #[test]
 fn subring_evaluation_matches_the_ntt() {
     use crate::bootstrap::subring::{SubringNtt, MAX_TERMS};
@@ -187,7 +188,7 @@ fn subring_evaluation_matches_the_ntt() {
     let encoder = Encoder::new(&params);
     let sub = SubringNtt::new(&params).unwrap();
     let mut p = 1;
-    while 2 * p <= MAX_TERMS {
+    while 2 * p <= MAX_TERMS && p <= params.max_slots() {
         let values = sweep(p.max(2), 0.6)[..p].to_vec();
         let coeffs = encoder.slot_coefficients(&values, p).unwrap();
         for (level, scale) in [(params.max_level(), 2f64.powi(60)), (2, 2f64.powi(40))] {
@@ -199,10 +200,8 @@ fn subring_evaluation_matches_the_ntt() {
         }
         p <<= 1;
     }
-    let long = encoder
-        .slot_coefficients(&sweep(MAX_TERMS, 0.1), MAX_TERMS)
-        .unwrap();
-    assert!(sub.encode(&long, 3, 2f64.powi(40)).unwrap().is_none());
+    let coeffs = encoder.slot_coefficients(&sweep(32, 0.1), 32).unwrap();
+    assert!(sub.encode(&coeffs, 3, 2f64.powi(70)).unwrap().is_none());
 }
 
 /// The IFMA and the scalar BSGS multiply-accumulate agree exactly, at a level whose chain mixes primes
