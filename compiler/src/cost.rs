@@ -89,19 +89,133 @@ impl CostTable {
     }
 }
 
-/// Bytes of one key-switching key (rotation or relinearisation): dnum pairs of polynomials over all
-/// q and p primes.
+/// Bytes of one key-switching key (rotation or relinearisation) at the top level: see
+/// [`switching_key_bytes_at`].
 pub fn switching_key_bytes(params: &CkksParamsLiteral) -> u64 {
-    let primes = (params.log_q.len() + params.log_p.len()) as u64;
-    u64::from(params.dnum.max(1)) * 2 * (1u64 << params.log_n) * primes * 8
+    switching_key_bytes_at(params, params.log_q.len().saturating_sub(1) as u32)
+}
+
+/// Bytes of one key-switching key cut to `level`, as the runtime holds it: one digit per `alpha`
+/// of the level's l + 1 primes (`alpha = ceil((L + 1) / dnum)`), each digit a pair of polynomials
+/// of N coefficients over the l + 1 q primes and every p prime, 8 bytes a coefficient.
+pub fn switching_key_bytes_at(params: &CkksParamsLiteral, level: u32) -> u64 {
+    let chain = params.log_q.len().max(1) as u64;
+    let alpha = chain.div_ceil(u64::from(params.dnum.max(1)));
+    let q_len = (u64::from(level) + 1).min(chain);
+    q_len.div_ceil(alpha) * 2 * (q_len + params.log_p.len() as u64) * (1u64 << params.log_n) * 8
+}
+
+/// What the bootstrapping circuit adds to a plan's keys: the left rotations its Galois keys serve.
+/// The circuit (its DFT factorisation) belongs to the runtime, so whoever targets a bootstrapping
+/// preset supplies them (`fhec_runtime::bootstrap::BootstrapCircuit::rotations`).
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct BootstrapKeys {
+    pub rotations: Vec<i64>,
+}
+
+/// The evaluation keys a plan's key generation makes and the memory they hold, counted as the
+/// runtime's key generation makes them (`fhec_runtime::exec::key_counts`):
+/// - a key the plan alone uses is cut to the highest level the plan uses it at (a declared rotation
+///   no instruction uses is a full key);
+/// - rotations are keyed by Galois element (steps modulo N/2), rotation 0 needs none;
+/// - a bootstrapping plan also holds the circuit's rotation keys, conjugation and relinearisation
+///   at full level, and the two encapsulation keys, of which the switch back from the sparse
+///   secret is a full switching key (the sparse one is small and not counted, as in the runtime).
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct KeyMemory {
+    /// Distinct rotation keys, the plan's and the bootstrapping circuit's.
+    pub rotations: usize,
+    /// Of those, the ones only the circuit needs (0 when `bootstrap_rotations_counted` is false).
+    pub bootstrap_rotations: usize,
+    pub conjugation: bool,
+    pub relinearization: bool,
+    /// The encapsulation keys of a bootstrapping plan (0 or 2).
+    pub encapsulation: usize,
+    /// Bytes of the switching keys.
+    pub bytes: u64,
+    /// False when the plan bootstraps but the circuit's rotations were not supplied (its rotation
+    /// keys are then missing from the count).
+    pub bootstrap_rotations_counted: bool,
+}
+
+impl KeyMemory {
+    /// All keys, the public key included (what `KeyCounts::total` counts).
+    pub fn total(&self) -> usize {
+        1 + self.rotations
+            + usize::from(self.conjugation)
+            + usize::from(self.relinearization)
+            + self.encapsulation
+    }
+}
+
+/// The keys of `plan` (see [`KeyMemory`]); `bootstrap`: the circuit's rotations, for a plan that
+/// bootstraps.
+pub fn key_memory(plan: &Plan, bootstrap: Option<&BootstrapKeys>) -> KeyMemory {
+    use std::collections::BTreeMap;
+    let params = &plan.params;
+    let top = plan.max_level();
+    // A Galois element 5^k mod 2N depends on k modulo N/2 (the order of 5).
+    let order = (1i64 << params.log_n.min(62)) / 2;
+    let element = |k: i64| k.rem_euclid(order.max(1));
+    let mut rotation_level: BTreeMap<i64, u32> = BTreeMap::new();
+    let (mut conjugation, mut relin): (Option<u32>, Option<u32>) = (None, None);
+    let raise =
+        |slot: &mut Option<u32>, level: u32| *slot = Some(slot.map_or(level, |l| l.max(level)));
+    for ins in &plan.instrs {
+        let level = ins.level.min(top);
+        match ins.op {
+            CtOp::Rotate { steps, .. } => {
+                let l = rotation_level.entry(element(steps)).or_insert(level);
+                *l = (*l).max(level);
+            }
+            CtOp::Conjugate { .. } => raise(&mut conjugation, level),
+            CtOp::Relinearize { .. } | CtOp::MulCt { .. } => raise(&mut relin, level),
+            _ => {}
+        }
+    }
+    for &k in &plan.rotations {
+        rotation_level.entry(element(k)).or_insert(top);
+    }
+    if plan.needs_conjugation && conjugation.is_none() {
+        conjugation = Some(top);
+    }
+    let bootstraps = plan
+        .instrs
+        .iter()
+        .any(|i| matches!(i.op, CtOp::Bootstrap { .. }));
+    let mut bootstrap_rotations = 0;
+    if bootstraps {
+        for &k in bootstrap.map_or(&[][..], |b| &b.rotations) {
+            if element(k) != 0 && rotation_level.insert(element(k), top).is_none() {
+                bootstrap_rotations += 1;
+            }
+        }
+        conjugation = Some(top);
+        relin = Some(top);
+    }
+    rotation_level.remove(&0);
+    let key = |l: u32| switching_key_bytes_at(params, l);
+    let mut bytes: u64 = rotation_level.values().map(|&l| key(l)).sum();
+    bytes += conjugation.map_or(0, key) + relin.map_or(0, key);
+    if bootstraps {
+        bytes += key(top);
+    }
+    KeyMemory {
+        rotations: rotation_level.len(),
+        bootstrap_rotations,
+        conjugation: conjugation.is_some(),
+        relinearization: relin.is_some(),
+        encapsulation: if bootstraps { 2 } else { 0 },
+        bytes,
+        bootstrap_rotations_counted: !bootstraps || bootstrap.is_some(),
+    }
 }
 
 /// Predicted totals of a managed plan.
 #[derive(Clone, Debug, PartialEq)]
 pub struct PlanCost {
     pub seconds: f64,
-    pub key_count: usize,
-    pub key_bytes: u64,
+    pub keys: KeyMemory,
     /// Peak bytes of live ciphertexts plus the keys plus one encoded plaintext.
     pub peak_bytes: u64,
     pub rotations: usize,
@@ -111,7 +225,14 @@ pub struct PlanCost {
     pub rescales: usize,
 }
 
+/// [`plan_cost_with`] without the bootstrapping circuit's keys.
 pub fn plan_cost(plan: &Plan) -> PlanCost {
+    plan_cost_with(plan, None)
+}
+
+/// Predicted time, keys and peak memory of a managed plan; `bootstrap`: the circuit's rotations
+/// for a plan that bootstraps (see [`key_memory`]).
+pub fn plan_cost_with(plan: &Plan, bootstrap: Option<&BootstrapKeys>) -> PlanCost {
     let t = CostTable::new(&plan.params);
     let mut levels: std::collections::HashMap<fhec_ir::plan::CtId, u32> =
         std::collections::HashMap::new();
@@ -148,15 +269,12 @@ pub fn plan_cost(plan: &Plan) -> PlanCost {
             }
         }
     }
-    let key_count =
-        plan.rotations.len() + usize::from(plan.needs_conjugation) + usize::from(ctct > 0);
-    let key_bytes = key_count as u64 * switching_key_bytes(&plan.params);
+    let keys = key_memory(plan, bootstrap);
     let plaintext = (1u64 << plan.params.log_n) * plan.params.log_q.len() as u64 * 8;
     PlanCost {
         seconds,
-        key_count,
-        key_bytes,
-        peak_bytes: peak + key_bytes + plaintext,
+        peak_bytes: peak + keys.bytes + plaintext,
+        keys,
         rotations,
         ct_ct_mults: ctct,
         ct_pt_mults: ctpt,

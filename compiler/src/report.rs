@@ -4,10 +4,11 @@
 use rayon::prelude::*;
 use serde::Serialize;
 
+use fhec_ir::interp::{interpret_traces, Trace};
 use fhec_ir::plan::{simulate, Plan};
-use fhec_ir::{interpret_trace, NodeId, Tensor, ValueId};
+use fhec_ir::{NodeId, Tensor, ValueId};
 
-use crate::cost::{constant_bytes, plan_cost};
+use crate::cost::{constant_bytes, plan_cost, plan_cost_with, BootstrapKeys, PlanCost};
 use crate::error::CompileError;
 use crate::state::{CompileState, ConvStrategy};
 
@@ -54,9 +55,17 @@ pub struct CompileReport {
     pub bootstrapping_declared: bool,
     pub bootstraps: usize,
     pub rotations: usize,
+    /// Rotation keys, the plan's and (when counted) the bootstrapping circuit's.
     pub rotation_keys: usize,
+    /// Every key key generation makes, the public key included (`cost::KeyMemory::total`).
     pub keys: usize,
+    /// Bytes of the switching keys, each cut to the level of its last use as the runtime cuts
+    /// them, the bootstrapping keys included when counted.
     pub key_bytes: u64,
+    /// The rotation keys only the bootstrapping circuit needs; None when the plan bootstraps but
+    /// the circuit's rotations were not supplied ([`CompileReport::count_bootstrap_keys`]), so that
+    /// `keys`, `key_bytes` and the peak memory leave them out.
+    pub bootstrap_rotation_keys: Option<usize>,
     pub ct_ct_mults: usize,
     pub ct_pt_mults: usize,
     pub rescales: usize,
@@ -97,33 +106,44 @@ pub fn predict_errors(
             .into_iter()
             .find(|id| g.node(*id).map(|n| n.name == name).unwrap_or(false))
     };
+    // The reference traces: chunks of frames interpreted in lockstep (a Dense layer's weights are
+    // then read once per chunk), chunks on the threads.
+    let traces: Vec<Trace> = frames
+        .par_chunks(REFERENCE_CHUNK)
+        .map(|chunk| interpret_traces(g, chunk))
+        .collect::<Result<Vec<_>, _>>()?
+        .into_iter()
+        .flatten()
+        .collect();
     // Per frame: (per-block (max, mean) error, output max error); frames run in parallel.
     let per_frame = frames
         .par_iter()
-        .map(|frame| -> Result<(Vec<(f64, f64)>, f64), CompileError> {
-            let trace = interpret_trace(g, frame)?;
-            let inputs: Vec<Vec<f64>> = frame.iter().map(|t| t.data.clone()).collect();
-            let sim = simulate(plan, &inputs)?;
-            let mut blocks = vec![(0.0f64, 0.0f64); plan.blocks.len()];
-            for (k, (m, (_, got))) in plan.blocks.iter().zip(&sim.blocks).enumerate() {
-                if let Some(t) = by_name(&m.ir_node).and_then(|id| trace.get(ValueId::of(id))) {
-                    let errs: Vec<f64> =
-                        t.data.iter().zip(got).map(|(a, b)| (a - b).abs()).collect();
-                    let max = errs.iter().copied().fold(0.0, f64::max);
-                    let mean = errs.iter().sum::<f64>() / errs.len().max(1) as f64;
-                    blocks[k] = (max, mean);
-                }
-            }
-            let mut out_err = 0.0f64;
-            for (o, got) in g.outputs().iter().zip(&sim.outputs) {
-                if let Some(t) = trace.get(o.value) {
-                    for (a, b) in t.data.iter().zip(got) {
-                        out_err = out_err.max((a - b).abs());
+        .zip(&traces)
+        .map(
+            |(frame, trace)| -> Result<(Vec<(f64, f64)>, f64), CompileError> {
+                let inputs: Vec<Vec<f64>> = frame.iter().map(|t| t.data.clone()).collect();
+                let sim = simulate(plan, &inputs)?;
+                let mut blocks = vec![(0.0f64, 0.0f64); plan.blocks.len()];
+                for (k, (m, (_, got))) in plan.blocks.iter().zip(&sim.blocks).enumerate() {
+                    if let Some(t) = by_name(&m.ir_node).and_then(|id| trace.get(ValueId::of(id))) {
+                        let errs: Vec<f64> =
+                            t.data.iter().zip(got).map(|(a, b)| (a - b).abs()).collect();
+                        let max = errs.iter().copied().fold(0.0, f64::max);
+                        let mean = errs.iter().sum::<f64>() / errs.len().max(1) as f64;
+                        blocks[k] = (max, mean);
                     }
                 }
-            }
-            Ok((blocks, out_err))
-        })
+                let mut out_err = 0.0f64;
+                for (o, got) in g.outputs().iter().zip(&sim.outputs) {
+                    if let Some(t) = trace.get(o.value) {
+                        for (a, b) in t.data.iter().zip(got) {
+                            out_err = out_err.max((a - b).abs());
+                        }
+                    }
+                }
+                Ok((blocks, out_err))
+            },
+        )
         .collect::<Result<Vec<_>, CompileError>>()?;
     let count = per_frame.len();
     let mut blocks = vec![(0.0f64, 0.0f64); plan.blocks.len()];
@@ -140,6 +160,9 @@ pub fn predict_errors(
     }
     Ok((blocks, out_err))
 }
+
+/// Frames of the error prediction interpreted together (see `predict_errors`).
+const REFERENCE_CHUNK: usize = 8;
 
 /// Frames used to predict the error (the first ones of the calibration set).
 pub const PREDICTION_FRAMES: usize = 16;
@@ -212,9 +235,10 @@ pub fn build_report(state: &CompileState, plan: &Plan) -> Result<CompileReport, 
         bootstrapping_declared: plan.bootstrap.is_some(),
         bootstraps: cost.bootstraps,
         rotations: cost.rotations,
-        rotation_keys: plan.rotations.len(),
-        keys: cost.key_count,
-        key_bytes: cost.key_bytes,
+        rotation_keys: cost.keys.rotations,
+        keys: cost.keys.total(),
+        key_bytes: cost.keys.bytes,
+        bootstrap_rotation_keys: bootstrap_rotation_keys(&cost),
         ct_ct_mults: cost.ct_ct_mults,
         ct_pt_mults: cost.ct_pt_mults,
         rescales: cost.rescales,
@@ -232,7 +256,28 @@ pub fn build_report(state: &CompileState, plan: &Plan) -> Result<CompileReport, 
     })
 }
 
+/// The report's count of the circuit's rotation keys (None when they were not counted).
+fn bootstrap_rotation_keys(cost: &PlanCost) -> Option<usize> {
+    cost.keys
+        .bootstrap_rotations_counted
+        .then_some(cost.keys.bootstrap_rotations)
+}
+
 impl CompileReport {
+    /// Counts the bootstrapping circuit's keys (its rotations, from the runtime that builds the
+    /// circuit) into `keys`, `rotation_keys`, `key_bytes` and the predicted peak memory of this
+    /// report of `plan`.
+    pub fn count_bootstrap_keys(&mut self, plan: &Plan, keys: &BootstrapKeys) {
+        let with = plan_cost_with(plan, Some(keys));
+        let without = plan_cost(plan);
+        self.rotation_keys = with.keys.rotations;
+        self.keys = with.keys.total();
+        self.predicted_peak_bytes =
+            self.predicted_peak_bytes.saturating_sub(without.keys.bytes) + with.keys.bytes;
+        self.key_bytes = with.keys.bytes;
+        self.bootstrap_rotation_keys = bootstrap_rotation_keys(&with);
+    }
+
     /// Human-readable form.
     pub fn to_text(&self) -> String {
         let mut s = String::new();
@@ -259,9 +304,18 @@ impl CompileReport {
             self.instructions, self.rotations, self.ct_ct_mults, self.ct_pt_mults, self.rescales
         );
         s += &format!(
-            "keys: {} ({} rotation keys), {:.1} MiB\n",
+            "keys: {} ({} rotation keys{}), {:.1} MiB, each cut to the level of its last use\n",
             self.keys,
             self.rotation_keys,
+            match (self.bootstrapping_declared, self.bootstrap_rotation_keys) {
+                (_, Some(0)) | (false, _) => String::new(),
+                (true, Some(k)) => format!(", {k} of them for bootstrapping"),
+                (true, None) => {
+                    ", without the bootstrapping circuit's rotation keys (not known to the \
+                     compiler)"
+                        .to_string()
+                }
+            },
             mb(self.key_bytes)
         );
         s += &format!(

@@ -1,0 +1,119 @@
+//! The compile report's keys agree with what the runtime's key generation makes: the same number
+//! of keys and the same bytes (each key cut to the level of its last use, plus the bootstrapping
+//! circuit's keys for a plan that bootstraps).
+#![cfg(not(debug_assertions))]
+#![allow(clippy::unwrap_used, clippy::panic, reason = "tests fail by panicking")]
+
+use fhec_compiler::compile;
+use fhec_compiler::cost::{key_memory, switching_key_bytes, BootstrapKeys};
+use fhec_compiler::testutil::{dense, frames, options};
+use fhec_ir::ckks_params::AllowInsecure;
+use fhec_ir::plan::{CtOp, Plan};
+use fhec_ir::{Graph, Op};
+use fhec_runtime::bootstrap::params::TEST_INSECURE_BOOT_N11;
+use fhec_runtime::bootstrap::{BootstrapCircuit, BootstrapPreset};
+use fhec_runtime::ckks::Parameters;
+use fhec_runtime::exec::{bootstrap_declaration, generate_keys, held_key_bytes, key_counts};
+
+/// Dense and Tanh layers: rotations at several levels, ciphertext products (relinearisation).
+fn mlp(layers: u64) -> Graph {
+    let mut g = Graph::new();
+    let mut v = g.add_input("x", vec![1, 8]);
+    for layer in 0..layers {
+        let h = dense(&mut g, &format!("fc{layer}"), v, 8, 8, 10 + 2 * layer).unwrap();
+        v = g.add_node(&format!("tanh{layer}"), Op::Tanh, &[h]).unwrap();
+    }
+    let y = dense(&mut g, "head", v, 8, 4, 30).unwrap();
+    g.add_output("y", y).unwrap();
+    g
+}
+
+fn compile_mlp(layers: u64, bootstrap: bool) -> fhec_compiler::CompileOutput {
+    let mut opts = options("TEST_INSECURE_N12_L8", 10).unwrap();
+    if bootstrap {
+        let (literal, spec) = bootstrap_declaration(TEST_INSECURE_BOOT_N11).unwrap();
+        opts.params_name = TEST_INSECURE_BOOT_N11.into();
+        opts.params = literal;
+        opts.bootstrap = Some(spec);
+    }
+    opts.fingerprint = "report-keys".into();
+    let cal = frames(&[1, 8], 32, 11, 1.0).unwrap();
+    compile(mlp(layers), opts, cal, None, false).unwrap()
+}
+
+fn bootstrap_keys(plan: &Plan) -> BootstrapKeys {
+    let preset = BootstrapPreset::named(TEST_INSECURE_BOOT_N11).unwrap();
+    let params = Parameters::new(&plan.params, AllowInsecure::YesForTestsOnly).unwrap();
+    let circuit = BootstrapCircuit::new(&params, &preset.boot).unwrap();
+    BootstrapKeys {
+        rotations: circuit.rotations(),
+    }
+}
+
+#[test]
+fn a_plan_without_bootstrapping_counts_the_keys_keygen_makes() {
+    let out = compile_mlp(1, false);
+    let plan = &out.plan;
+    let params = Parameters::new(&plan.params, AllowInsecure::YesForTestsOnly).unwrap();
+    let counts = key_counts(plan, &params).unwrap();
+    let report = &out.report;
+    assert_eq!(report.keys as u64, counts.total(), "{counts:?}");
+    assert_eq!(report.rotation_keys, counts.rotations);
+    assert_eq!(report.key_bytes, counts.bytes);
+    assert_eq!(report.bootstrap_rotation_keys, Some(0));
+    // Not just the same formula: the keys generated hold exactly these bytes.
+    let keys = generate_keys(plan, &params, None).unwrap();
+    assert_eq!(held_key_bytes(&keys.eval), report.key_bytes);
+    // And the truncation is real: the plan's rotations run below the top level, so the keys are
+    // smaller than as many full-level keys.
+    let switching = counts.rotations + usize::from(counts.relinearization);
+    assert!(
+        report.key_bytes < switching as u64 * switching_key_bytes(&plan.params),
+        "{} bytes for {switching} keys",
+        report.key_bytes
+    );
+}
+
+#[test]
+fn a_bootstrapping_plan_counts_the_circuit_keys_once_they_are_given() {
+    let mut out = compile_mlp(3, true);
+    let plan = out.plan.clone();
+    assert!(
+        plan.instrs
+            .iter()
+            .any(|i| matches!(i.op, CtOp::Bootstrap { .. })),
+        "the plan does not bootstrap"
+    );
+    let params = Parameters::new(&plan.params, AllowInsecure::YesForTestsOnly).unwrap();
+    let counts = key_counts(&plan, &params).unwrap();
+    // Without the circuit's rotations the report says so and counts less.
+    assert_eq!(out.report.bootstrap_rotation_keys, None);
+    assert!(out.report.key_bytes < counts.bytes);
+    assert!(out
+        .report
+        .to_text()
+        .contains("without the bootstrapping circuit's rotation keys"));
+    let peak_before = out.report.predicted_peak_bytes;
+    let circuit = bootstrap_keys(&plan);
+    out.report.count_bootstrap_keys(&plan, &circuit);
+    let report = &out.report;
+    assert_eq!(report.keys as u64, counts.total(), "{counts:?}");
+    assert_eq!(report.rotation_keys, counts.rotations);
+    assert_eq!(
+        report.bootstrap_rotation_keys,
+        Some(counts.bootstrap_rotations)
+    );
+    assert_eq!(report.key_bytes, counts.bytes);
+    assert_eq!(
+        report.predicted_peak_bytes - peak_before,
+        counts.bytes - key_memory(&plan, None).bytes,
+        "the peak memory grows by the keys added"
+    );
+    let memory = key_memory(&plan, Some(&circuit));
+    assert!(memory.conjugation && memory.relinearization);
+    assert_eq!(memory.encapsulation, counts.encapsulation);
+    assert!(report.to_text().contains(&format!(
+        "{} of them for bootstrapping",
+        counts.bootstrap_rotations
+    )));
+}
