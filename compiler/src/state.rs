@@ -64,7 +64,9 @@ pub struct CompileOptions {
     pub params: CkksParamsLiteral,
     /// Bootstrapping, if the chosen parameters provide it; without it a too-deep circuit is refused.
     pub bootstrap: Option<BootstrapSpec>,
-    /// Target precision of the approximations, in bits (CompG alpha; Tanh fit target).
+    /// One precision for every approximation, in bits (CompG alpha; Tanh fit target 2^-bits), or
+    /// [`PRECISION_AUTO`] (the default): per-activation absolute error targets
+    /// (`lower::activation::ErrorBudget`).
     pub precision_bits: u32,
     pub conv: ConvStrategy,
     pub relu: ReluMethod,
@@ -75,6 +77,17 @@ pub struct CompileOptions {
     pub fingerprint: String,
     /// Path of the model file, recorded in the plan.
     pub source_model: Option<String>,
+}
+
+/// `CompileOptions::precision_bits` that selects the per-activation error budget instead of one
+/// precision for all (`fhec compile` without `--precision`).
+pub const PRECISION_AUTO: u32 = 0;
+
+impl CompileOptions {
+    /// The `--precision` override, if one was given.
+    pub fn explicit_precision(&self) -> Option<u32> {
+        (self.precision_bits != PRECISION_AUTO).then_some(self.precision_bits)
+    }
 }
 
 /// Observed range of one IR value over the calibration frames.

@@ -199,3 +199,98 @@ fn small_navigation_model_compiles_compactly_and_meets_the_error_target() {
     // Issue #6's target for the action: max error 2e-3 (measured 1.3e-3 over the 16 test frames).
     assert!(worst <= 2e-3, "action max error {worst}");
 }
+
+/// Issue #6/#7's accuracy targets with a 2x margin, at the default options (CompG, the per-activation
+/// error budget, the runtime's BOOT_N16_L10 bootstrapping), on both bundled models' held-out frames
+/// (small: 16, full: 64) against the reference interpreter: action max error <= 1e-3 (target 2e-3),
+/// every block's MAE <= 5e-4 (target 1e-3), R^2 >= 0.9999; the compile report's predicted output error
+/// within 2x of the measured one (issue #6); and the bootstraps the budget was designed for (small 14,
+/// full 16 when this test was written; 27 and 28 with the old uniform 10 bits), with a little slack.
+#[test]
+fn bundled_models_meet_the_targets_at_the_default_options() {
+    for (model, max_bootstraps) in [("small", 16), ("full", 18)] {
+        let dir = models_small().join("..").join(model);
+        let graph = fhec_onnx::import_file(&dir.join("navigation.onnx")).unwrap();
+        let frames = |file: &str| -> Vec<Vec<Tensor>> {
+            split_frames(&graph, &read_npy(&dir.join(file)).unwrap())
+                .unwrap()
+                .into_iter()
+                .map(|f| vec![f])
+                .collect()
+        };
+        let (params, spec) = fhec_runtime::exec::bootstrap_declaration("BOOT_N16_L10").unwrap();
+        let mut opts = options("N16_L30", fhec_compiler::state::PRECISION_AUTO).unwrap();
+        opts.params = params;
+        opts.params_name = "BOOT_N16_L10".into();
+        opts.bootstrap = Some(spec);
+        opts.relu = fhec_compiler::ReluMethod::CompG;
+        opts.model_name = "navigation".into();
+        let out = compile(graph.clone(), opts, frames("calibration.npy"), None, false).unwrap();
+        assert!(
+            out.report.bootstraps <= max_bootstraps,
+            "{model}: {} bootstraps",
+            out.report.bootstraps
+        );
+        let test = frames("test.npy");
+        // Per frame: (simulated action, reference action, per-block mean abs error); two threads.
+        let per_frame: Vec<(Vec<f64>, Vec<f64>, Vec<f64>)> = std::thread::scope(|s| {
+            let chunks: Vec<_> = test
+                .chunks(test.len().div_ceil(2))
+                .map(|chunk| {
+                    s.spawn(|| {
+                        chunk
+                            .iter()
+                            .map(|f| {
+                                let trace = fhec_ir::interpret_trace(&graph, f).unwrap();
+                                let sim = simulate(&out.plan, &[f[0].data.clone()]).unwrap();
+                                assert!(sim.domain_violations.is_empty(), "{model}");
+                                let reference =
+                                    trace.get(graph.outputs()[0].value).unwrap().data.clone();
+                                let maes = out
+                                    .plan
+                                    .blocks
+                                    .iter()
+                                    .zip(&sim.blocks)
+                                    .map(|(m, (_, got))| {
+                                        let id = graph
+                                            .node_ids()
+                                            .into_iter()
+                                            .find(|id| graph.node(*id).unwrap().name == m.ir_node)
+                                            .unwrap();
+                                        let want = trace.node_output(id).unwrap();
+                                        want.data
+                                            .iter()
+                                            .zip(got)
+                                            .map(|(a, b)| (a - b).abs())
+                                            .sum::<f64>()
+                                            / want.data.len() as f64
+                                    })
+                                    .collect();
+                                (sim.outputs[0].clone(), reference, maes)
+                            })
+                            .collect::<Vec<_>>()
+                    })
+                })
+                .collect();
+            chunks.into_iter().flat_map(|h| h.join().unwrap()).collect()
+        });
+        let worst = per_frame
+            .iter()
+            .map(|(s, r, _)| fhec_tests::max_abs_diff(s, r))
+            .fold(0.0, f64::max);
+        assert!(worst <= 1e-3, "{model}: action max error {worst:e}");
+        for (k, block) in out.plan.blocks.iter().enumerate() {
+            let mae = per_frame.iter().map(|f| f.2[k]).sum::<f64>() / per_frame.len() as f64;
+            assert!(mae <= 5e-4, "{model} {}: MAE {mae:e}", block.name);
+        }
+        let sims: Vec<Vec<f64>> = per_frame.iter().map(|f| f.0.clone()).collect();
+        let refs: Vec<Vec<f64>> = per_frame.iter().map(|f| f.1.clone()).collect();
+        let r2 = r2_score(&sims, &refs);
+        assert!(r2 >= 0.9999, "{model}: R^2 {r2}");
+        let predicted = out.report.predicted_output_max_abs_error;
+        assert!(
+            worst <= 2.0 * predicted && predicted <= 2.0 * worst,
+            "{model}: predicted {predicted:e} vs measured {worst:e}"
+        );
+    }
+}

@@ -237,6 +237,139 @@ pub fn choose_with_limit(alpha_bits: f64, eps: f64, max_compositions: u32) -> Re
     })
 }
 
+/// Largest `dg` and `df` the ReLU chooser ([`choose_for_relu`]) tries: 8 + 8 compositions of `f_3` are
+/// 48 levels, far beyond any error target the compiler sets.
+pub const RELU_MAX_COMPOSITIONS: u32 = 8;
+
+/// The points of `(0, 1]` where ReLU residuals are measured: 8,000 geometric points from 1e-9 (below it
+/// `u |1 - p(u)| <= u` is under any target) and 16,000 uniform and Chebyshev-spaced points of `[0, 1]`.
+fn residual_grid() -> Vec<f64> {
+    let mut pts = grid::geometric_grid(1e-9, 1.0, 8_000);
+    pts.extend(grid::dense_grid(0.0, 1.0, 8_000));
+    pts
+}
+
+/// `max_i u_i |1 - p_i|`.
+fn residual_of(u: &[f64], p: &[f64]) -> f64 {
+    u.iter()
+        .zip(p)
+        .map(|(u, p)| u * (1.0 - p).abs())
+        .fold(0.0, f64::max)
+}
+
+impl CompG {
+    /// `max u |1 - p(u)|` over `u in (0, 1]` on the residual grid. The ReLU `M u (p(u) + 1) / 2` built on
+    /// this sign errs by `M |u| |1 - p(u)| / 2` on `|y| <= M` (p is odd), so its worst case is `M / 2`
+    /// times this: unlike [`CompgRelu::error_bound`](crate::CompgRelu::error_bound) it needs no `eps`
+    /// and is tight in the gap near 0, where most activations sit (a measurement, not a proof).
+    pub fn relu_residual(&self) -> Result<f64> {
+        let (f, g) = self.polys()?;
+        let u = residual_grid();
+        let p: Vec<f64> = u
+            .iter()
+            .map(|&x| eval_composite(&f, &g, self.dg, self.df, x))
+            .collect();
+        Ok(residual_of(&u, &p))
+    }
+}
+
+/// One ReLU candidate: the composition, its depth and products, its ReLU residual.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ReluCandidate {
+    pub sign: CompG,
+    pub depth: u32,
+    pub ct_mults: u32,
+    /// `max u |1 - p(u)|` ([`CompG::relu_residual`]).
+    pub residual: f64,
+}
+
+/// The residual of every `(n, dg, df)` with `dg, df <= RELU_MAX_COMPOSITIONS`, computed once per
+/// process (the table does not depend on the bound or the target).
+fn relu_candidates() -> &'static [ReluCandidate] {
+    static TABLE: std::sync::OnceLock<Vec<ReluCandidate>> = std::sync::OnceLock::new();
+    TABLE.get_or_init(|| {
+        let u = residual_grid();
+        let mut out = Vec::new();
+        for n in 1..=MAX_N {
+            let (Ok(f), Ok(g), Ok(cost)) = (f_poly(n), g_poly(n), composition_cost(n)) else {
+                continue;
+            };
+            let mut after_g = u.clone();
+            for dg in 0..=RELU_MAX_COMPOSITIONS {
+                if dg > 0 {
+                    after_g.iter_mut().for_each(|v| *v = g.eval(*v));
+                }
+                let mut p = after_g.clone();
+                for df in 0..=RELU_MAX_COMPOSITIONS {
+                    if df > 0 {
+                        p.iter_mut().for_each(|v| *v = f.eval(*v));
+                    }
+                    let k = dg + df;
+                    out.push(ReluCandidate {
+                        sign: CompG { n, dg, df },
+                        depth: cost.depth * k,
+                        ct_mults: cost.ct_mults * k,
+                        residual: residual_of(&u, &p),
+                    });
+                }
+            }
+        }
+        out
+    })
+}
+
+/// The ReLU trade-off curve: for each depth, the candidate with the smallest residual, kept only if it
+/// beats every shallower one; ordered by depth (so by falling residual). What an error budget chooses
+/// from when it trades levels for accuracy between activations.
+pub fn relu_ladder() -> Vec<ReluCandidate> {
+    let mut all: Vec<ReluCandidate> = relu_candidates().to_vec();
+    all.sort_by(|a, b| {
+        (a.depth, a.ct_mults)
+            .cmp(&(b.depth, b.ct_mults))
+            .then(a.residual.total_cmp(&b.residual))
+    });
+    let mut ladder: Vec<ReluCandidate> = Vec::new();
+    for c in all {
+        let beats = ladder.last().is_none_or(|l| c.residual < l.residual);
+        if !beats {
+            continue;
+        }
+        match ladder.last_mut() {
+            Some(l) if l.depth == c.depth => *l = c,
+            _ => ladder.push(c),
+        }
+    }
+    ladder
+}
+
+/// The CompG with the least depth, then the fewest ciphertext products, whose ReLU residual
+/// `max u |1 - p(u)|` ([`CompG::relu_residual`]) is at most `max_residual`: the cheapest ReLU within
+/// `M max_residual / 2` of the exact one on `|y| <= M`.
+pub fn choose_for_relu(max_residual: f64) -> Result<CompG> {
+    if !(max_residual.is_finite() && max_residual > 0.0) {
+        return Err(ApproxError::InvalidParameter {
+            what: "compg relu",
+            name: "max_residual",
+            value: max_residual,
+            reason: "the residual target must be positive and finite",
+        });
+    }
+    let table = relu_candidates();
+    table
+        .iter()
+        .filter(|c| c.residual <= max_residual)
+        .min_by_key(|c| (c.depth, c.ct_mults, c.sign.n, c.sign.dg))
+        .map(|c| c.sign)
+        .ok_or(ApproxError::ReluResidualUnreachable {
+            max_residual,
+            best: table
+                .iter()
+                .map(|c| c.residual)
+                .fold(f64::INFINITY, f64::min),
+            max_compositions: RELU_MAX_COMPOSITIONS,
+        })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -356,6 +489,49 @@ mod tests {
     }
 
     #[test]
+    fn relu_chooser_meets_its_residual_on_an_independent_grid() {
+        // The chooser measures on its own grid; check the winner on 200k other points (uniform and
+        // geometric), against exact f64 ReLU of u. Tolerance: 1% above the target (the two grids sample
+        // the same smooth peak of u |1 - p(u)|).
+        for target in [1e-2, 1e-3, 1.4e-4, 3e-5] {
+            let c = choose_for_relu(target).unwrap();
+            let pts: Vec<f64> = grid::dense_grid(0.0, 1.0, 100_000)
+                .into_iter()
+                .chain(grid::geometric_grid(1e-9, 1.0, 100_000))
+                .collect();
+            let worst = pts
+                .iter()
+                .map(|&u| u * (1.0 - c.eval(u).unwrap()).abs())
+                .fold(0.0, f64::max);
+            assert!(worst <= target * 1.01, "{c:?}: {worst:e} > {target:e}");
+            assert!((c.relu_residual().unwrap() - worst).abs() <= 0.01 * worst);
+        }
+        // The least depth: no composition one level shallower or cheaper meets the target, e.g. at
+        // 1.4e-4 the depth-18 (3, 4, 2) beats the (3, 3, 3) that --precision 10 picks (residual 2.9e-4).
+        let c = choose_for_relu(1.5e-4).unwrap();
+        assert_eq!((c.n, c.dg, c.df), (3, 4, 2));
+        assert_eq!(c.cost().unwrap().depth, 18);
+        assert!(CompG::new(3, 3, 3).unwrap().relu_residual().unwrap() > 2.5e-4);
+    }
+
+    #[test]
+    fn relu_ladder_trades_depth_for_residual() {
+        let ladder = relu_ladder();
+        assert!(ladder.len() >= 8, "{ladder:?}");
+        for w in ladder.windows(2) {
+            assert!(
+                w[0].depth < w[1].depth && w[0].residual > w[1].residual,
+                "{w:?}"
+            );
+        }
+        // Each rung is what the chooser returns for its own residual (same depth).
+        for c in &ladder {
+            let chosen = choose_for_relu(c.residual).unwrap();
+            assert_eq!(chosen.cost().unwrap().depth, c.depth);
+        }
+    }
+
+    #[test]
     fn bad_parameters_are_errors() {
         assert!(CompG::new(5, 1, 1).is_err());
         assert!(choose(8.0, 0.0).is_err());
@@ -363,6 +539,11 @@ mod tests {
         assert!(matches!(
             choose_with_limit(40.0, 1e-9, 2),
             Err(ApproxError::CompgUnreachable { .. })
+        ));
+        assert!(choose_for_relu(0.0).is_err());
+        assert!(matches!(
+            choose_for_relu(1e-300),
+            Err(ApproxError::ReluResidualUnreachable { .. })
         ));
     }
 }

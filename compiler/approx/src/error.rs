@@ -64,6 +64,14 @@ pub enum ApproxError {
         max_compositions: u32,
     },
 
+    /// No CompG composition within the search limits makes the ReLU residual small enough.
+    #[error("compg relu: no (n, dg, df) with dg, df <= {max_compositions} keeps max u |1 - p(u)| below {max_residual:e} (the best reaches {best:e}); raise the error target or narrow the calibrated bound")]
+    ReluResidualUnreachable {
+        max_residual: f64,
+        best: f64,
+        max_compositions: u32,
+    },
+
     /// A polynomial with no non-constant term cannot be turned into a ciphertext plan.
     #[error("plan: the polynomial is constant ({value}); fold it as a plaintext constant instead")]
     ConstantPolynomial { value: f64 },

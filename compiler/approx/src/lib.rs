@@ -47,7 +47,7 @@ pub use compg::CompG;
 pub use error::{ApproxError, Result};
 pub use evalmod::ScaledCosine;
 pub use minimax_sign::{CompositeSign, MinimaxRelu};
-pub use plan::{EvalPlan, PlanBuilder, PlanOptions, Step};
+pub use plan::{Checkpoint, EvalPlan, PlanBuilder, PlanOptions, Step};
 pub use poly::{OddPoly, Poly};
 pub use relu::CompgRelu;
 pub use remez::{Minimax, OddMinimax};

@@ -65,6 +65,19 @@ pub struct EvalPlan {
     pub const_mults: u32,
     /// Additions and subtractions, with constants or ciphertexts.
     pub additions: u32,
+    /// Values where a sequential composition hands over to its next stage: the one value that carries
+    /// the computation there, and the depth of the stage that starts from it. A refresh (bootstrap) is
+    /// cheapest at these points: one ciphertext instead of every live power of a half-evaluated stage.
+    #[serde(default)]
+    pub checkpoints: Vec<Checkpoint>,
+}
+
+/// A stage boundary of a composed plan (see [`EvalPlan::checkpoints`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Checkpoint {
+    pub value: ValueId,
+    /// Levels the stage starting at `value` consumes before the next checkpoint (or the output).
+    pub stage_depth: u32,
 }
 
 /// How much depth a plan may use beyond the minimum, to save ciphertext products.
@@ -78,6 +91,7 @@ pub struct PlanOptions {
 pub struct PlanBuilder {
     steps: Vec<Step>,
     depths: Vec<u32>,
+    checkpoints: Vec<Checkpoint>,
 }
 
 impl PlanBuilder {
@@ -86,6 +100,7 @@ impl PlanBuilder {
         Self {
             steps: Vec::new(),
             depths: vec![0],
+            checkpoints: Vec::new(),
         }
     }
 
@@ -127,7 +142,22 @@ impl PlanBuilder {
         self.push(Step::AddConst { a, c }, d)
     }
 
-    /// Re-emit `plan` with its input bound to `input`; returns the value holding its output.
+    /// Marks `value` as a stage boundary whose stage consumes `stage_depth` levels. A value marked twice
+    /// keeps the smaller depth (the finer stage: an outer composition's boundary that is also the start
+    /// of an inner one).
+    pub fn checkpoint(&mut self, value: ValueId, stage_depth: u32) {
+        // An empty stage (a composition with zero copies) starts nothing.
+        if stage_depth == 0 {
+            return;
+        }
+        match self.checkpoints.iter_mut().find(|c| c.value == value) {
+            Some(c) => c.stage_depth = c.stage_depth.min(stage_depth),
+            None => self.checkpoints.push(Checkpoint { value, stage_depth }),
+        }
+    }
+
+    /// Re-emit `plan` with its input bound to `input`; returns the value holding its output. The plan's
+    /// checkpoints come along, mapped to the new value ids.
     pub fn append(&mut self, plan: &EvalPlan, input: ValueId) -> ValueId {
         let mut map = Vec::with_capacity(plan.steps.len() + 1);
         map.push(input);
@@ -141,6 +171,9 @@ impl PlanBuilder {
                 Step::AddConst { a, c } => self.add_const(m(&map, a), c),
             };
             map.push(id);
+        }
+        for c in &plan.checkpoints {
+            self.checkpoint(m(&map, c.value), c.stage_depth);
         }
         m(&map, plan.output)
     }
@@ -159,6 +192,7 @@ impl PlanBuilder {
             }),
             steps: self.steps,
             output,
+            checkpoints: self.checkpoints,
         };
         plan.validate()?;
         Ok(plan)
@@ -215,19 +249,23 @@ impl EvalPlan {
         build_plan(Basis::Chebyshev, coeffs, opts, None)
     }
 
-    /// `second(first(x))`.
+    /// `second(first(x))`; the input and the hand-over value become checkpoints.
     pub fn then(&self, second: &EvalPlan) -> Result<EvalPlan> {
         let mut b = PlanBuilder::new();
+        b.checkpoint(PlanBuilder::INPUT, self.depth);
         let mid = b.append(self, PlanBuilder::INPUT);
+        b.checkpoint(mid, second.depth);
         let out = b.append(second, mid);
         b.finish(out)
     }
 
-    /// `plan` applied `times` times in sequence (the input itself for `times == 0`).
+    /// `plan` applied `times` times in sequence (the input itself for `times == 0`); the input of every
+    /// copy is a checkpoint.
     pub fn repeated(plan: &EvalPlan, times: u32) -> Result<EvalPlan> {
         let mut b = PlanBuilder::new();
         let mut v = PlanBuilder::INPUT;
         for _ in 0..times {
+            b.checkpoint(v, plan.depth);
             v = b.append(plan, v);
         }
         b.finish(v)
@@ -781,6 +819,7 @@ mod tests {
             ct_mults: 1,
             const_mults: 0,
             additions: 0,
+            checkpoints: Vec::new(),
         };
         assert!(matches!(
             plan.execute(1.0),

@@ -46,6 +46,25 @@ impl CompgRelu {
         Self::new(bound, alpha, eps)
     }
 
+    /// The cheapest CompG ReLU whose measured worst case on `|y| <= bound` is at most `target`: the sign
+    /// is chosen by its residual `max u |1 - p(u)| <= 2 target / M` ([`compg::choose_for_relu`]), which is
+    /// tight where [`Self::for_target_error`]'s `eps` bound is loose (about 13x at 10 bits), so the same
+    /// target costs fewer levels. `eps` is set as in `for_target_error`, for [`Self::error_bound`].
+    pub fn for_max_error(bound: f64, target: f64) -> Result<Self> {
+        let (_, eps) = sign_target_for_relu(bound, target)?;
+        Ok(Self {
+            sign: compg::choose_for_relu(2.0 * target / bound)?,
+            bound,
+            eps,
+        })
+    }
+
+    /// `M / 2` times the sign's ReLU residual ([`compg::CompG::relu_residual`]): the worst case on
+    /// `|y| <= M` measured on the residual grid.
+    pub fn residual_error(&self) -> Result<f64> {
+        Ok(self.bound * self.sign.relu_residual()? / 2.0)
+    }
+
     /// A ReLU on a given CompG.
     pub fn with_sign(sign: CompG, bound: f64, eps: f64) -> Result<Self> {
         check_bound(bound)?;
@@ -56,6 +75,19 @@ impl CompgRelu {
     pub fn eval(&self, y: f64) -> Result<f64> {
         let u = y / self.bound;
         Ok(self.bound * u * (self.sign.eval(u)? + 1.0) / 2.0)
+    }
+
+    /// [`Self::eval`] on many inputs (the polynomials are built once).
+    pub fn eval_slice(&self, ys: &[f64]) -> Result<Vec<f64>> {
+        let (f, g) = (compg::f_poly(self.sign.n)?, compg::g_poly(self.sign.n)?);
+        Ok(ys
+            .iter()
+            .map(|&y| {
+                let u = y / self.bound;
+                let p = compg::eval_composite(&f, &g, self.sign.dg, self.sign.df, u);
+                self.bound * u * (p + 1.0) / 2.0
+            })
+            .collect())
     }
 
     /// `M max(eps / 2, delta / 2)` with `delta` the exact CompG sign error on `[eps, 1]`; at most
@@ -203,6 +235,26 @@ mod tests {
         );
         assert!(err <= 0.01);
         assert!(CompgRelu::for_target_error(8.0, 9.0).is_err());
+    }
+
+    #[test]
+    fn max_error_target_is_met_on_a_dense_grid() {
+        // Against f64 ReLU on 100k points of [-M, M]: the measured worst case stays within the target
+        // and within 1% of the residual prediction (same smooth peak, different samples).
+        for (m, target) in [(27.7, 2e-3), (3.45, 1e-3), (19.2, 1e-3)] {
+            let r = CompgRelu::for_max_error(m, target).unwrap();
+            let err = grid::max_abs_error(
+                &grid::dense_grid(-m, m, 50_000),
+                |y| r.eval(y).unwrap(),
+                relu,
+            );
+            let predicted = r.residual_error().unwrap();
+            assert!(predicted <= target, "M {m}: predicted {predicted:e}");
+            assert!(err <= predicted * 1.01, "M {m}: {err:e} vs {predicted:e}");
+            // Never deeper than the eps-bound chooser for the same target.
+            let loose = CompgRelu::for_target_error(m, target).unwrap();
+            assert!(r.sign.cost().unwrap().depth <= loose.sign.cost().unwrap().depth);
+        }
     }
 
     #[test]

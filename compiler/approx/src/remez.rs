@@ -73,35 +73,57 @@ pub fn odd_minimax_calibrated(
 }
 
 /// The lowest odd degree (up to `max_degree`) whose odd minimax error on `[-bound, bound]` is at most
-/// `max_error`; for the compiler, which knows its precision target and the calibrated domain.
+/// `max_error`; for the compiler, which knows its precision target and the calibrated domain. The
+/// minimax error does not grow with the degree (each degree's polynomials contain the lower ones), so
+/// the degree is found by doubling and then bisection over odd degrees: about 2 log2(max_degree) fits
+/// instead of one per degree (degree 255 would otherwise take 128).
 pub fn odd_minimax_for_error(
     f: impl Fn(f64) -> f64,
     bound: f64,
     max_error: f64,
     max_degree: usize,
 ) -> Result<OddMinimax> {
-    let mut best = None;
-    for degree in (1..=max_degree).step_by(2) {
-        let fit = odd_minimax(&f, bound, degree)?;
-        let ok = fit.max_error <= max_error;
-        best = Some(fit);
-        if ok {
-            break;
-        }
-    }
-    match best {
-        Some(fit) if fit.max_error <= max_error => Ok(fit),
-        Some(fit) => Err(ApproxError::InvalidDegree {
-            what: "odd minimax for a target error",
-            degree: fit.degree,
-            reason: "even the largest allowed degree misses the error target; allow a higher degree or narrow the domain",
-        }),
-        None => Err(ApproxError::InvalidDegree {
+    if max_degree == 0 {
+        return Err(ApproxError::InvalidDegree {
             what: "odd minimax for a target error",
             degree: max_degree,
             reason: "max_degree must be at least 1",
-        }),
+        });
     }
+    // Odd degrees are 2k + 1; search k in [0, k_max].
+    let k_max = (max_degree - 1) / 2;
+    let fit_k = |k: usize| odd_minimax(&f, bound, 2 * k + 1);
+    // Doubling: the first k = 2^j - 1 (degrees 1, 3, 7, 15, ...) that meets the target; `lo` is the
+    // least k not yet known to miss.
+    let mut lo = 0usize;
+    let mut k = 0usize;
+    let (mut hi, mut best) = loop {
+        let fit = fit_k(k)?;
+        if fit.max_error <= max_error {
+            break (k, fit);
+        }
+        lo = k + 1;
+        if k == k_max {
+            return Err(ApproxError::InvalidDegree {
+                what: "odd minimax for a target error",
+                degree: fit.degree,
+                reason: "even the largest allowed degree misses the error target; allow a higher degree or narrow the domain",
+            });
+        }
+        k = (2 * k + 1).min(k_max);
+    };
+    // Bisection in [lo, hi]: hi is the least k known to meet the target.
+    while lo < hi {
+        let mid = (lo + hi) / 2;
+        let fit = fit_k(mid)?;
+        if fit.max_error <= max_error {
+            hi = mid;
+            best = fit;
+        } else {
+            lo = mid + 1;
+        }
+    }
+    Ok(best)
 }
 
 /// The odd minimax polynomial for an odd `f` on `[lo, hi] U [-hi, -lo]` with `0 <= lo < hi`. With `lo > 0`
@@ -218,6 +240,16 @@ impl OddMinimax {
     pub fn plan_uses_power_basis(&self) -> bool {
         let size = self.eval(self.hi).abs().max(self.max_error);
         self.power_term_magnitude() <= POWER_BASIS_MAX_TERM_RATIO * size
+    }
+
+    /// The evaluation plan on `t = x / hi` (the preceding linear layer divided by `hi`): the same basis
+    /// choice as [`Self::plan`], without the Chebyshev series' level for the map to `[-1, 1]`.
+    pub fn plan_unit(&self) -> Result<EvalPlan> {
+        if self.plan_uses_power_basis() {
+            EvalPlan::odd_poly(&self.unit_poly())
+        } else {
+            EvalPlan::chebyshev_unit(&self.series, crate::plan::PlanOptions::default())
+        }
     }
 
     /// The evaluation plan on the raw input: the power basis while its terms stay small (degree 7 tanh on
@@ -618,6 +650,34 @@ mod tests {
         assert!((interp - 3.69e-3).abs() < 0.01e-3, "{interp}");
         let fit = odd_minimax(f64::tanh, 2.0, 7).unwrap();
         assert!(fit.max_error < interp);
+    }
+
+    #[test]
+    fn wide_tanh_reaches_a_tight_target_with_a_unit_plan() {
+        // The small navigation model's first Tanh sees |x| up to 27 (34 with the margin). At 5e-5 the
+        // lowest degree is above 127; the plan on x / 34 (the Gemm divided upstream) takes
+        // ceil(log2(degree + 1)) levels and matches f64 tanh to the fit's error plus 1e-9 of rounding.
+        let fit = odd_minimax_for_error(f64::tanh, 34.0, 5e-5, 255).unwrap();
+        assert!(
+            fit.degree > 127 && fit.degree <= 255,
+            "degree {}",
+            fit.degree
+        );
+        assert!(
+            odd_minimax(f64::tanh, 34.0, fit.degree - 2)
+                .unwrap()
+                .max_error
+                > 5e-5
+        );
+        let plan = fit.plan_unit().unwrap();
+        assert_eq!(plan.depth, 8);
+        for x in grid::dense_grid(-34.0, 34.0, 2_000) {
+            let got = plan.execute(x / 34.0).unwrap();
+            assert!(
+                (got - x.tanh()).abs() <= fit.max_error + 1e-9,
+                "x {x}: {got}"
+            );
+        }
     }
 
     #[test]

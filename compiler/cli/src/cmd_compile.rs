@@ -64,9 +64,11 @@ pub struct CompileArgs {
     /// Convolution lowering: hft, packed or auto.
     #[arg(long, default_value = "auto")]
     pub conv: String,
-    /// Target precision of the approximations, in bits.
-    #[arg(long, default_value_t = 10)]
-    pub precision: u32,
+    /// One precision for every approximation, in bits (CompG alpha, Tanh error 2^-BITS). Default: each
+    /// activation gets an absolute error target instead (ReLU 2e-3 on its calibrated bound, Tanh and
+    /// Sigmoid 5e-5; docs/compiler.md, "Error budget").
+    #[arg(long)]
+    pub precision: Option<u32>,
     /// ReLU approximation: compg (Cheon et al.'s composite comparison, the paper's method) or minimax
     /// (composite minimax sign: shallower, more bootstraps on the bundled models; docs/compiler.md).
     #[arg(long, default_value = "compg")]
@@ -221,10 +223,22 @@ pub fn run(args: &CompileArgs) -> Result<(), CompileCmdError> {
             p
         }
     };
+    if args.precision == Some(fhec_compiler::state::PRECISION_AUTO) {
+        return Err(CompileCmdError::Option {
+            option: "precision",
+            value: "0".into(),
+            message:
+                "give at least 1 bit, or leave --precision out for the per-activation error budget"
+                    .into(),
+        });
+    }
     let calibration = read_frames(&graph, &cal_path)?;
+    let precision_text = args
+        .precision
+        .map_or_else(|| "auto".to_string(), |p| p.to_string());
     let options_text = format!(
         "{} {} {} {} {:?} {}",
-        params_name, args.conv, args.precision, args.relu, args.bootstrap_level, args.range_margin
+        params_name, args.conv, precision_text, args.relu, args.bootstrap_level, args.range_margin
     );
     let model_name = args
         .model
@@ -235,7 +249,9 @@ pub fn run(args: &CompileArgs) -> Result<(), CompileCmdError> {
         params_name,
         params,
         bootstrap,
-        precision_bits: args.precision,
+        precision_bits: args
+            .precision
+            .unwrap_or(fhec_compiler::state::PRECISION_AUTO),
         conv,
         relu,
         range_margin: args.range_margin,

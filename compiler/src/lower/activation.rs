@@ -1,9 +1,18 @@
-//! Non-polynomial activations as polynomials (from fhec-approx): ReLU by a sign approximation (composite
-//! minimax by default, CompG on request), Tanh and Sigmoid by odd minimax fits on the calibrated domain,
-//! Clip by two ReLUs.
+//! Non-polynomial activations as polynomials (from fhec-approx): ReLU by a sign approximation (CompG by
+//! default, the composite minimax sign on request), Tanh and Sigmoid by odd minimax fits on the
+//! calibrated domain, Clip by two ReLUs.
+//!
+//! Each approximation is chosen for an absolute error target ([`ErrorBudget`]) and the calibrated
+//! bound: the cheapest one (least depth, then fewest products) within the target, so a ReLU whose
+//! inputs are small gets a shallower polynomial than one whose inputs reach 20. `--precision BITS`
+//! replaces the budget by one relative precision for every activation (the older behaviour).
+
+use std::collections::BTreeMap;
 
 use fhec_approx::{CompgRelu, EvalPlan, MinimaxRelu};
-use fhec_ir::plan::DomainCheck;
+use fhec_ir::plan::{CtId, DomainCheck};
+use fhec_ir::{Graph, NodeId, Op, Tensor, Trace, ValueId};
+use rayon::prelude::*;
 
 use super::builder::CircuitBuilder;
 use super::layout::GridLayout;
@@ -11,20 +20,49 @@ use super::poly::emit_eval_plan;
 use crate::error::CompileError;
 use crate::state::{ApproxChoice, Range, ReluMethod};
 
+/// Absolute error targets of the approximations, per activation kind (the default when no
+/// `--precision` is given).
+/// - ReLU: each ReLU node's target comes from [`plan_relu_budget`] (measured sensitivities); this
+///   `relu` value is for the ReLUs the budget does not see (inside Clip) and for models without
+///   calibrated ranges. 2e-3 worst case at M ~ 20-28 is CompG (3, 4, 2): 18 levels like the old
+///   (3, 3, 3) of 10 bits, but 2x closer.
+/// - Tanh/Sigmoid 5e-5 (worst case on the fitted domain): the policy head's errors reach the action
+///   almost unattenuated, and with the Gemm's output prescaled a fit up to degree 255 takes 8 levels,
+///   which with the Gemm's one fits in one bootstrap's 10, so a tight fit costs no bootstrap.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ErrorBudget {
+    pub relu: f64,
+    pub odd: f64,
+}
+
+impl Default for ErrorBudget {
+    fn default() -> Self {
+        Self {
+            relu: 2e-3,
+            odd: 5e-5,
+        }
+    }
+}
+
 /// Settings shared by the activation lowerings.
 #[derive(Clone, Copy, Debug)]
 pub struct ActivationSettings {
     pub margin: f64,
-    pub precision_bits: u32,
+    /// `Some(bits)`: one relative precision for every activation (`--precision`); `None`: `budget`.
+    pub precision_bits: Option<u32>,
+    pub budget: ErrorBudget,
     pub relu: ReluMethod,
 }
 
-/// A lowered activation: its result, what the report says, and the domain checks on its inputs.
+/// A lowered activation: its result, what the report says, the domain checks on its inputs, and the
+/// stage boundaries of its polynomials (ciphertext, levels of the stage starting there), where a
+/// bootstrap refreshes one value instead of a half-evaluated stage's powers.
 #[derive(Debug)]
 pub struct Lowered {
     pub out: GridLayout,
     pub choices: Vec<ApproxChoice>,
     pub domains: Vec<DomainCheck>,
+    pub checkpoints: Vec<(CtId, u32)>,
 }
 
 /// One domain check per ciphertext of `x`, on its valid slots.
@@ -43,20 +81,23 @@ fn domains(x: &GridLayout, what: String, lo: f64, hi: f64) -> Vec<DomainCheck> {
         .collect()
 }
 
-/// Emits `plan` on every ciphertext of `x` (gap slots go through it too: 0 maps to f(0), bounded).
+/// Emits `plan` on every ciphertext of `x` (gap slots go through it too: 0 maps to f(0), bounded);
+/// returns the result and the plan's checkpoints on every ciphertext.
 fn emit_per_ct(
     b: &mut CircuitBuilder,
     x: &GridLayout,
     plan: &EvalPlan,
     node: &str,
     offset: f64,
-) -> Result<GridLayout, CompileError> {
+) -> Result<(GridLayout, Vec<(CtId, u32)>), CompileError> {
     let mut cts = Vec::with_capacity(x.cts.len());
+    let mut checkpoints = Vec::new();
     for &ct in &x.cts {
-        let out = emit_eval_plan(b, ct, plan, node)?;
-        cts.push(b.add_const(out, offset));
+        let e = emit_eval_plan(b, ct, plan, node)?;
+        checkpoints.extend(e.checkpoints);
+        cts.push(b.add_const(e.out, offset));
     }
-    Ok(x.with_cts(cts))
+    Ok((x.with_cts(cts), checkpoints))
 }
 
 fn approx_err(node: &str) -> impl Fn(fhec_approx::ApproxError) -> CompileError + '_ {
@@ -93,17 +134,15 @@ pub fn lower_relu(
     prescaled: Option<f64>,
 ) -> Result<Lowered, CompileError> {
     let m = prescaled.unwrap_or_else(|| relu_bound(range, s.margin));
-    let (what, plan, bound): (String, EvalPlan, f64) = match s.relu {
-        ReluMethod::CompG => {
-            let alpha = f64::from(s.precision_bits);
-            let eps = 2f64.powi(-(s.precision_bits as i32 - 2));
+    let raw_or_scaled = |plan: Result<EvalPlan, fhec_approx::ApproxError>,
+                         raw: Result<EvalPlan, fhec_approx::ApproxError>| {
+        if prescaled.is_some() { plan } else { raw }.map_err(approx_err(node))
+    };
+    let (what, plan, bound): (String, EvalPlan, f64) = match (s.relu, s.precision_bits) {
+        (ReluMethod::CompG, Some(bits)) => {
+            let alpha = f64::from(bits);
+            let eps = 2f64.powi(-(bits as i32 - 2));
             let r = CompgRelu::new(m, alpha, eps).map_err(approx_err(node))?;
-            let plan = if prescaled.is_some() {
-                r.plan()
-            } else {
-                r.plan_raw()
-            }
-            .map_err(approx_err(node))?;
             let bound = r.error_bound().map_err(approx_err(node))?;
             (
                 format!(
@@ -113,30 +152,43 @@ pub fn lower_relu(
                     r.sign.df,
                     eps.log2()
                 ),
-                plan,
+                raw_or_scaled(r.plan(), r.plan_raw())?,
                 bound,
             )
         }
-        ReluMethod::Minimax => {
-            let (log_eps, degrees) = minimax_for(s.precision_bits);
-            let r = MinimaxRelu::new(m, 2f64.powi(log_eps), degrees).map_err(approx_err(node))?;
-            let plan = if prescaled.is_some() {
-                r.plan().map_err(approx_err(node))?
-            } else {
-                let mut pb = fhec_approx::PlanBuilder::new();
-                let u = pb.mul_const(fhec_approx::PlanBuilder::INPUT, 1.0 / m);
-                let inner = r.plan().map_err(approx_err(node))?;
-                let out = pb.append(&inner, u);
-                pb.finish(out).map_err(approx_err(node))?
-            };
+        (ReluMethod::CompG, None) => {
+            let r = CompgRelu::for_max_error(m, s.budget.relu).map_err(approx_err(node))?;
+            let bound = r.residual_error().map_err(approx_err(node))?;
             (
-                format!("relu: composite minimax {degrees:?} eps 2^{log_eps} M {m:.4}"),
-                plan,
+                format!(
+                    "relu: CompG n={} dg={} df={} for max error {:.0e} M {m:.4}",
+                    r.sign.n, r.sign.dg, r.sign.df, s.budget.relu
+                ),
+                raw_or_scaled(r.plan(), r.plan_raw())?,
+                bound,
+            )
+        }
+        (ReluMethod::Minimax, bits) => {
+            let r = match bits {
+                Some(bits) => {
+                    let (log_eps, degrees) = minimax_for(bits);
+                    MinimaxRelu::new(m, 2f64.powi(log_eps), degrees)
+                }
+                None => MinimaxRelu::for_target_error(m, s.budget.relu, MINIMAX_MAX_DEPTH),
+            }
+            .map_err(approx_err(node))?;
+            let degrees: Vec<usize> = r.sign.stages.iter().map(|st| st.degree).collect();
+            (
+                format!(
+                    "relu: composite minimax {degrees:?} eps 2^{:.0} M {m:.4}",
+                    r.sign.eps.log2()
+                ),
+                raw_or_scaled(r.plan(), r.plan_raw())?,
                 r.error_bound(),
             )
         }
     };
-    let out = emit_per_ct(b, x, &plan, node, 0.0)?;
+    let (out, checkpoints) = emit_per_ct(b, x, &plan, node, 0.0)?;
     let (lo, hi) = if prescaled.is_some() {
         (-1.0, 1.0)
     } else {
@@ -152,15 +204,27 @@ pub fn lower_relu(
             error_bound: bound,
         }],
         domains: domains(x, format!("relu input of \"{node}\""), lo, hi),
+        checkpoints,
     })
 }
 
-/// Highest odd degree tried for Tanh/Sigmoid (depth 7). Saturating activations with wide calibrated
-/// inputs (|x| up to ~30) need it; the Chebyshev-basis plan keeps such degrees stable.
-pub const MAX_ODD_DEGREE: usize = 127;
+/// Sign depth limit for the composite minimax ReLU under the error budget.
+const MINIMAX_MAX_DEPTH: u32 = 40;
+
+/// Highest odd degree tried for Tanh/Sigmoid (depth 8 on a prescaled input, 9 on a raw one: within one
+/// bootstrap's 10 levels with the Gemm before it). Saturating activations with wide calibrated inputs
+/// (|x| up to ~30) need it for tight targets; the Chebyshev-basis plan keeps such degrees stable.
+pub const MAX_ODD_DEGREE: usize = 255;
+
+/// The fitted half-width B of an odd activation: margin * max|x| (at least 1e-3).
+pub fn odd_bound(range: Range, margin: f64) -> f64 {
+    (range.max_abs() * margin).max(1e-3)
+}
 
 /// An odd function f plus `offset`, as the odd minimax fit of lowest degree (<= MAX_ODD_DEGREE) within
-/// 2^-precision on [-B, B], B = margin * max|x|.
+/// the target on [-B, B], B = margin * max|x|: the budget's absolute target, or 2^-precision. If
+/// `prescaled` (= B), the input already is x / B (the producer's weights were divided by B), which saves
+/// the Chebyshev series' affine level.
 #[expect(
     clippy::too_many_arguments,
     reason = "one call site per activation kind; a struct would only rename them"
@@ -174,17 +238,31 @@ pub fn lower_odd_fn(
     name: &str,
     f: impl Fn(f64) -> f64 + Copy,
     offset: f64,
+    prescaled: Option<f64>,
 ) -> Result<Lowered, CompileError> {
-    let bound = (range.max_abs() * s.margin).max(1e-3);
-    let target = 2f64.powi(-(s.precision_bits as i32));
+    let bound = prescaled.unwrap_or_else(|| odd_bound(range, s.margin));
+    let target = match s.precision_bits {
+        Some(bits) => 2f64.powi(-(bits as i32)),
+        None => s.budget.odd,
+    };
     let fit = match fhec_approx::remez::odd_minimax_for_error(f, bound, target, MAX_ODD_DEGREE) {
         Ok(fit) => fit,
         Err(_) => {
             fhec_approx::remez::odd_minimax(f, bound, MAX_ODD_DEGREE).map_err(approx_err(node))?
         }
     };
-    let plan = fit.plan().map_err(approx_err(node))?;
-    let out = emit_per_ct(b, x, &plan, node, offset)?;
+    let plan = if prescaled.is_some() {
+        fit.plan_unit()
+    } else {
+        fit.plan()
+    }
+    .map_err(approx_err(node))?;
+    let (out, checkpoints) = emit_per_ct(b, x, &plan, node, offset)?;
+    let (lo, hi) = if prescaled.is_some() {
+        (-1.0, 1.0)
+    } else {
+        (-bound, bound)
+    };
     let choice = ApproxChoice {
         node: node.to_string(),
         what: format!(
@@ -198,7 +276,8 @@ pub fn lower_odd_fn(
     Ok(Lowered {
         out,
         choices: vec![choice],
-        domains: domains(x, format!("{name} input of \"{node}\""), -bound, bound),
+        domains: domains(x, format!("{name} input of \"{node}\""), lo, hi),
+        checkpoints,
     })
 }
 
@@ -215,6 +294,7 @@ pub fn lower_clip(
     let mut out = x.cts.clone();
     let mut choices = Vec::new();
     let mut domains = Vec::new();
+    let mut checkpoints = Vec::new();
     if hi.is_finite() {
         let shifted: Vec<_> = x.cts.iter().map(|&c| b.add_const(c, -hi)).collect();
         let r = lower_relu(
@@ -233,6 +313,7 @@ pub fn lower_clip(
         }
         choices.extend(r.choices);
         domains.extend(r.domains);
+        checkpoints.extend(r.checkpoints);
     }
     if lo.is_finite() {
         let shifted: Vec<_> = x
@@ -259,10 +340,312 @@ pub fn lower_clip(
         }
         choices.extend(r.choices);
         domains.extend(r.domains);
+        checkpoints.extend(r.checkpoints);
     }
     Ok(Lowered {
         out: x.with_cts(out),
         choices,
         domains,
+        checkpoints,
     })
+}
+
+/// Largest action (graph output) deviation the ReLU budget allows on the sensitivity frames, summed
+/// over the ReLUs: issue #6's 2e-3 with a 2x margin (the bundled models' target, 1e-3), and about 3x
+/// more because a few calibration frames see less than the worst of 64 held-out ones and the Tanh
+/// fits, CKKS noise and the interplay of the ReLUs' errors come on top (full model, measured on its
+/// 64 test frames: 5e-4 here gave 9.1e-4, 3e-4 gives 6.4e-4).
+pub const BUDGET_OUTPUT_ERROR: f64 = 3e-4;
+
+/// Largest mean deviation the ReLU budget allows at every activation and output (issue #7's per-block
+/// MAE of 1e-3 with a 2x margin and 2.5x for the same reasons); on the bundled models the output
+/// target binds first.
+pub const BUDGET_BLOCK_MAE: f64 = 2e-4;
+
+/// Calibration frames on which the sensitivities are measured (the first ones; each costs one
+/// interpreter run per ReLU, downstream of it).
+pub const SENSITIVITY_FRAMES: usize = 4;
+
+/// The loosest ReLU error the budget starts from (worst case on the calibrated bound).
+pub const BUDGET_RELU_LOOSEST: f64 = 4e-3;
+
+/// How one ReLU's error target was chosen (for the report).
+#[derive(Clone, Debug, PartialEq)]
+pub struct ReluTarget {
+    /// Worst-case absolute error its CompG must meet on `|y| <= M`.
+    pub max_error: f64,
+    /// Largest deviation of the graph output with this ReLU alone approximated, measured.
+    pub output_effect: f64,
+    /// Largest mean deviation at any activation or output with this ReLU alone approximated.
+    pub mae_effect: f64,
+}
+
+/// One rung of a ReLU's options under the budget, with its measured effect once measured.
+struct Rung {
+    depth: u32,
+    /// Worst-case error on `|y| <= M`.
+    error: f64,
+    sign: fhec_approx::CompG,
+    /// (largest output deviation, mean deviation per probe) over the sensitivity frames.
+    effect: Option<(f64, Vec<f64>)>,
+}
+
+/// One ReLU under the budget.
+struct BudgetedRelu {
+    node: NodeId,
+    input: ValueId,
+    bound: f64,
+    /// The ladder rungs within `BUDGET_RELU_LOOSEST`, loosest first.
+    rungs: Vec<Rung>,
+    /// Ciphertexts its input spans (about), to weight its levels.
+    weight: f64,
+}
+
+/// Re-runs the graph from `node` with its output replaced by `value`; returns the values that changed.
+fn rerun_from(
+    graph: &Graph,
+    order: &[NodeId],
+    base: &Trace,
+    node: NodeId,
+    value: Tensor,
+) -> Result<BTreeMap<ValueId, Tensor>, CompileError> {
+    let mut changed = BTreeMap::new();
+    changed.insert(ValueId::of(node), value);
+    let start = order
+        .iter()
+        .position(|&n| n == node)
+        .map_or(order.len(), |p| p + 1);
+    for &id in &order[start..] {
+        let operands = graph.operands(id)?;
+        if !operands.iter().any(|v| changed.contains_key(v)) {
+            continue;
+        }
+        let args = operands
+            .iter()
+            .map(|v| {
+                changed
+                    .get(v)
+                    .or_else(|| base.get(*v))
+                    .ok_or(CompileError::Invalid {
+                        what: "error budget".into(),
+                        message: format!("value {v:?} has no reference value"),
+                    })
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        let out = fhec_ir::eval_op(graph.op(id)?, &args)?;
+        changed.insert(ValueId::of(id), out);
+    }
+    Ok(changed)
+}
+
+/// The effect of replacing ReLU `r` alone by `sign`'s CompG in the reference interpreter, on every
+/// trace: (largest output deviation, mean deviation per probe, averaged over the traces).
+fn measure_effect(
+    graph: &Graph,
+    order: &[NodeId],
+    traces: &[Trace],
+    probes: &[ValueId],
+    r: &BudgetedRelu,
+    sign: fhec_approx::CompG,
+) -> Result<(f64, Vec<f64>), CompileError> {
+    // eps only enters CompgRelu's loose bound, not its evaluation.
+    let relu = CompgRelu::with_sign(sign, r.bound, 0.5).map_err(approx_err("error budget"))?;
+    let per_frame = traces
+        .par_iter()
+        .map(|t| -> Result<(f64, Vec<f64>), CompileError> {
+            let y = t.get(r.input).ok_or(CompileError::Invalid {
+                what: "error budget".into(),
+                message: "a ReLU input has no reference value".into(),
+            })?;
+            let approx = relu
+                .eval_slice(&y.data)
+                .map_err(approx_err("error budget"))?;
+            let changed = rerun_from(
+                graph,
+                order,
+                t,
+                r.node,
+                Tensor::new(y.shape.clone(), approx)?,
+            )?;
+            let dev = |v: &ValueId| -> (f64, f64) {
+                match (changed.get(v), t.get(*v)) {
+                    (Some(a), Some(b)) => {
+                        let (max, sum) = a
+                            .data
+                            .iter()
+                            .zip(&b.data)
+                            .map(|(x, y)| (x - y).abs())
+                            .fold((0.0f64, 0.0), |(m, s), d| (m.max(d), s + d));
+                        (max, sum / a.data.len().max(1) as f64)
+                    }
+                    _ => (0.0, 0.0),
+                }
+            };
+            let out = graph
+                .outputs()
+                .iter()
+                .map(|o| dev(&o.value).0)
+                .fold(0.0, f64::max);
+            Ok((out, probes.iter().map(|p| dev(p).1).collect()))
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    let n = per_frame.len().max(1) as f64;
+    let out = per_frame.iter().map(|f| f.0).fold(0.0, f64::max);
+    let mut mae = vec![0.0; probes.len()];
+    for (_, maes) in &per_frame {
+        for (a, m) in mae.iter_mut().zip(maes) {
+            *a += m / n;
+        }
+    }
+    Ok((out, mae))
+}
+
+/// Per ReLU node (outside Clip), the worst-case error target its CompG is chosen for, so that the
+/// model as a whole stays within `BUDGET_OUTPUT_ERROR` at the output and `BUDGET_BLOCK_MAE` at every
+/// activation, with the fewest levels.
+///
+/// Effects are measured, not bounded: on the first `SENSITIVITY_FRAMES` calibration frames, one ReLU
+/// at a time is replaced by a candidate CompG in the reference interpreter and the deviations
+/// downstream (at the output, and the mean at every activation) are recorded. CompG errs by
+/// `-M u (1 - p(u)) / 2 <= 0` near `y = 0`, a bias of one sign, so its effect adds up through the
+/// following layers rather than averaging out, and early ReLUs get tighter targets. The effects of
+/// several ReLUs are taken to add. From each ReLU's loosest rung of the CompG ladder (within
+/// `BUDGET_RELU_LOOSEST`), the one-rung step that removes the most excess over the targets per added
+/// level (weighted by the ciphertexts the ReLU runs on) is taken until the targets hold or no step
+/// helps; each rung's effect is measured when the search first looks at it.
+pub fn plan_relu_budget(
+    graph: &Graph,
+    ranges: &BTreeMap<ValueId, Range>,
+    frames: &[Vec<Tensor>],
+    margin: f64,
+    slots: usize,
+) -> Result<BTreeMap<NodeId, ReluTarget>, CompileError> {
+    let order = graph.topo_order()?;
+    let probes: Vec<ValueId> = order
+        .iter()
+        .filter(|&&id| {
+            matches!(
+                graph.op(id),
+                Ok(Op::Relu | Op::Tanh | Op::Sigmoid | Op::Clip { .. })
+            )
+        })
+        .map(|&id| ValueId::of(id))
+        .chain(graph.outputs().iter().map(|o| o.value))
+        .collect();
+    let frames = &frames[..frames.len().min(SENSITIVITY_FRAMES)];
+    let traces = frames
+        .par_iter()
+        .map(|f| fhec_ir::interpret_trace(graph, f))
+        .collect::<Result<Vec<_>, _>>()?;
+    let ladder = fhec_approx::compg::relu_ladder();
+    let mut relus = Vec::new();
+    for &id in &order {
+        if !matches!(graph.op(id)?, Op::Relu) {
+            continue;
+        }
+        let Some(&input) = graph.operands(id)?.first() else {
+            continue;
+        };
+        let Some(range) = ranges.get(&input) else {
+            continue;
+        };
+        let bound = relu_bound(*range, margin);
+        let mut rungs: Vec<Rung> = ladder
+            .iter()
+            .map(|c| Rung {
+                depth: c.depth,
+                error: bound * c.residual / 2.0,
+                sign: c.sign,
+                effect: None,
+            })
+            .collect();
+        let first = rungs
+            .iter()
+            .position(|r| r.error <= BUDGET_RELU_LOOSEST)
+            .unwrap_or(rungs.len().saturating_sub(1));
+        rungs.drain(..first);
+        if rungs.is_empty() {
+            continue;
+        }
+        let numel: usize = graph.shape(input)?.iter().product();
+        relus.push(BudgetedRelu {
+            node: id,
+            input,
+            bound,
+            rungs,
+            weight: numel.div_ceil(slots.max(1)).max(1) as f64,
+        });
+    }
+    let measure = |relus: &mut Vec<BudgetedRelu>, k: usize, i: usize| -> Result<(), CompileError> {
+        if relus[k].rungs[i].effect.is_none() {
+            let e = measure_effect(
+                graph,
+                &order,
+                &traces,
+                &probes,
+                &relus[k],
+                relus[k].rungs[i].sign,
+            )?;
+            relus[k].rungs[i].effect = Some(e);
+        }
+        Ok(())
+    };
+    let excess = |relus: &[BudgetedRelu], pick: &[usize]| -> f64 {
+        let effect = |k: usize| relus[k].rungs[pick[k]].effect.as_ref();
+        let out: f64 = (0..relus.len()).filter_map(&effect).map(|e| e.0).sum();
+        let mut total = (out / BUDGET_OUTPUT_ERROR - 1.0).max(0.0);
+        for p in 0..probes.len() {
+            let mae: f64 = (0..relus.len())
+                .filter_map(&effect)
+                .map(|e| e.1.get(p).copied().unwrap_or(0.0))
+                .sum();
+            total += (mae / BUDGET_BLOCK_MAE - 1.0).max(0.0);
+        }
+        total
+    };
+    let mut pick = vec![0usize; relus.len()];
+    for k in 0..relus.len() {
+        measure(&mut relus, k, 0)?;
+    }
+    loop {
+        let now = excess(&relus, &pick);
+        if now <= 0.0 {
+            break;
+        }
+        let mut best: Option<(f64, usize)> = None;
+        for k in 0..relus.len() {
+            if pick[k] + 1 >= relus[k].rungs.len() {
+                continue;
+            }
+            measure(&mut relus, k, pick[k] + 1)?;
+            let mut next = pick.clone();
+            next[k] += 1;
+            let levels =
+                f64::from(relus[k].rungs[pick[k] + 1].depth - relus[k].rungs[pick[k]].depth);
+            let gain = (now - excess(&relus, &next)) / (levels.max(1.0) * relus[k].weight);
+            if gain > 0.0 && best.is_none_or(|(g, _)| gain > g) {
+                best = Some((gain, k));
+            }
+        }
+        match best {
+            Some((_, k)) => pick[k] += 1,
+            None => break,
+        }
+    }
+    Ok(relus
+        .iter()
+        .zip(&pick)
+        .map(|(r, &i)| {
+            let rung = &r.rungs[i];
+            let (out, mae) = rung.effect.clone().unwrap_or_default();
+            (
+                r.node,
+                ReluTarget {
+                    max_error: rung.error,
+                    output_effect: out,
+                    mae_effect: mae.iter().copied().fold(0.0, f64::max),
+                },
+            )
+        })
+        .collect())
 }

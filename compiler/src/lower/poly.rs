@@ -8,13 +8,21 @@ use fhec_ir::plan::CtId;
 use super::builder::CircuitBuilder;
 use crate::error::CompileError;
 
-/// Emits `plan` on input `x`; returns the ciphertext holding its output.
+/// An emitted plan: the ciphertext holding its output, and its checkpoints (stage boundaries) as
+/// (ciphertext, levels of the stage starting there).
+#[derive(Debug)]
+pub struct EmittedPlan {
+    pub out: CtId,
+    pub checkpoints: Vec<(CtId, u32)>,
+}
+
+/// Emits `plan` on input `x`.
 pub fn emit_eval_plan(
     b: &mut CircuitBuilder,
     x: CtId,
     plan: &EvalPlan,
     node: &str,
-) -> Result<CtId, CompileError> {
+) -> Result<EmittedPlan, CompileError> {
     let mut vals: Vec<CtId> = Vec::with_capacity(plan.steps.len() + 1);
     vals.push(x);
     let bad = |v: usize| CompileError::Approx {
@@ -47,7 +55,18 @@ pub fn emit_eval_plan(
         };
         vals.push(out);
     }
-    vals.get(plan.output)
+    let checkpoints = plan
+        .checkpoints
+        .iter()
+        .map(|c| {
+            vals.get(c.value)
+                .map(|&ct| (ct, c.stage_depth))
+                .ok_or_else(|| bad(c.value))
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    let out = vals
+        .get(plan.output)
         .copied()
-        .ok_or_else(|| bad(plan.output))
+        .ok_or_else(|| bad(plan.output))?;
+    Ok(EmittedPlan { out, checkpoints })
 }

@@ -15,7 +15,8 @@ use fhec_ir::{BinaryKind, NodeId, Op, Tensor, ValueId};
 
 use crate::error::CompileError;
 use crate::lower::activation::{
-    lower_clip, lower_odd_fn, lower_relu, relu_bound, ActivationSettings, Lowered,
+    lower_clip, lower_odd_fn, lower_relu, odd_bound, plan_relu_budget, relu_bound,
+    ActivationSettings, ErrorBudget, Lowered,
 };
 use crate::lower::builder::{CircuitBuilder, Packed};
 use crate::lower::conv::{lower_conv_gapped, ConvGeometry};
@@ -173,7 +174,8 @@ impl Pass for Lower {
         let slots = 1usize << o.params.log_slots;
         let settings = ActivationSettings {
             margin: o.range_margin,
-            precision_bits: o.precision_bits,
+            precision_bits: o.explicit_precision(),
+            budget: ErrorBudget::default(),
             relu: o.relu,
         };
         let plan = Plan {
@@ -185,17 +187,25 @@ impl Pass for Lower {
         };
         let mut b = CircuitBuilder::new(plan);
         let g = &state.graph;
+        // Without --precision, each ReLU's error target comes from the measured sensitivities.
+        let relu_targets = match settings.precision_bits {
+            Some(_) => BTreeMap::new(),
+            None => plan_relu_budget(g, &ranges, &state.calibration, settings.margin, slots)?,
+        };
         let mut packed: BTreeMap<ValueId, GridLayout> = BTreeMap::new();
-        // Linear outputs whose only user is a ReLU are computed divided by the ReLU's bound M, so the
-        // sign approximation needs no separate scaling level.
+        // Linear outputs whose only user is a ReLU (Tanh, Sigmoid) are computed divided by the ReLU's
+        // bound M (the fit's half-width B), so the approximation needs no separate scaling level.
         let mut prescaled: BTreeMap<ValueId, f64> = BTreeMap::new();
         let relu_scale = |v: ValueId| -> Result<Option<f64>, CompileError> {
             let users = g.users(v);
             let is_output = g.outputs().iter().any(|o| o.value == v);
+            let range = ranges.get(&v);
             match users.as_slice() {
-                [(u, _)] if !is_output && matches!(g.op(*u)?, Op::Relu) => {
-                    Ok(ranges.get(&v).map(|r| relu_bound(*r, settings.margin)))
-                }
+                [(u, _)] if !is_output => Ok(match g.op(*u)? {
+                    Op::Relu => range.map(|r| relu_bound(*r, settings.margin)),
+                    Op::Tanh | Op::Sigmoid => range.map(|r| odd_bound(*r, settings.margin)),
+                    _ => None,
+                }),
                 _ => Ok(None),
             }
         };
@@ -487,7 +497,18 @@ impl Pass for Lower {
                 }
                 Op::Relu => {
                     let pre = operands.first().and_then(|v| prescaled.get(v)).copied();
-                    let l = lower_relu(&mut b, &arg(0)?, range_of(0), settings, &name, pre)?;
+                    let target = relu_targets.get(&id);
+                    let mut s = settings;
+                    if let Some(t) = target {
+                        s.budget.relu = t.max_error;
+                    }
+                    let mut l = lower_relu(&mut b, &arg(0)?, range_of(0), s, &name, pre)?;
+                    if let (Some(t), Some(c)) = (target, l.choices.first_mut()) {
+                        c.what += &format!(
+                            " (budget: alone it moves the output by {:.1e}, a block's MAE by {:.1e})",
+                            t.output_effect, t.mae_effect
+                        );
+                    }
                     let p = l.out.clone();
                     lowered_act = Some(l);
                     Some(p)
@@ -502,6 +523,7 @@ impl Pass for Lower {
                         "tanh",
                         f64::tanh,
                         0.0,
+                        operands.first().and_then(|v| prescaled.get(v)).copied(),
                     )?;
                     let p = l.out.clone();
                     lowered_act = Some(l);
@@ -517,6 +539,7 @@ impl Pass for Lower {
                         "sigmoid",
                         |x| 1.0 / (1.0 + (-x).exp()) - 0.5,
                         0.5,
+                        operands.first().and_then(|v| prescaled.get(v)).copied(),
                     )?;
                     let p = l.out.clone();
                     lowered_act = Some(l);
@@ -550,6 +573,11 @@ impl Pass for Lower {
             if let Some(l) = lowered_act {
                 approximations.extend(l.choices);
                 b.plan.domains.extend(l.domains);
+                // A staged approximation (CompG, composite minimax) is refreshed at its stage
+                // boundaries: the stage's depth replaces the whole node's there.
+                for (ct, stage_depth) in l.checkpoints {
+                    level_hints.insert(ct, stage_depth);
+                }
             }
             let is_output = output_nodes.contains(&id);
             // The Gym surrogate (the MLP standing in for the action clip) is one block, as in the
