@@ -174,6 +174,73 @@ fn lazily_loaded_keys_give_the_same_ciphertexts_as_keys_held_throughout() {
     assert_eq!(want.stats.key_loads, 0);
 }
 
+/// The parallel schedule's bound is in bytes: with no room beyond what the oldest instruction needs it
+/// runs one instruction at a time, with its default room (twice the in-order peak) it runs chains at
+/// once and stays within it, and every limit gives the in-order ciphertexts.
+#[test]
+fn the_live_memory_limit_bounds_the_parallel_schedule_in_bytes() {
+    let literal = Parameters::preset(PRESET, AllowInsecure::YesForTestsOnly)
+        .unwrap()
+        .literal()
+        .clone();
+    let plan = fhec_runtime::exec::synthetic::independent_chains(literal, 6, 2, "e2e-bytes");
+    let params = Parameters::new(&plan.params, AllowInsecure::YesForTestsOnly).unwrap();
+    let keys = generate_keys(&plan, &params, None).unwrap();
+    let x: Vec<f64> = (0..plan.inputs[0].shape.iter().product::<usize>())
+        .map(|i| ((i * 7) % 11) as f64 / 16.0 - 0.3)
+        .collect();
+    let cts = encrypt_inputs(&plan, &params, &keys.public, std::slice::from_ref(&x)).unwrap();
+    let exec = PlanExecutor::new(&plan, &params, keys.eval).unwrap();
+    let run = |limit: Option<u64>| {
+        exec.run(
+            cts.clone(),
+            &ExecOptions {
+                schedule: Schedule::Parallel { width: 4 },
+                live_bytes_limit: limit,
+                ..ExecOptions::default()
+            },
+        )
+        .unwrap()
+    };
+    let in_order = exec.run(cts.clone(), &ExecOptions::default()).unwrap();
+    let seq = in_order.stats.sequential_peak_live_bytes;
+    // In order, the executor's byte count is the plan's (both count results at the plan's levels).
+    assert_eq!(in_order.stats.peak_live_bytes, seq);
+    let tight = run(Some(0));
+    assert_eq!(tight.stats.widest_batch, 1, "{:?}", tight.stats);
+    assert_eq!(tight.stats.peak_live_bytes, seq);
+    let roomy = run(None);
+    assert!(roomy.stats.widest_batch > 1, "{:?}", roomy.stats);
+    // A batch joins only within the limit; the oldest instruction's own results may add one hoist
+    // group beyond it (the synthetic chains rotate by 3 steps: 4 two-polynomial ciphertexts at most at
+    // the top level).
+    let one = 4 * 2 * (params.max_level() as u64 + 1) * params.n() as u64 * 8;
+    assert!(
+        roomy.stats.peak_live_bytes <= 2 * seq + one,
+        "{:?}",
+        roomy.stats
+    );
+    let mid = run(Some(seq + seq / 4));
+    assert!(
+        mid.stats.peak_live_bytes <= seq + seq / 4 + one,
+        "{:?}",
+        mid.stats
+    );
+    for r in [&tight, &roomy, &mid] {
+        assert!(
+            r.outputs == in_order.outputs,
+            "a limit changed the ciphertexts"
+        );
+    }
+    eprintln!(
+        "in order {seq} bytes; parallel default peak {} (batch {}), at 1.25x {} (batch {})",
+        roomy.stats.peak_live_bytes,
+        roomy.stats.widest_batch,
+        mid.stats.peak_live_bytes,
+        mid.stats.widest_batch
+    );
+}
+
 // ---- the split commands through the built binary ----
 
 fn fails(o: &Output, needle: &str) {

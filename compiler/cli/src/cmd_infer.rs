@@ -40,6 +40,10 @@ pub struct Args {
     /// Encrypted inference: run independent instructions at once, or one after another.
     #[arg(long, value_enum, default_value_t = ScheduleArg::default())]
     schedule: ScheduleArg,
+    /// Encrypted inference: most MiB of live ciphertexts the parallel schedule may hold (default:
+    /// twice what the plan needs in order; it never holds less than that).
+    #[arg(long, value_name = "MIB")]
+    live_memory_mib: Option<u64>,
 }
 
 pub fn run(args: Args) -> Result<(), CliError> {
@@ -120,6 +124,7 @@ fn settings<'a>(args: &Args, frames: Option<&'a std::path::Path>) -> InferSettin
         json: args.json,
         allow_insecure: args.allow_insecure,
         schedule: args.schedule.schedule(),
+        live_bytes_limit: encrypted_infer::mib(args.live_memory_mib),
     }
 }
 

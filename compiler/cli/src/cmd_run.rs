@@ -10,7 +10,7 @@ use fhec_runtime::exec::files::{
 use fhec_runtime::exec::{progress_bar, ExecOptions, PlanExecutor};
 
 use crate::encrypted_infer::{
-    exec_err, key_load_line, peak_rss_bytes, write_atomic, BoundPlan, ScheduleArg,
+    exec_err, key_load_line, mib, peak_rss_bytes, write_atomic, BoundPlan, ScheduleArg,
 };
 use crate::error::CliError;
 
@@ -36,6 +36,10 @@ pub struct Args {
     /// Run independent instructions at once, or one after another.
     #[arg(long, value_enum, default_value_t = ScheduleArg::default())]
     schedule: ScheduleArg,
+    /// Most MiB of live ciphertexts the parallel schedule may hold (default: twice what the plan needs
+    /// in order; it never holds less than that).
+    #[arg(long, value_name = "MIB")]
+    live_memory_mib: Option<u64>,
 }
 
 pub fn run(args: Args) -> Result<(), CliError> {
@@ -64,6 +68,7 @@ pub fn run(args: Args) -> Result<(), CliError> {
                 keep_blocks: false,
                 progress: Some(pb.clone()),
                 schedule: args.schedule.schedule(),
+                live_bytes_limit: mib(args.live_memory_mib),
             },
         )
         .map_err(exec_err)?;
@@ -81,6 +86,8 @@ pub fn run(args: Args) -> Result<(), CliError> {
             "bootstraps": s.bootstraps,
             "plaintexts_encoded": s.plaintexts_encoded,
             "peak_live_ciphertexts": s.peak_live_ciphertexts,
+            "peak_live_bytes": s.peak_live_bytes,
+            "sequential_peak_live_bytes": s.sequential_peak_live_bytes,
             "resident_key_bytes": s.resident_key_bytes,
             "key_loads": s.key_loads,
             "key_load_seconds": s.key_load_seconds,

@@ -372,6 +372,9 @@ struct RunReport {
     /// relative change of a value the alignment caused.
     scale_alignments: usize,
     max_alignment_rel: f64,
+    /// Memory of the live ciphertexts at most, and in the in-order run.
+    peak_live_bytes: u64,
+    sequential_peak_live_bytes: u64,
     /// Key liveness: the keys held all run, and the plan's rotation keys read at first use and
     /// dropped after the last (loads, seconds, the most held at once).
     resident_key_bytes: u64,
@@ -417,6 +420,13 @@ pub struct InferSettings<'a> {
     pub json: bool,
     pub allow_insecure: bool,
     pub schedule: Schedule,
+    /// Most bytes of live ciphertexts the parallel schedule may hold (`--live-memory-mib`).
+    pub live_bytes_limit: Option<u64>,
+}
+
+/// `--live-memory-mib` in bytes.
+pub fn mib(v: Option<u64>) -> Option<u64> {
+    v.map(|m| m.saturating_mul(1 << 20))
 }
 
 /// Which instructions run at once (`--schedule`).
@@ -647,6 +657,7 @@ pub fn run(target: InferTarget<'_>, settings: &InferSettings<'_>) -> Result<(), 
                     keep_blocks: true,
                     progress: Some(pb.clone()),
                     schedule: settings.schedule,
+                    live_bytes_limit: settings.live_bytes_limit,
                 },
             )
             .map_err(exec_err)?;
@@ -664,6 +675,8 @@ pub fn run(target: InferTarget<'_>, settings: &InferSettings<'_>) -> Result<(), 
         bootstraps = out.stats.bootstraps;
         let st = &out.stats;
         run_report = RunReport {
+            peak_live_bytes: st.peak_live_bytes,
+            sequential_peak_live_bytes: st.sequential_peak_live_bytes,
             key_loads: st.key_loads,
             key_load_seconds: st.key_load_seconds,
             resident_key_bytes: st.resident_key_bytes,

@@ -6,7 +6,7 @@
 //! value is freed only once the plan frees it (`free_after`) *and* every instruction that reads it has
 //! run (out of order, a later reader can finish before an earlier one).
 
-use std::collections::{HashMap, HashSet};
+use std::collections::HashMap;
 
 use fhec_ir::plan::{CtId, CtOp, Plan, PtId};
 
@@ -26,6 +26,12 @@ pub(crate) struct Dataflow {
     pub constant_uses: HashMap<PtId, usize>,
     /// The most ciphertexts alive at once (values plus hoisted results) when the plan runs in order.
     pub sequential_peak: usize,
+    /// Per instruction, the bytes its computation adds to the live ciphertexts: its result at the
+    /// plan's level (three polynomials for an unrelinearised product), with a hoist leader's the
+    /// results of its whole group (followers then only move them: 0).
+    pub result_bytes: Vec<u64>,
+    /// The most bytes of ciphertexts alive at once when the plan runs in order (the same counting).
+    pub sequential_peak_bytes: u64,
     /// Every value is defined once. Out-of-order execution is sound only then; otherwise the executor
     /// runs the plan in order.
     pub single_assignment: bool,
@@ -79,7 +85,30 @@ impl Dataflow {
                 single_assignment = false;
             }
         }
-        let sequential_peak = sequential_peak(plan, &followers, &is_follower);
+        let ring_n = 1u64 << plan.params.log_n;
+        let own_bytes: Vec<u64> = plan
+            .instrs
+            .iter()
+            .map(|ins| {
+                let polys = if matches!(ins.op, CtOp::MulCt { .. }) {
+                    3
+                } else {
+                    2
+                };
+                polys * (u64::from(ins.level) + 1) * ring_n * 8
+            })
+            .collect();
+        let result_bytes: Vec<u64> = (0..n)
+            .map(|i| {
+                if is_follower[i] {
+                    0
+                } else {
+                    own_bytes[i] + followers[i].iter().map(|&j| own_bytes[j]).sum::<u64>()
+                }
+            })
+            .collect();
+        let (sequential_peak, sequential_peak_bytes) =
+            sequential_peak(plan, &followers, &is_follower, &own_bytes);
         Self {
             deps,
             followers,
@@ -87,6 +116,8 @@ impl Dataflow {
             uses,
             constant_uses,
             sequential_peak,
+            result_bytes,
+            sequential_peak_bytes,
             single_assignment,
         }
     }
@@ -99,21 +130,34 @@ impl Dataflow {
 }
 
 /// Live ciphertexts of the in-order run, counted as the executor counts them: after each instruction's
-/// result is stored and before its `free_after` values are dropped.
-fn sequential_peak(plan: &Plan, followers: &[Vec<usize>], is_follower: &[bool]) -> usize {
-    let mut live: HashSet<CtId> = HashSet::new();
-    let mut hoisted = 0usize;
-    let mut peak = 0;
+/// result is stored and before its `free_after` values are dropped. Returns the count and the bytes.
+fn sequential_peak(
+    plan: &Plan,
+    followers: &[Vec<usize>],
+    is_follower: &[bool],
+    own_bytes: &[u64],
+) -> (usize, u64) {
+    let mut live: HashMap<CtId, u64> = HashMap::new();
+    let (mut live_bytes, mut hoisted, mut hoisted_bytes) = (0u64, 0usize, 0u64);
+    let (mut peak, mut peak_bytes) = (0, 0);
     for (index, ins) in plan.instrs.iter().enumerate() {
         if is_follower[index] {
             hoisted = hoisted.saturating_sub(1);
+            hoisted_bytes = hoisted_bytes.saturating_sub(own_bytes[index]);
         }
         hoisted += followers[index].len();
-        live.insert(ins.out);
+        hoisted_bytes += followers[index].iter().map(|&j| own_bytes[j]).sum::<u64>();
+        if let Some(old) = live.insert(ins.out, own_bytes[index]) {
+            live_bytes -= old;
+        }
+        live_bytes += own_bytes[index];
         peak = peak.max(live.len() + hoisted);
+        peak_bytes = peak_bytes.max(live_bytes + hoisted_bytes);
         for v in &ins.free_after {
-            live.remove(v);
+            if let Some(b) = live.remove(v) {
+                live_bytes -= b;
+            }
         }
     }
-    peak
+    (peak, peak_bytes)
 }

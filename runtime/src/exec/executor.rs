@@ -67,6 +67,10 @@ pub struct ExecStats {
     pub peak_live_ciphertexts: usize,
     /// The same for the plan run in order (the bound the parallel schedule keeps within a factor 2).
     pub sequential_peak_live_ciphertexts: usize,
+    /// Largest memory of the live ciphertexts at once, and the same for the plan run in order (the
+    /// parallel schedule stays under `ExecOptions::live_bytes_limit`, by default twice that).
+    pub peak_live_bytes: u64,
+    pub sequential_peak_live_bytes: u64,
     /// Most instructions computed at once (1 in order).
     pub widest_batch: usize,
     /// Plaintexts encoded, and the largest number cached at once.
@@ -122,6 +126,8 @@ struct RunState {
     done: Vec<bool>,
     /// Per value, reads by instructions not yet run.
     remaining_uses: HashMap<CtId, usize>,
+    /// Bytes of the ciphertexts in `values` and `hoisted`.
+    live_bytes: u64,
     /// Values the plan has freed that instructions not yet run still read.
     free_due: HashSet<CtId>,
     /// Per constant, uses not yet run (its cached plaintexts go at zero).
@@ -131,7 +137,24 @@ struct RunState {
     window: KeyWindow,
 }
 
+fn ct_bytes(ct: &Ciphertext) -> u64 {
+    ct.polys.iter().map(|p| p.data().len() as u64 * 8).sum()
+}
+
 impl RunState {
+    fn drop_value(&mut self, v: CtId) {
+        if let Some(ct) = self.values.remove(&v) {
+            self.live_bytes -= ct_bytes(&ct);
+        }
+    }
+
+    fn store_value(&mut self, v: CtId, ct: Ciphertext) {
+        self.live_bytes += ct_bytes(&ct);
+        if let Some(old) = self.values.insert(v, ct) {
+            self.live_bytes -= ct_bytes(&old);
+        }
+    }
+
     /// Marks instruction `index` as run: counts down its operands' and constant's uses and frees what
     /// the plan frees once nothing still reads it.
     fn retire(&mut self, plan: &Plan, index: usize) {
@@ -141,13 +164,13 @@ impl RunState {
             if let Some(n) = self.remaining_uses.get_mut(&v) {
                 *n = n.saturating_sub(1);
                 if *n == 0 && self.free_due.remove(&v) {
-                    self.values.remove(&v);
+                    self.drop_value(v);
                 }
             }
         }
         for v in &ins.free_after {
             if self.remaining_uses.get(v).copied().unwrap_or(0) == 0 {
-                self.values.remove(v);
+                self.drop_value(*v);
             } else {
                 self.free_due.insert(*v);
             }
@@ -166,6 +189,14 @@ impl RunState {
     }
 }
 
+/// What the parallel schedule may hold at once: live ciphertexts (values plus hoisted results) and
+/// their bytes, both including the batch being chosen.
+#[derive(Debug)]
+struct LiveLimits {
+    count: usize,
+    bytes: u64,
+}
+
 /// How to run.
 #[derive(Debug, Default)]
 pub struct ExecOptions {
@@ -174,6 +205,9 @@ pub struct ExecOptions {
     /// Advanced by one per instruction; its message names a bootstrap while one runs.
     pub progress: Option<ProgressBar>,
     pub schedule: Schedule,
+    /// Most bytes of live ciphertexts the parallel schedule may hold (it never holds fewer than the
+    /// in-order run needs: the oldest instruction always runs). Default: twice the in-order peak.
+    pub live_bytes_limit: Option<u64>,
 }
 
 /// Which instructions run at the same time. The CKKS kernels use rayon over RNS limbs either way.
@@ -418,7 +452,12 @@ impl<'p> PlanExecutor<'p> {
             Schedule::Parallel { width } if flow.single_assignment => width.max(1),
             _ => 1,
         };
-        let live_limit = 2 * flow.sequential_peak.max(1);
+        let limits = LiveLimits {
+            count: 2 * flow.sequential_peak.max(1),
+            bytes: options
+                .live_bytes_limit
+                .unwrap_or(2 * flow.sequential_peak_bytes),
+        };
         let total_bootstraps = plan
             .instrs
             .iter()
@@ -446,13 +485,14 @@ impl<'p> PlanExecutor<'p> {
             remaining_uses: flow.uses.clone(),
             free_due: HashSet::new(),
             constant_remaining: flow.constant_uses.clone(),
+            live_bytes: 0,
             next: 0,
             window: KeyWindow::new(self.lazy.as_ref()),
         };
         let mut stats = ExecStats::default();
 
         while state.next < plan.instrs.len() {
-            let batch = self.select_batch(&state, width, live_limit);
+            let batch = self.select_batch(&state, width, &limits);
             self.encode_ahead(&batch, &mut state, &mut stats)?;
             let boots = batch
                 .iter()
@@ -513,13 +553,15 @@ impl<'p> PlanExecutor<'p> {
                         block_done_at[b] = now;
                     }
                 }
-                state.values.insert(ins.out, step.result);
+                state.store_value(ins.out, step.result);
+                state.live_bytes += step.hoisted.iter().map(|(_, c)| ct_bytes(c)).sum::<u64>();
                 state.hoisted.extend(step.hoisted);
                 executed.push(step.index);
             }
             stats.peak_live_ciphertexts = stats
                 .peak_live_ciphertexts
                 .max(state.values.len() + state.hoisted.len());
+            stats.peak_live_bytes = stats.peak_live_bytes.max(state.live_bytes);
             for index in executed {
                 state.retire(plan, index);
                 state.window.release(self.lazy.as_ref(), index);
@@ -578,6 +620,7 @@ impl<'p> PlanExecutor<'p> {
         stats.block_seconds = block_seconds;
         stats.instructions = plan.instrs.len();
         stats.sequential_peak_live_ciphertexts = flow.sequential_peak;
+        stats.sequential_peak_live_bytes = flow.sequential_peak_bytes;
         stats.resident_key_bytes = self.resident_key_bytes;
         stats.key_loads = state.window.loads;
         stats.key_load_seconds = state.window.load_seconds;
@@ -593,8 +636,9 @@ impl<'p> PlanExecutor<'p> {
 
     /// The next batch: the oldest instruction not yet run, then (for `width` > 1) later ready ones in
     /// plan order within the look-ahead, up to `width` computing instructions and while the live
-    /// ciphertexts plus the batch stay under `live_limit`. Moves ride along without counting.
-    fn select_batch(&self, state: &RunState, width: usize, live_limit: usize) -> Vec<usize> {
+    /// ciphertexts plus the batch's results stay under the limits (count and bytes). Moves ride along
+    /// without counting against the width.
+    fn select_batch(&self, state: &RunState, width: usize, limits: &LiveLimits) -> Vec<usize> {
         let plan = self.plan;
         let flow = &self.flow;
         let first = state.next;
@@ -604,10 +648,14 @@ impl<'p> PlanExecutor<'p> {
         }
         let mut computing = usize::from(!flow.is_move(plan, first));
         let live = state.values.len() + state.hoisted.len();
+        let mut bytes = state.live_bytes + flow.result_bytes[first];
         let end = (first + LOOKAHEAD).min(plan.instrs.len());
         for j in first + 1..end {
-            if computing >= width || live + batch.len() >= live_limit {
+            if computing >= width || live + batch.len() >= limits.count {
                 break;
+            }
+            if bytes + flow.result_bytes[j] > limits.bytes {
+                continue;
             }
             if state.done[j] || !flow.deps[j].iter().all(|&d| state.done[d]) {
                 continue;
@@ -617,6 +665,7 @@ impl<'p> PlanExecutor<'p> {
                 continue;
             }
             batch.push(j);
+            bytes += flow.result_bytes[j];
             if !flow.is_move(plan, j) {
                 computing += 1;
             }
@@ -694,7 +743,7 @@ impl<'p> PlanExecutor<'p> {
             _ => {
                 counts.rotations += 1;
                 counts.hoisted_rotations += 1;
-                state
+                let r = state
                     .hoisted
                     .remove(&index)
                     .ok_or_else(|| ExecError::Malformed {
@@ -702,7 +751,10 @@ impl<'p> PlanExecutor<'p> {
                         op,
                         what: "the hoisted rotation's group leader produced no result for it"
                             .into(),
-                    })?
+                    })?;
+                // Stored again as a value with the batch.
+                state.live_bytes -= ct_bytes(&r);
+                r
             }
         };
         self.check(index, ins, &result)?;

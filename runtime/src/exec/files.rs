@@ -27,6 +27,7 @@ use std::os::unix::fs::FileExt;
 use std::path::{Path, PathBuf};
 
 use fhec_ir::plan::{CtOp, Plan};
+use rayon::prelude::*;
 
 use crate::ckks::{Ciphertext, EvaluationKeys, Parameters, PublicKey, SecretKey, SwitchingKey};
 use crate::exec::client::EncapsulationKeys;
@@ -977,11 +978,13 @@ impl EvalKeyFile {
             relin: None,
             galois: BTreeMap::new(),
         };
-        for tag in tags {
-            if !self.has(tag) {
-                continue;
-            }
-            let k = self.load(tag)?;
+        // In parallel: expanding each key's seeded half is most of a load.
+        let tags: Vec<u64> = tags.into_iter().filter(|&t| self.has(t)).collect();
+        let loaded = tags
+            .into_par_iter()
+            .map(|tag| Ok((tag, self.load(tag)?)))
+            .collect::<Result<Vec<_>, ExecError>>()?;
+        for (tag, k) in loaded {
             if tag == RELINEARIZATION_TAG {
                 keys.relin = Some(k);
             } else {
