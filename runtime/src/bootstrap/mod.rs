@@ -9,6 +9,12 @@
 //! 4. CoeffsToSlots (`dft`, evaluated by `lintrans`), then the real/imaginary split by conjugation;
 //! 5. EvalMod (`evalmod`) removes q_0 I;
 //! 6. SlotsToCoeffs back to the slot encoding of m.
+//!
+//! With full packing and `real_slots` (all presets) the input is first projected onto its real parts
+//! (x + conj x at level 0), which makes its coefficients antisymmetric; then the real half of the
+//! coefficients determines the rest, EvalMod runs once instead of twice, and SlotsToCoeffs on that half
+//! (constant coefficient halved) ends with y + conj y (`dft::halve_constant_coefficient` has the
+//! derivation).
 
 pub mod bench;
 pub mod dft;
