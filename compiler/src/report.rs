@@ -304,19 +304,19 @@ impl CompileReport {
             self.instructions, self.rotations, self.ct_ct_mults, self.ct_pt_mults, self.rescales
         );
         s += &format!(
-            "keys: {} ({} rotation keys{}), {:.1} MiB, each cut to the level of its last use\n",
+            "keys: {} ({} rotation keys{}), {:.1} MiB, each cut to the level of its last use{}\n",
             self.keys,
             self.rotation_keys,
-            match (self.bootstrapping_declared, self.bootstrap_rotation_keys) {
-                (_, Some(0)) | (false, _) => String::new(),
-                (true, Some(k)) => format!(", {k} of them for bootstrapping"),
-                (true, None) => {
-                    ", without the bootstrapping circuit's rotation keys (not known to the \
-                     compiler)"
-                        .to_string()
-                }
+            match self.bootstrap_rotation_keys {
+                Some(k) if k > 0 => format!(", {k} of them for bootstrapping"),
+                _ => String::new(),
             },
-            mb(self.key_bytes)
+            mb(self.key_bytes),
+            if self.bootstrap_rotation_keys.is_none() {
+                "; without the bootstrapping circuit's rotation keys (only the runtime knows them)"
+            } else {
+                ""
+            }
         );
         s += &format!(
             "constants: {} vectors, {} values, {:.1} MiB in the plan\n",

@@ -374,52 +374,81 @@ fn conv2d(
     let inner1 = columns.iter().map(|c| c.3).min().unwrap_or(ow).max(inner0);
     // Per tap: its weight and the split index of output column 0's input (`base + xo` is the
     // input of output column xo, non-negative for the columns of that kx's range).
+    let has_edges = inner0 > 0 || inner1 < ow;
+    let row_shift = (sh * wd) as isize;
+    // The taps of one output channel with every ky inside the image (most rows): built once per
+    // channel for output row 0 (`base + y * row_shift` is then row y's), in order.
+    let mut all_taps: Vec<(f64, isize, usize, usize)> = Vec::with_capacity(c * kh * kw);
     let mut taps: Vec<(f64, isize)> = Vec::with_capacity(c * kh * kw);
     let mut edge_taps: Vec<(f64, isize, usize, usize)> = Vec::with_capacity(c * kh * kw);
+    // Taps of (b, oc) whose ky passes `keep`, for output row 0's bases shifted by `shift`.
+    let tap_list = |b: usize,
+                    oc: usize,
+                    shift: isize,
+                    keep: &dyn Fn(usize) -> bool,
+                    out: &mut Vec<(f64, isize, usize, usize)>| {
+        out.clear();
+        for ic in 0..c {
+            for ky in (0..kh).filter(|&ky| keep(ky)) {
+                let dy = (ky * dilations[0]) as isize - pads[0] as isize;
+                for (kx, &(p, off, x0, x1)) in columns.iter().enumerate() {
+                    let wv = weight.data[((oc * c + ic) * kh + ky) * kw + kx];
+                    let plane = (((b * c + ic) * sw + p) * h * wd) as isize;
+                    out.push((wv, plane + dy * wd as isize + off + shift, x0, x1));
+                }
+            }
+        }
+    };
+    let mut all_bases: Vec<(f64, isize)> = Vec::with_capacity(c * kh * kw);
     for b in 0..n {
         for oc in 0..o {
+            tap_list(b, oc, 0, &|_| true, &mut all_taps);
+            all_bases.clear();
+            all_bases.extend(all_taps.iter().map(|&(wv, base, _, _)| (wv, base)));
             for y in 0..oh {
-                taps.clear();
-                edge_taps.clear();
-                for ic in 0..c {
-                    for ky in 0..kh {
-                        let iy = (y * sh + ky * dilations[0]) as isize - pads[0] as isize;
-                        if iy < 0 || iy >= h as isize {
-                            continue;
-                        }
-                        for (kx, &(p, off, x0, x1)) in columns.iter().enumerate() {
-                            let wv = weight.data[((oc * c + ic) * kh + ky) * kw + kx];
-                            let row = ((b * c + ic) * sw + p) * h * wd + iy as usize * wd;
-                            let base = row as isize + off;
-                            taps.push((wv, base));
-                            edge_taps.push((wv, base, x0, x1));
-                        }
-                    }
-                }
+                let iy0 = (y * sh) as isize - pads[0] as isize;
+                let iy_last = iy0 + (kh.saturating_sub(1) * dilations[0]) as isize;
+                // This row's taps, their edge form, and the shift of their bases.
+                let (row_taps, row_edges, shift) = if iy0 >= 0 && iy_last < h as isize {
+                    (&all_bases, &all_taps, y as isize * row_shift)
+                } else {
+                    let keep = |ky: usize| {
+                        let iy = iy0 + (ky * dilations[0]) as isize;
+                        iy >= 0 && iy < h as isize
+                    };
+                    tap_list(b, oc, y as isize * row_shift, &keep, &mut edge_taps);
+                    taps.clear();
+                    taps.extend(edge_taps.iter().map(|&(wv, base, _, _)| (wv, base)));
+                    (&taps, &edge_taps, 0)
+                };
                 let out_row =
                     &mut out[((b * o + oc) * oh + y) * ow..((b * o + oc) * oh + y + 1) * ow];
-                let edge = |xo: usize| -> f64 {
-                    let mut acc = bias[oc];
-                    for &(wv, start, x0, x1) in &edge_taps {
-                        if (x0..x1).contains(&xo) {
-                            acc += wv * split[(start + xo as isize) as usize];
+                if has_edges {
+                    let edge = |xo: usize| -> f64 {
+                        let mut acc = bias[oc];
+                        for &(wv, base, x0, x1) in row_edges {
+                            if (x0..x1).contains(&xo) {
+                                acc += wv * split[(base + shift + xo as isize) as usize];
+                            }
                         }
+                        acc
+                    };
+                    for (xo, v) in out_row.iter_mut().enumerate().take(inner0) {
+                        *v = edge(xo);
                     }
-                    acc
-                };
-                for (xo, v) in out_row.iter_mut().enumerate().take(inner0) {
-                    *v = edge(xo);
-                }
-                for (xo, v) in out_row.iter_mut().enumerate().skip(inner1) {
-                    *v = edge(xo);
+                    for (xo, v) in out_row.iter_mut().enumerate().skip(inner1) {
+                        *v = edge(xo);
+                    }
                 }
                 let mut xo = inner0;
                 while xo + CONV_BLOCK <= inner1 {
-                    conv_block::<CONV_BLOCK>(&taps, &split, bias[oc], xo, &mut out_row[xo..]);
+                    let start = shift + xo as isize;
+                    conv_block::<CONV_BLOCK>(row_taps, &split, bias[oc], start, &mut out_row[xo..]);
                     xo += CONV_BLOCK;
                 }
                 while xo < inner1 {
-                    conv_block::<1>(&taps, &split, bias[oc], xo, &mut out_row[xo..]);
+                    let start = shift + xo as isize;
+                    conv_block::<1>(row_taps, &split, bias[oc], start, &mut out_row[xo..]);
                     xo += 1;
                 }
             }
@@ -434,17 +463,17 @@ fn conv2d(
 /// Output columns accumulated together in registers by [`conv2d`].
 const CONV_BLOCK: usize = 8;
 
-/// `out[l] = bias + sum over taps of w * split[base + xo + l]` for l < N, taps in order.
+/// `out[l] = bias + sum over taps of w * split[base + start + l]` for l < N, taps in order.
 fn conv_block<const N: usize>(
     taps: &[(f64, isize)],
     split: &[f64],
     bias: f64,
-    xo: usize,
+    start: isize,
     out: &mut [f64],
 ) {
     let mut acc = [bias; N];
     for &(wv, base) in taps {
-        let first = (base + xo as isize) as usize;
+        let first = (base + start) as usize;
         let src = &split[first..first + N];
         for l in 0..N {
             acc[l] += wv * src[l];

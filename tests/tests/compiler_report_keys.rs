@@ -117,3 +117,54 @@ fn a_bootstrapping_plan_counts_the_circuit_keys_once_they_are_given() {
         counts.bootstrap_rotations
     )));
 }
+
+#[test]
+fn the_bundled_small_model_at_2_16_counts_what_keygen_would_make() {
+    // The bundled model as `fhec compile --bootstrap-preset BOOT_N16_L10` compiles it: the key
+    // figures are the runtime's, at a secure size (counted only: no key is generated).
+    use fhec_runtime::bootstrap::params::BOOT_N16;
+    let dir = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../models/small");
+    let graph = fhec_onnx::import_file(&dir.join("navigation.onnx")).unwrap();
+    let batch = fhec_ir::npy::read_npy(&dir.join("calibration.npy")).unwrap();
+    let cal: Vec<Vec<fhec_ir::Tensor>> = fhec_ir::split_frames(&graph, &batch)
+        .unwrap()
+        .into_iter()
+        .map(|t| vec![t])
+        .collect();
+    let (literal, spec) = bootstrap_declaration(BOOT_N16).unwrap();
+    let mut opts = options("N16_L30", 10).unwrap();
+    opts.params_name = BOOT_N16.into();
+    opts.params = literal;
+    opts.bootstrap = Some(spec);
+    opts.relu = fhec_compiler::ReluMethod::default();
+    let mut out = compile(graph, opts, cal, None, false).unwrap();
+    let plan = out.plan.clone();
+    let params = Parameters::new(&plan.params, AllowInsecure::No).unwrap();
+    let counts = key_counts(&plan, &params).unwrap();
+    let full_level = out.report.keys as u64 * switching_key_bytes(&plan.params);
+    let preset = BootstrapPreset::named(BOOT_N16).unwrap();
+    let circuit = BootstrapCircuit::new(&params, &preset.boot).unwrap();
+    out.report.count_bootstrap_keys(
+        &plan,
+        &BootstrapKeys {
+            rotations: circuit.rotations(),
+        },
+    );
+    let gib = |b: u64| b as f64 / f64::from(1u32 << 30);
+    println!(
+        "small model: report {} keys, {:.2} GiB (full-level count would be {:.2} GiB); runtime {} \
+         keys, {:.2} GiB; predicted peak {:.2} GiB",
+        out.report.keys,
+        gib(out.report.key_bytes),
+        gib(full_level),
+        counts.total(),
+        gib(counts.bytes),
+        gib(out.report.predicted_peak_bytes)
+    );
+    assert_eq!(out.report.keys as u64, counts.total());
+    assert_eq!(out.report.key_bytes, counts.bytes);
+    assert_eq!(
+        out.report.bootstrap_rotation_keys,
+        Some(counts.bootstrap_rotations)
+    );
+}
