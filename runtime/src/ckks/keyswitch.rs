@@ -59,69 +59,70 @@ pub fn decompose_permuted(params: &Parameters, c: &RnsPoly, perm: &[u32]) -> Dec
 
 /// `decompose` of c, or of its image under `perm`.
 fn decompose_image(params: &Parameters, c: &RnsPoly, perm: Option<&[u32]>) -> Decomposition {
-    // Copies a limb of c (NTT form) into `out`, through the permutation if given.
-    let copy = |src: &[u64], out: &mut [u64]| match perm {
-        Some(p) => limbs::permute(src, p, out),
-        None => out.copy_from_slice(src),
-    };
     let ring = params.ring();
     let n = params.n();
     let q_len = c.q_len();
     let level = q_len - 1;
     let p_len = params.p().len();
     let alpha = params.alpha();
-    let mut coeff = pooled_uninit(n, q_len, 0, Form::Coeff);
-    coeff
-        .data_mut()
-        .par_chunks_mut(n)
-        .zip(c.data().par_chunks(n))
-        .enumerate()
-        .for_each(|(i, (out, limb))| {
-            copy(limb, out);
-            ring.plan(q_len, i).inverse(out);
-        });
     let ranges: Vec<(usize, usize)> = (0..params.digits_at(level))
         .map(|d| (d * alpha, ((d + 1) * alpha).min(q_len)))
         .collect();
-    // Every limb is written below: each digit's own ones copied, the others converted.
+    // Every limb of every digit is written below: its own limbs (the image of c's, NTT form) in the
+    // first loop, the others by the conversion and then transformed.
     let mut digits: Vec<RnsPoly> = ranges
         .iter()
-        .enumerate()
-        .map(|(d, &(lo, hi))| {
-            let mut ext = pooled_uninit(n, q_len, p_len, Form::Ntt);
-            let outs: Vec<&mut [u64]> = ext
-                .data_mut()
-                .chunks_mut(n)
-                .enumerate()
-                .filter(|(i, _)| *i < lo || *i >= hi)
-                .map(|(_, s)| s)
-                .collect();
-            params
-                .modup(level, d)
-                .convert(n, &coeff.data()[lo * n..hi * n], outs);
-            ext
-        })
+        .map(|_| pooled_uninit(n, q_len, p_len, Form::Ntt))
         .collect();
+    let mut coeff = pooled_uninit(n, q_len, 0, Form::Coeff);
+    {
+        // Limb i of the image goes to its digit's own limb i (one gather or copy from c), then from
+        // there to the coefficient form (a copy and an INTT, while it is in cache).
+        let mut own: Vec<&mut [u64]> = Vec::with_capacity(q_len);
+        for (ext, &(lo, hi)) in digits.iter_mut().zip(&ranges) {
+            own.extend(ext.data_mut()[lo * n..hi * n].chunks_mut(n));
+        }
+        own.into_par_iter()
+            .zip(coeff.data_mut().par_chunks_mut(n))
+            .enumerate()
+            .for_each(|(i, (own_limb, out))| {
+                match perm {
+                    Some(p) => limbs::permute(c.limb(i), p, own_limb),
+                    None => own_limb.copy_from_slice(c.limb(i)),
+                }
+                out.copy_from_slice(own_limb);
+                ring.plan(q_len, i).inverse(out);
+            });
+    }
+    for (d, (ext, &(lo, hi))) in digits.iter_mut().zip(&ranges).enumerate() {
+        let outs: Vec<&mut [u64]> = ext
+            .data_mut()
+            .chunks_mut(n)
+            .enumerate()
+            .filter(|(i, _)| *i < lo || *i >= hi)
+            .map(|(_, s)| s)
+            .collect();
+        params
+            .modup(level, d)
+            .convert(n, &coeff.data()[lo * n..hi * n], outs);
+    }
+    scratch::give(coeff.into_data());
     // Then limb by limb across the digits, so that the digits' transforms of one prime run back to back
     // (its twiddle tables, as large as two limbs, stay in cache).
     let mut per_limb: Vec<Vec<&mut [u64]>> = (0..q_len + p_len).map(|_| Vec::new()).collect();
-    for ext in digits.iter_mut() {
+    for (ext, &(lo, hi)) in digits.iter_mut().zip(&ranges) {
         for (i, limb) in ext.data_mut().chunks_mut(n).enumerate() {
-            per_limb[i].push(limb);
+            if !(lo..hi).contains(&i) {
+                per_limb[i].push(limb);
+            }
         }
     }
     per_limb.into_par_iter().enumerate().for_each(|(i, limbs)| {
         let plan = ring.plan(q_len, i);
-        for (limb, &(lo, hi)) in limbs.into_iter().zip(&ranges) {
-            if (lo..hi).contains(&i) {
-                // The digit's own limbs are the input's limbs, already in NTT form.
-                copy(c.limb(i), limb);
-            } else {
-                plan.forward(limb);
-            }
+        for limb in limbs {
+            plan.forward(limb);
         }
     });
-    scratch::give(coeff.into_data());
     Decomposition { level, digits }
 }
 
