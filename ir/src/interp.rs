@@ -550,7 +550,7 @@ mod tests {
                     .wrapping_mul(6364136223846793005)
                     .wrapping_add(1442695040888963407);
                 let v = ((state >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0;
-                if state % 7 == 0 {
+                if state.is_multiple_of(7) {
                     0.0
                 } else {
                     v
@@ -560,6 +560,10 @@ mod tests {
     }
 
     /// The textbook convolution: per output, bias then the valid taps in (ic, ky, kx) order.
+    #[expect(
+        clippy::needless_range_loop,
+        reason = "the textbook loop, index by index"
+    )]
     fn conv_textbook(
         x: &Tensor,
         weight: &Tensor,
@@ -606,7 +610,9 @@ mod tests {
     fn blocked_conv_is_bitwise_the_textbook_loop() {
         // Strides 1-3, paddings (asymmetric too), dilation, kernels wider than the padded input
         // on one side, widths around the register block: every output bit for bit.
-        let cases: &[([usize; 4], [usize; 4], [usize; 2], [usize; 4], [usize; 2])] = &[
+        // (input shape, weight shape, strides, pads, dilations)
+        type Case = ([usize; 4], [usize; 4], [usize; 2], [usize; 4], [usize; 2]);
+        let cases: &[Case] = &[
             ([2, 3, 9, 23], [4, 3, 3, 3], [1, 1], [1, 1, 1, 1], [1, 1]),
             ([1, 1, 50, 150], [3, 1, 8, 8], [2, 2], [0, 0, 0, 0], [1, 1]),
             ([1, 2, 11, 20], [2, 2, 4, 4], [2, 3], [2, 0, 1, 3], [1, 1]),
