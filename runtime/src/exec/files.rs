@@ -736,6 +736,8 @@ pub struct EvalKeysWriter {
     tmp: PathBuf,
     path: PathBuf,
     in_encapsulation: bool,
+    /// Set once the complete file is renamed into place; until then, dropping removes the temporary.
+    renamed: bool,
 }
 
 impl EvalKeysWriter {
@@ -754,6 +756,7 @@ impl EvalKeysWriter {
             tmp,
             path: path.to_path_buf(),
             in_encapsulation: false,
+            renamed: false,
         };
         let mut w =
             ContainerWriter::new(BufWriter::new(file), FileKind::EvaluationKeys, plan, keyset)
@@ -807,13 +810,14 @@ impl EvalKeysWriter {
         file.sync_all().map_err(io)?;
         drop(file);
         std::fs::rename(&self.tmp, &self.path).map_err(io)?;
+        self.renamed = true;
         Ok(size)
     }
 }
 
 impl Drop for EvalKeysWriter {
     fn drop(&mut self) {
-        if self.writer.is_some() {
+        if !self.renamed {
             let _ = std::fs::remove_file(&self.tmp);
         }
     }
@@ -1232,6 +1236,15 @@ mod tests {
         w.add(EvalKey::Encapsulation(extra.clone())).unwrap();
         // Nothing is at the final name before the writer finishes.
         assert!(!path.exists());
+        // A writer dropped unfinished (keygen failed) leaves no file behind.
+        {
+            let other = dir.join("unfinished.keys");
+            let mut u =
+                EvalKeysWriter::create(&other, &boot_plan, &params, KeySetId::UNBOUND).unwrap();
+            u.add(EvalKey::Galois(g, eval.galois[&g].clone())).unwrap();
+            drop(u);
+            assert!(!other.exists() && !temporary_path(&other).exists());
+        }
         let size = w.finish().unwrap();
         let streamed = std::fs::read(&path).unwrap();
         assert_eq!(streamed, bytes);
