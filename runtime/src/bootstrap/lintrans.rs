@@ -461,10 +461,14 @@ impl BsgsPlan {
                 })?;
                 terms.push((x, pt));
             }
-            profile::timed("plaintext multiply-add", level, terms.len(), || {
+            let sum = profile::timed("plaintext multiply-add", level, terms.len(), || {
                 multiply_accumulate(eval, &terms)
-            })
-            .map(Some)
+            });
+            // The plaintexts' buffers go back to the pool for the next group's encodings.
+            for (_, pt) in terms {
+                crate::ring::scratch::give(pt.poly.into_data());
+            }
+            sum.map(Some)
         };
         let g = self.giant_step as i64;
         let rotate = |c: &Ciphertext, k: i64| {

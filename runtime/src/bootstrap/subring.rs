@@ -82,7 +82,15 @@ impl SubringNtt {
         let g: Vec<i64> = rounded.iter().map(|&c| c as i64).collect();
         let gap = (n / t) as u64;
         let ring = self.params.ring();
-        let mut poly = ring.zero(level + 1, 0, Form::Ntt);
+        // A pooled buffer (every word is written below; a fresh one costs a page fault per 4 KiB).
+        let mut poly = RnsPoly::from_limbs(
+            n,
+            level + 1,
+            0,
+            Form::Ntt,
+            crate::ring::scratch::take(n * (level + 1)),
+        )
+        .unwrap_or_else(|_| ring.zero(level + 1, 0, Form::Ntt));
         let exponents = &self.exponents;
         let psi = &self.psi;
         ring.for_each_limb(&mut poly, |i, plan, limb| {

@@ -252,7 +252,18 @@ impl Encoder {
         }
         let ring = self.params.ring();
         let p_len = if with_p { self.params.p().len() } else { 0 };
-        let mut poly = ring.zero(level + 1, p_len, Form::Coeff);
+        // A pooled buffer (every word is written below): a fresh one costs a page fault per 4 KiB, which
+        // at N = 2^16 was as much as the NTTs. Callers that drop the plaintext may give the buffer back
+        // (`crate::ring::scratch::give`).
+        let words = n * (level + 1 + p_len);
+        let mut poly = RnsPoly::from_limbs(
+            n,
+            level + 1,
+            p_len,
+            Form::Coeff,
+            crate::ring::scratch::take(words),
+        )
+        .unwrap_or_else(|_| ring.zero(level + 1, p_len, Form::Coeff));
         const SMALL: f64 = (1u64 << 62) as f64;
         if rounded.iter().all(|c| c.abs() < SMALL) {
             let small: Vec<i64> = rounded.iter().map(|&c| c as i64).collect();
