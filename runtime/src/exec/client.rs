@@ -295,14 +295,24 @@ pub fn key_memory(plan: &Plan, params: &Parameters) -> Result<KeyMemory, ExecErr
                 .collect()
         })
         .unwrap_or_default();
-    // First and last instruction rotating with each window key.
+    // First and last instruction rotating with each window key; a hoisted rotation uses its key at its
+    // group's leader, which computes the whole group (and is where the executor loads it).
+    let flow = crate::exec::dataflow::Dataflow::new(plan);
+    let mut leader: Vec<usize> = (0..plan.instrs.len()).collect();
+    for (l, members) in flow.followers.iter().enumerate() {
+        for &m in members {
+            leader[m] = l;
+        }
+    }
     let mut span: BTreeMap<u64, (usize, usize)> = BTreeMap::new();
     for (i, ins) in plan.instrs.iter().enumerate() {
         if let CtOp::Rotate { steps, .. } = ins.op {
             let g = galois_element_for_rotation(steps, n);
             if g != 1 && !resident.contains(&g) {
-                let s = span.entry(g).or_insert((i, i));
-                s.1 = i;
+                let at = leader[i];
+                let s = span.entry(g).or_insert((at, at));
+                s.0 = s.0.min(at);
+                s.1 = s.1.max(at);
             }
         }
     }
