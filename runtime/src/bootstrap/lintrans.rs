@@ -264,25 +264,27 @@ impl BsgsPlan {
         Ok(self)
     }
 
-    /// A diagonal (as stored in `groups`) encoded at `level` and `scale`.
+    /// A diagonal (as stored in `groups`) encoded at `level` and `scale`, in the memory of `buffer`
+    /// (a previous plaintext's, so that no encoding pays fresh pages).
     fn encode_diagonal(
         &self,
         encoder: &Encoder,
         diag: &[Complex64],
         level: usize,
         scale: f64,
+        mut buffer: Vec<u64>,
     ) -> Result<Plaintext, RuntimeError> {
         let direct = match (&self.subring, self.coefficients) {
-            (Some(sub), true) => sub.encode(diag, level, scale)?,
+            (Some(sub), true) => sub.encode_into(diag, level, scale, &mut buffer)?,
             _ => None,
         };
         let poly = if let Some(poly) = direct {
             poly
         } else if self.coefficients {
-            encoder.encode_slot_coefficients(diag, level, scale, false)?
+            encoder.encode_slot_coefficients_into(diag, level, scale, false, buffer)?
         } else {
             let coeffs = encoder.slot_coefficients(diag, self.slots)?;
-            encoder.encode_slot_coefficients(&coeffs, level, scale, false)?
+            encoder.encode_slot_coefficients_into(&coeffs, level, scale, false, buffer)?
         };
         Ok(Plaintext {
             poly,
@@ -446,6 +448,8 @@ impl BsgsPlan {
             .map(|&i| i as usize)
             .zip(rotated.iter())
             .collect();
+        // Buffers of this transform's plaintexts, reused from group to group.
+        let spare: std::cell::RefCell<Vec<Vec<u64>>> = std::cell::RefCell::new(Vec::new());
         // inner_j = sum_i rot_{-jg}(diag) ⊙ rot_i(x), one giant group at a time.
         let inner = |j: i64| -> Result<Option<Ciphertext>, RuntimeError> {
             let Some(group) = self.groups.get(&j) else {
@@ -453,8 +457,9 @@ impl BsgsPlan {
             };
             let mut terms = Vec::with_capacity(group.len());
             for (i, diag) in group {
+                let buffer = spare.borrow_mut().pop().unwrap_or_default();
                 let pt = profile::timed("diagonal encoding", level, 1, || {
-                    self.encode_diagonal(encoder, diag, level, pt_scale)
+                    self.encode_diagonal(encoder, diag, level, pt_scale, buffer)
                 })?;
                 let x = *baby_of.get(i).ok_or(RuntimeError::Internal {
                     what: "BSGS baby rotation missing from the hoisted set",
@@ -464,10 +469,11 @@ impl BsgsPlan {
             let sum = profile::timed("plaintext multiply-add", level, terms.len(), || {
                 multiply_accumulate(eval, &terms)
             });
-            // The plaintexts' buffers go back to the pool for the next group's encodings.
-            for (_, pt) in terms {
-                crate::ring::scratch::give(pt.poly.into_data());
-            }
+            // The plaintexts' buffers serve the next group's encodings (kept here, not in the key
+            // switches' pool, which they would crowd out: that cost the key switches 30-60%).
+            spare
+                .borrow_mut()
+                .extend(terms.into_iter().map(|(_, pt)| pt.poly.into_data()));
             sum.map(Some)
         };
         let g = self.giant_step as i64;

@@ -61,6 +61,17 @@ impl SubringNtt {
         level: usize,
         scale: f64,
     ) -> Result<Option<RnsPoly>, RuntimeError> {
+        self.encode_into(coeffs, level, scale, &mut Vec::new())
+    }
+
+    /// `encode` into the memory of `buffer` (taken when the direct path applies, left alone otherwise).
+    pub fn encode_into(
+        &self,
+        coeffs: &[Complex64],
+        level: usize,
+        scale: f64,
+        buffer: &mut Vec<u64>,
+    ) -> Result<Option<RnsPoly>, RuntimeError> {
         let p = coeffs.len();
         let t = 2 * p;
         let n = self.params.n();
@@ -82,15 +93,10 @@ impl SubringNtt {
         let g: Vec<i64> = rounded.iter().map(|&c| c as i64).collect();
         let gap = (n / t) as u64;
         let ring = self.params.ring();
-        // A pooled buffer (every word is written below; a fresh one costs a page fault per 4 KiB).
-        let mut poly = RnsPoly::from_limbs(
-            n,
-            level + 1,
-            0,
-            Form::Ntt,
-            crate::ring::scratch::take(n * (level + 1)),
-        )
-        .unwrap_or_else(|_| ring.zero(level + 1, 0, Form::Ntt));
+        // Every word is written below.
+        let mut data = std::mem::take(buffer);
+        data.resize(n * (level + 1), 0);
+        let mut poly = RnsPoly::from_limbs(n, level + 1, 0, Form::Ntt, data)?;
         let exponents = &self.exponents;
         let psi = &self.psi;
         ring.for_each_limb(&mut poly, |i, plan, limb| {

@@ -228,6 +228,20 @@ impl Encoder {
         scale: f64,
         with_p: bool,
     ) -> Result<RnsPoly, RuntimeError> {
+        self.encode_slot_coefficients_into(coeffs, level, scale, with_p, Vec::new())
+    }
+
+    /// `encode_slot_coefficients` into `buffer` (any contents, resized as needed; every word is
+    /// written), so that a caller encoding many plaintexts of one size reuses their memory: a fresh
+    /// 13 MB buffer at N = 2^16 costs a page fault per 4 KiB, as much as the NTTs.
+    pub fn encode_slot_coefficients_into(
+        &self,
+        coeffs: &[Complex64],
+        level: usize,
+        scale: f64,
+        with_p: bool,
+        mut buffer: Vec<u64>,
+    ) -> Result<RnsPoly, RuntimeError> {
         let slots = coeffs.len();
         self.check_slots(slots)?;
         if level > self.params.max_level() {
@@ -252,18 +266,9 @@ impl Encoder {
         }
         let ring = self.params.ring();
         let p_len = if with_p { self.params.p().len() } else { 0 };
-        // A pooled buffer (every word is written below): a fresh one costs a page fault per 4 KiB, which
-        // at N = 2^16 was as much as the NTTs. Callers that drop the plaintext may give the buffer back
-        // (`crate::ring::scratch::give`).
         let words = n * (level + 1 + p_len);
-        let mut poly = RnsPoly::from_limbs(
-            n,
-            level + 1,
-            p_len,
-            Form::Coeff,
-            crate::ring::scratch::take(words),
-        )
-        .unwrap_or_else(|_| ring.zero(level + 1, p_len, Form::Coeff));
+        buffer.resize(words, 0);
+        let mut poly = RnsPoly::from_limbs(n, level + 1, p_len, Form::Coeff, buffer)?;
         const SMALL: f64 = (1u64 << 62) as f64;
         if rounded.iter().all(|c| c.abs() < SMALL) {
             let small: Vec<i64> = rounded.iter().map(|&c| c as i64).collect();
