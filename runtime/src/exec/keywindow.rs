@@ -13,14 +13,14 @@ use std::time::Instant;
 use fhec_ir::plan::{CtOp, Plan};
 use rayon::prelude::*;
 
-use crate::ckks::keyswitch::{check_key_level, decompose, switch_key};
+use crate::ckks::keyswitch::{check_key_level, decompose, decompose_permuted, switch_key};
 use crate::ckks::{Ciphertext, Evaluator, Parameters, SwitchingKey};
 use crate::error::RuntimeError;
 use crate::exec::dataflow::Dataflow;
 use crate::exec::error::ExecError;
 use crate::exec::files::EvalKeyFile;
 use crate::ring::automorphism::{galois_element_for_rotation, ntt_permutation};
-use crate::ring::{limbs, Form, RnsPoly};
+use crate::ring::{limbs, RnsPoly};
 
 /// Which keys a plan loads lazily from its key file, and who needs them.
 #[derive(Debug)]
@@ -172,8 +172,8 @@ impl KeyWindow {
 }
 
 /// Rotations of `a` by each of `ks` sharing one decomposition, with keys from the window or, for the
-/// resident ones, from `eval`. The same kernels as `Evaluator::rotate_hoisted` (one rotation: permute
-/// c1, decompose, switch; several: decompose once, switch each with the permuted key; then add the
+/// resident ones, from `eval`. The same kernels as `Evaluator::rotate_hoisted` (one rotation: decompose
+/// the permuted c1, switch; several: decompose once, switch each with the permuted key; then add the
 /// permuted c0), so the results are the same ciphertexts as the evaluator's (tested bit for bit).
 pub(crate) fn rotate_hoisted_with(
     eval: &Evaluator,
@@ -214,14 +214,7 @@ pub(crate) fn rotate_hoisted_with(
         })
         .collect::<Result<Vec<_>, RuntimeError>>()?;
     if let [Some((key, perm))] = keys.as_slice() {
-        let q_len = a.level + 1;
-        let mut c1 = params.ring().zero(q_len, 0, Form::Ntt);
-        c1.data_mut()
-            .par_chunks_mut(n)
-            .zip(a.polys[1].data().par_chunks(n))
-            .for_each(|(out, src)| limbs::permute(src, perm, out));
-        let dec = decompose(params, &c1);
-        drop(c1);
+        let dec = decompose_permuted(params, &a.polys[1], perm);
         let (d0, d1) = switch_key(params, &dec, key, None);
         return Ok(vec![galois_result(params, a, d0, d1, perm)]);
     }
