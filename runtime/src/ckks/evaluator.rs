@@ -623,6 +623,17 @@ impl Evaluator {
         a: &Ciphertext,
         ks: &[i64],
     ) -> Result<Vec<Ciphertext>, RuntimeError> {
+        self.rotate_hoisted_with(a, ks, |g| self.galois_key(g))
+    }
+
+    /// `rotate_hoisted` with the keys looked up by Galois element in `key_of`, for callers that hold
+    /// keys the evaluator does not own (the executor's key window loads and drops plan keys).
+    pub(crate) fn rotate_hoisted_with<'k>(
+        &self,
+        a: &Ciphertext,
+        ks: &[i64],
+        key_of: impl Fn(u64) -> Option<(&'k SwitchingKey, &'k [u32])>,
+    ) -> Result<Vec<Ciphertext>, RuntimeError> {
         self.check_ct("rotate", a)?;
         self.check_degree("rotate", a)?;
         let n = self.params.n();
@@ -630,26 +641,24 @@ impl Evaluator {
             .iter()
             .map(|&k| {
                 let g = galois_element_for_rotation(k, n);
-                Ok((
-                    g,
-                    if g == 1 {
-                        None
-                    } else {
-                        let (key, perm) =
-                            self.galois("rotate", g, || format!("rotation by {k}"))?;
-                        check_key_level("rotate", key, a.level, || format!("rotation by {k}"))?;
-                        Some((key, perm))
-                    },
-                ))
+                if g == 1 {
+                    return Ok(None);
+                }
+                let (key, perm) = key_of(g).ok_or_else(|| RuntimeError::MissingGaloisKey {
+                    op: "rotate",
+                    what: format!("rotation by {k}"),
+                })?;
+                check_key_level("rotate", key, a.level, || format!("rotation by {k}"))?;
+                Ok(Some((key, perm)))
             })
             .collect::<Result<Vec<_>, RuntimeError>>()?;
-        if let [(_, Some((key, perm)))] = keys.as_slice() {
+        if let [Some((key, perm))] = keys.as_slice() {
             return Ok(vec![self.apply_galois_single(a, key, perm)]);
         }
         let dec = decompose(&self.params, &a.polys[1]);
         Ok(keys
             .into_iter()
-            .map(|(_, key)| match key {
+            .map(|key| match key {
                 None => a.clone(),
                 Some((key, perm)) => self.apply_galois(a, &dec, key, perm),
             })

@@ -13,14 +13,12 @@ use std::time::Instant;
 use fhec_ir::plan::{CtOp, Plan};
 use rayon::prelude::*;
 
-use crate::ckks::keyswitch::{check_key_level, decompose, decompose_permuted, switch_key};
 use crate::ckks::{Ciphertext, Evaluator, Parameters, SwitchingKey};
 use crate::error::RuntimeError;
 use crate::exec::dataflow::Dataflow;
 use crate::exec::error::ExecError;
 use crate::exec::files::EvalKeyFile;
 use crate::ring::automorphism::{galois_element_for_rotation, ntt_permutation};
-use crate::ring::{limbs, RnsPoly};
 
 /// Which keys a plan loads lazily from its key file, and who needs them.
 #[derive(Debug)]
@@ -172,87 +170,13 @@ impl KeyWindow {
 }
 
 /// Rotations of `a` by each of `ks` sharing one decomposition, with keys from the window or, for the
-/// resident ones, from `eval`. The same kernels as `Evaluator::rotate_hoisted` (one rotation: decompose
-/// the permuted c1, switch; several: decompose once, switch each with the permuted key; then add the
-/// permuted c0), so the results are the same ciphertexts as the evaluator's (tested bit for bit).
+/// resident ones, from `eval`: the evaluator's own kernels, so the results are the same ciphertexts as
+/// `Evaluator::rotate_hoisted` with every key held (tested bit for bit).
 pub(crate) fn rotate_hoisted_with(
     eval: &Evaluator,
     window: &KeyWindow,
     a: &Ciphertext,
     ks: &[i64],
 ) -> Result<Vec<Ciphertext>, RuntimeError> {
-    let params = eval.params();
-    if a.fingerprint != params.fingerprint() {
-        return Err(RuntimeError::ForeignOperand {
-            expected: params.fingerprint(),
-            found: a.fingerprint,
-        });
-    }
-    if a.degree() != 1 {
-        return Err(RuntimeError::Degree {
-            op: "rotate",
-            degree: a.degree(),
-        });
-    }
-    let n = params.n();
-    let keys = ks
-        .iter()
-        .map(|&k| {
-            let g = galois_element_for_rotation(k, n);
-            if g == 1 {
-                return Ok(None);
-            }
-            let (key, perm) = window
-                .get(g)
-                .or_else(|| eval.galois_key(g))
-                .ok_or_else(|| RuntimeError::MissingGaloisKey {
-                    op: "rotate",
-                    what: format!("rotation by {k}"),
-                })?;
-            check_key_level("rotate", key, a.level, || format!("rotation by {k}"))?;
-            Ok(Some((key, perm)))
-        })
-        .collect::<Result<Vec<_>, RuntimeError>>()?;
-    if let [Some((key, perm))] = keys.as_slice() {
-        let dec = decompose_permuted(params, &a.polys[1], perm);
-        let (d0, d1) = switch_key(params, &dec, key, None);
-        return Ok(vec![galois_result(params, a, d0, d1, perm)]);
-    }
-    let dec = decompose(params, &a.polys[1]);
-    Ok(keys
-        .into_iter()
-        .map(|key| match key {
-            None => a.clone(),
-            Some((key, perm)) => {
-                let (d0, d1) = switch_key(params, &dec, key, Some(perm));
-                galois_result(params, a, d0, d1, perm)
-            }
-        })
-        .collect())
-}
-
-/// (d_0 + automorphism of c_0, d_1). A copy of the evaluator's private kernel until it takes keys it
-/// does not own (requested in /work/notes/e2e-requests.md); then this module calls it instead.
-fn galois_result(
-    params: &Parameters,
-    a: &Ciphertext,
-    d0: RnsPoly,
-    d1: RnsPoly,
-    perm: &[u32],
-) -> Ciphertext {
-    let ring = params.ring();
-    let n = params.n();
-    let mut c0 = d0;
-    c0.data_mut()
-        .par_chunks_mut(n)
-        .zip(a.polys[0].data().par_chunks(n))
-        .enumerate()
-        .for_each(|(i, (out, s))| limbs::permute_add(ring.modulus(a.level + 1, i), s, perm, out));
-    Ciphertext {
-        polys: vec![c0, d1],
-        level: a.level,
-        scale: a.scale,
-        slots: a.slots,
-        fingerprint: a.fingerprint,
-    }
+    eval.rotate_hoisted_with(a, ks, |g| window.get(g).or_else(|| eval.galois_key(g)))
 }
