@@ -285,13 +285,36 @@ pub fn run(args: &CompileArgs) -> Result<(), CompileCmdError> {
             return Ok(());
         }
     }
-    let out = compile(
+    // The bootstrapping circuit's rotation keys belong in the report's key count; building the circuit
+    // takes about 1.5 s at 2^16, so it runs beside the compile.
+    let boot_rotations = args
+        .bootstrap_preset
+        .clone()
+        .map(|name| std::thread::spawn(move || fhec_runtime::exec::bootstrap_rotations(&name)));
+    let mut out = compile(
         graph,
         options,
         calibration,
         pass_refs.as_deref(),
         args.print_ir_after_all,
     )?;
+    if let Some(handle) = boot_rotations {
+        let rotations = handle
+            .join()
+            .map_err(|_| {
+                CompileCmdError::Params("building the bootstrapping circuit failed".into())
+            })?
+            .map_err(|e| CompileCmdError::Params(e.to_string()))?;
+        let bootstraps = out
+            .plan
+            .instrs
+            .iter()
+            .any(|i| matches!(i.op, fhec_ir::plan::CtOp::Bootstrap { .. }));
+        if bootstraps {
+            out.report
+                .count_bootstrap_keys(&out.plan, &fhec_compiler::cost::BootstrapKeys { rotations });
+        }
+    }
     for (name, text) in &out.printed {
         eprintln!("// ----- after {name} -----\n{text}");
     }

@@ -84,21 +84,29 @@ pub fn bootstrap_preset_of(literal: &CkksParamsLiteral) -> Option<BootstrapPrese
 }
 
 /// What a compiler needs to target the bootstrapping preset `name`: its CKKS literal and what its
-/// bootstrap gives (output level from the circuit; inputs at any level, |m| <= 1, as
-/// `Bootstrapper::bootstrap` states). The caller checks the literal's security.
+/// bootstrap gives (output level `compute_levels`, which the circuit's depth leaves by construction of
+/// the preset's chain, tested for every preset; inputs at any level, |m| <= 1, as
+/// `Bootstrapper::bootstrap` states). Cheap: the circuit itself is not built. The caller checks the
+/// literal's security.
 pub fn bootstrap_declaration(name: &str) -> Result<(CkksParamsLiteral, BootstrapSpec), ExecError> {
+    let preset = BootstrapPreset::named(name)?;
+    let spec = BootstrapSpec {
+        output_level: preset.compute_levels as u32,
+        min_input_level: 0,
+        max_abs_input: 1.0,
+    };
+    Ok((preset.literal, spec))
+}
+
+/// The rotations the bootstrapping circuit of preset `name` needs keys for (for a compile report's
+/// key count). Builds the circuit's DFT matrices: about 1.5 s at N = 2^16.
+pub fn bootstrap_rotations(name: &str) -> Result<Vec<i64>, ExecError> {
     let preset = BootstrapPreset::named(name)?;
     let params = Parameters::new(
         &preset.literal,
         fhec_ir::ckks_params::AllowInsecure::YesForTestsOnly,
     )?;
-    let circuit = BootstrapCircuit::new(&params, &preset.boot)?;
-    let spec = BootstrapSpec {
-        output_level: circuit.output_level() as u32,
-        min_input_level: 0,
-        max_abs_input: 1.0,
-    };
-    Ok((preset.literal, spec))
+    Ok(BootstrapCircuit::new(&params, &preset.boot)?.rotations())
 }
 
 /// Whether the plan multiplies ciphertexts (and so needs the relinearisation key).
@@ -576,5 +584,28 @@ impl PlanDecryptor {
             decode_runs(&packed.runs, &slots, &mut out);
         }
         Ok(out)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// `bootstrap_declaration` states `compute_levels` without building the circuit: pin it to the
+    /// level the built circuit leaves, for every preset a plan can name.
+    #[test]
+    fn declared_output_level_is_the_circuits() {
+        for name in BOOTSTRAP_PRESETS {
+            let (literal, spec) = bootstrap_declaration(name).unwrap();
+            let preset = BootstrapPreset::named(name).unwrap();
+            let params = Parameters::new(
+                &literal,
+                fhec_ir::ckks_params::AllowInsecure::YesForTestsOnly,
+            )
+            .unwrap();
+            let circuit = BootstrapCircuit::new(&params, &preset.boot).unwrap();
+            assert_eq!(spec.output_level as usize, circuit.output_level(), "{name}");
+            assert!(!bootstrap_rotations(name).unwrap().is_empty(), "{name}");
+        }
     }
 }

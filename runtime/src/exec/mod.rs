@@ -19,9 +19,9 @@ pub mod progress;
 pub mod synthetic;
 
 pub use client::{
-    bootstrap_declaration, bootstrap_preset_of, encrypt_inputs, generate_keys, generate_keys_with,
-    held_key_bytes, key_counts, key_memory, ClientKeys, EncapsulationKeys, KeyCounts, KeyMemory,
-    PlanDecryptor, PlanKeys,
+    bootstrap_declaration, bootstrap_preset_of, bootstrap_rotations, encrypt_inputs, generate_keys,
+    generate_keys_with, held_key_bytes, key_counts, key_memory, ClientKeys, EncapsulationKeys,
+    KeyCounts, KeyMemory, PlanDecryptor, PlanKeys,
 };
 pub use error::ExecError;
 pub use executor::{ExecOptions, ExecOutput, ExecStats, PlanExecutor, Schedule};
