@@ -479,14 +479,17 @@ fn compile_model(
             params_name: preset.into(),
             params,
             bootstrap,
-            precision_bits: 10,
+            precision_bits: fhec_compiler::state::PRECISION_AUTO,
             conv: ConvStrategy::Auto,
             relu: ReluMethod::parse(DEFAULT_RELU).unwrap_or_default(),
             range_margin: 1.25,
             model_name: model_name.clone(),
             // The same options text as `fhec compile` with its defaults (and --bootstrap-preset for the
             // fallback), so both give the same fingerprint.
-            fingerprint: fingerprint(bytes, &format!("{preset} auto 10 {DEFAULT_RELU} None 1.25")),
+            fingerprint: fingerprint(
+                bytes,
+                &format!("{preset} auto auto {DEFAULT_RELU} None 1.25"),
+            ),
             source_model: source_model.clone(),
         };
         match compile(graph.clone(), options, calibration.clone(), None, false) {

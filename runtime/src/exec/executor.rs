@@ -397,18 +397,31 @@ impl<'p> PlanExecutor<'p> {
             .ok_or(RuntimeError::Internal {
                 what: "constant index out of range",
             })?;
-        let values: Vec<Complex64> = (0..slots)
-            .map(|s| {
-                let v = constant.data.at(s);
-                Complex64::new(v.re, v.im)
-            })
-            .collect();
-        // Any constant kind the plan format adds is read through `at`/`is_real`, so the executor
-        // needs no change when the compiler gets a more compact representation.
+        // One period of the constant, expanded in one pass (`ConstData::at` per slot would scan every
+        // run of a `Runs` constant for each slot), then repeated over the slots.
+        let require_values = |period: usize| -> Result<(), RuntimeError> {
+            if period == 0 {
+                return Err(RuntimeError::Internal {
+                    what: "constant with no values",
+                });
+            }
+            Ok(())
+        };
         if constant.data.is_real() {
-            let re: Vec<f64> = values.iter().map(|v| v.re).collect();
+            let mut period = Vec::new();
+            constant.data.expand_real_into(&mut period);
+            require_values(period.len())?;
+            let re: Vec<f64> = (0..slots).map(|s| period[s % period.len()]).collect();
             self.encoder.encode_real(&re, slots, level, scale)
         } else {
+            let period = constant.data.expand();
+            require_values(period.len())?;
+            let values: Vec<Complex64> = (0..slots)
+                .map(|s| {
+                    let v = period[s % period.len()];
+                    Complex64::new(v.re, v.im)
+                })
+                .collect();
             self.encoder.encode_complex(&values, slots, level, scale)
         }
     }
