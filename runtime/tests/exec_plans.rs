@@ -338,7 +338,7 @@ fn parallel_and_sequential_runs_agree_on_independent_ciphertexts() {
     let x: Vec<f64> = (0..chains * CHAIN_WIDTH)
         .map(|i| 0.9 * (i as f64 * 0.37).cos())
         .collect();
-    let sim = simulate(&plan, &[x.clone()]).unwrap();
+    let sim = simulate(&plan, std::slice::from_ref(&x)).unwrap();
     let runs = run_both_ways(&plan, &x);
     let (seq_stats, seq) = &runs[0];
     assert_eq!(seq_stats.widest_batch, 1);

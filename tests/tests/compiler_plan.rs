@@ -277,7 +277,7 @@ fn runs_constant() -> ConstData {
 #[test]
 fn runs_constant_at_and_expand_agree_with_hand_values() {
     let c = runs_constant();
-    let mut want = vec![0.0; 16];
+    let mut want = [0.0; 16];
     for k in 0..4 {
         want[1 + 3 * k] += 0.5;
     }
