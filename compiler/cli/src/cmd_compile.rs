@@ -121,15 +121,7 @@ pub fn import_model(path: &Path) -> Result<fhec_ir::Graph, CompileCmdError> {
 
 /// Writes `bytes` to `path` through a temporary file in the same directory and a rename.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), CompileCmdError> {
-    let dir = path
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().to_string())
-        .unwrap_or_else(|| "plan".into());
-    let tmp = dir.join(format!(".{name}.tmp{}", std::process::id()));
+    let tmp = fhec_runtime::exec::files::temporary_path(path);
     let io = |what, source| CompileCmdError::Io {
         what,
         path: path.display().to_string(),
