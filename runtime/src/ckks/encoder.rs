@@ -49,6 +49,21 @@ impl Encoder {
         &self.params
     }
 
+    /// An encoding's target: a level the chain has and a finite scale of at least 1.
+    fn check_level_and_scale(&self, level: usize, scale: f64) -> Result<(), RuntimeError> {
+        if level > self.params.max_level() {
+            return Err(RuntimeError::LevelTooHigh {
+                op: "encode",
+                level,
+                current: self.params.max_level(),
+            });
+        }
+        if !scale.is_finite() || scale < 1.0 {
+            return Err(RuntimeError::BadScale { log2: scale.log2() });
+        }
+        Ok(())
+    }
+
     fn check_slots(&self, slots: usize) -> Result<(), RuntimeError> {
         let max = self.params.max_slots();
         if !slots.is_power_of_two() || slots > max {
@@ -120,16 +135,7 @@ impl Encoder {
                 slots,
             });
         }
-        if level > self.params.max_level() {
-            return Err(RuntimeError::LevelTooHigh {
-                op: "encode",
-                level,
-                current: self.params.max_level(),
-            });
-        }
-        if !scale.is_finite() || scale < 1.0 {
-            return Err(RuntimeError::BadScale { log2: scale.log2() });
-        }
+        self.check_level_and_scale(level, scale)?;
         for (index, v) in values.iter().enumerate() {
             if !v.re.is_finite() || !v.im.is_finite() {
                 return Err(RuntimeError::NonFiniteValue {
@@ -244,16 +250,7 @@ impl Encoder {
     ) -> Result<RnsPoly, RuntimeError> {
         let slots = coeffs.len();
         self.check_slots(slots)?;
-        if level > self.params.max_level() {
-            return Err(RuntimeError::LevelTooHigh {
-                op: "encode",
-                level,
-                current: self.params.max_level(),
-            });
-        }
-        if !scale.is_finite() || scale < 1.0 {
-            return Err(RuntimeError::BadScale { log2: scale.log2() });
-        }
+        self.check_level_and_scale(level, scale)?;
         let n = self.params.n();
         let gap = n / 2 / slots;
         let mut rounded = vec![0f64; n];
