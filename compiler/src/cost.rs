@@ -230,28 +230,49 @@ pub fn plan_cost(plan: &Plan) -> PlanCost {
     plan_cost_with(plan, None)
 }
 
+/// Predicted seconds of managed instructions run in order, each priced at the level of its first
+/// operand (a 2nd or later rotation of a hoisted group at 0.4). The objective of the bootstrap
+/// placement search, and [`plan_cost_with`]'s time.
+pub fn instrs_seconds(table: &CostTable, instrs: &[fhec_ir::plan::Instr]) -> f64 {
+    let ids = instrs
+        .iter()
+        .map(|i| i.out.0 as usize + 1)
+        .max()
+        .unwrap_or(0);
+    // Levels by id (ids are dense from manage-scales on): a vector instead of a map, as the
+    // placement search prices the whole plan once per placement tried.
+    let mut levels: Vec<Option<u32>> = vec![None; ids];
+    let mut seen_hoist = std::collections::BTreeSet::new();
+    let mut seconds = 0.0;
+    for ins in instrs {
+        let in_level = ins
+            .op
+            .operands()
+            .first()
+            .and_then(|v| levels.get(v.0 as usize).copied().flatten())
+            .unwrap_or(ins.level);
+        let hoisted = match ins.op {
+            CtOp::Rotate { hoist: Some(h), .. } => !seen_hoist.insert(h),
+            _ => false,
+        };
+        seconds += table.op_seconds(&ins.op, in_level, hoisted);
+        if let Some(l) = levels.get_mut(ins.out.0 as usize) {
+            *l = Some(ins.level);
+        }
+    }
+    seconds
+}
+
 /// Predicted time, keys and peak memory of a managed plan; `bootstrap`: the circuit's rotations
 /// for a plan that bootstraps (see [`key_memory`]).
 pub fn plan_cost_with(plan: &Plan, bootstrap: Option<&BootstrapKeys>) -> PlanCost {
     let t = CostTable::new(&plan.params);
     let mut levels: std::collections::HashMap<fhec_ir::plan::CtId, u32> =
         std::collections::HashMap::new();
-    let mut seen_hoist = std::collections::BTreeSet::new();
-    let (mut seconds, mut live, mut peak) = (0.0, 0u64, 0u64);
+    let seconds = instrs_seconds(&t, &plan.instrs);
+    let (mut live, mut peak) = (0u64, 0u64);
     let (mut rotations, mut ctct, mut ctpt, mut boots, mut rescales) = (0, 0, 0, 0, 0);
     for ins in &plan.instrs {
-        let in_level = ins
-            .op
-            .operands()
-            .first()
-            .and_then(|v| levels.get(v))
-            .copied()
-            .unwrap_or(ins.level);
-        let hoisted = match ins.op {
-            CtOp::Rotate { hoist: Some(h), .. } => !seen_hoist.insert(h),
-            _ => false,
-        };
-        seconds += t.op_seconds(&ins.op, in_level, hoisted);
         match ins.op {
             CtOp::Rotate { .. } | CtOp::Conjugate { .. } => rotations += 1,
             CtOp::MulCt { .. } => ctct += 1,

@@ -82,6 +82,8 @@ pub struct CompileReport {
     pub convolutions: Vec<ConvReport>,
     pub approximations: Vec<ApproxReport>,
     pub frames_used_for_prediction: usize,
+    /// The bootstrap placement search against the greedy placement (when bootstrapping is declared).
+    pub placement: Option<crate::state::PlacementSummary>,
 }
 
 /// CKKS noise estimate added to the approximation error: a few times the fresh-encryption noise
@@ -253,6 +255,7 @@ pub fn build_report(state: &CompileState, plan: &Plan) -> Result<CompileReport, 
         convolutions,
         approximations,
         frames_used_for_prediction: frames.len(),
+        placement: state.placement.clone(),
     })
 }
 
@@ -329,6 +332,18 @@ impl CompileReport {
             self.predicted_seconds,
             mb(self.predicted_peak_bytes)
         );
+        if let Some(p) = &self.placement {
+            s += &format!(
+                "bootstrap placement: {} bootstraps, {:.2} s predicted (greedy: {}, {:.2} s); refreshes forced at {} of {} boundaries, {} placements tried\n",
+                p.bootstraps,
+                p.seconds,
+                p.greedy_bootstraps,
+                p.greedy_seconds,
+                p.forced_groups,
+                p.groups,
+                p.tried
+            );
+        }
         for c in &self.convolutions {
             let f = |x: Option<f64>| x.map_or("n/a".to_string(), |v| format!("{v:.2} s"));
             s += &format!(

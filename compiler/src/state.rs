@@ -148,6 +148,25 @@ pub struct CompileState {
     /// needs (set by `lower`); bootstrap placement refreshes such a value before that consumer when
     /// fewer levels are left, instead of refreshing values in the middle of an approximation.
     pub level_hints: BTreeMap<fhec_ir::plan::CtId, u32>,
+    /// What the bootstrap placement search found (set by `manage-scales` when bootstrapping is
+    /// declared).
+    pub placement: Option<PlacementSummary>,
+}
+
+/// The bootstrap placement search's result against the greedy placement it starts from.
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct PlacementSummary {
+    /// Predicted seconds and bootstraps of the greedy placement (refresh as late as possible).
+    pub greedy_seconds: f64,
+    pub greedy_bootstraps: usize,
+    /// The same for the placement kept.
+    pub seconds: f64,
+    pub bootstraps: usize,
+    /// Hint groups where the kept placement forces a refresh, of all groups.
+    pub forced_groups: usize,
+    pub groups: usize,
+    /// Placements scheduled and priced.
+    pub tried: usize,
 }
 
 impl CompileState {
@@ -163,6 +182,7 @@ impl CompileState {
             managed: false,
             depth_needed: None,
             level_hints: BTreeMap::new(),
+            placement: None,
         }
     }
 }

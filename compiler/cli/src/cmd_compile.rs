@@ -73,9 +73,11 @@ pub struct CompileArgs {
     /// (composite minimax sign: shallower, more bootstraps on the bundled models; docs/compiler.md).
     #[arg(long, default_value = "compg")]
     pub relu: String,
-    /// CKKS parameter preset.
-    #[arg(long, default_value = "N16_L30")]
-    pub params: String,
+    /// CKKS parameter preset, without bootstrapping (unless --bootstrap-level declares it). Default
+    /// (neither --params nor --bootstrap-preset): N16_L30 when the circuit fits its 30 levels, else the
+    /// bootstrapping preset BOOT_N16_L10, the same choice as `fhec infer MODEL.onnx`.
+    #[arg(long)]
+    pub params: Option<String>,
     /// Accept a TEST_INSECURE_* preset (tests only).
     #[arg(long)]
     pub allow_insecure: bool,
@@ -144,6 +146,62 @@ pub fn read_plan(path: &Path) -> Result<Plan, CompileCmdError> {
     Ok(binary::read_any(&bytes)?)
 }
 
+/// The parameters `fhec compile` targets without `--params` or `--bootstrap-preset` when the circuit
+/// fits its levels (no bootstrapping: fastest), and [`DEFAULT_BOOTSTRAP_PRESET`] otherwise. The same
+/// pair as `fhec infer MODEL.onnx`, so both give the same plan and fingerprint.
+pub const DEFAULT_PRESET: &str = "N16_L30";
+
+/// The bootstrapping preset of the default (128-bit secure, docs/bootstrapping.md).
+pub const DEFAULT_BOOTSTRAP_PRESET: &str = "BOOT_N16_L10";
+
+/// What one compilation targets: a parameter preset and, for a bootstrapping preset, its name and the
+/// runtime circuit's declaration.
+#[derive(Clone, Debug)]
+struct Target {
+    params_name: String,
+    params: CkksParamsLiteral,
+    bootstrap: Option<BootstrapSpec>,
+    /// The runtime's bootstrapping preset the plan is for (its circuit's keys join the report).
+    bootstrap_preset: Option<String>,
+}
+
+impl Target {
+    fn preset(name: &str) -> Result<Self, CompileCmdError> {
+        Ok(Self {
+            params_name: name.to_string(),
+            params: CkksParamsLiteral::preset(name)
+                .map_err(|e| CompileCmdError::Params(e.to_string()))?,
+            bootstrap: None,
+            bootstrap_preset: None,
+        })
+    }
+
+    fn bootstrap_preset(name: &str) -> Result<Self, CompileCmdError> {
+        let (params, spec) = fhec_runtime::exec::bootstrap_declaration(name)
+            .map_err(|e| CompileCmdError::Params(e.to_string()))?;
+        Ok(Self {
+            params_name: name.to_string(),
+            params,
+            bootstrap: Some(spec),
+            bootstrap_preset: Some(name.to_string()),
+        })
+    }
+}
+
+/// Why the default chose its preset (one line of the report).
+fn default_choice_note(depth: Option<u32>, chosen: &str, levels: u32) -> String {
+    let depth = depth.map_or_else(|| "?".to_string(), |d| d.to_string());
+    if chosen == DEFAULT_PRESET {
+        format!(
+            "parameters: {DEFAULT_PRESET} (default: the circuit needs {depth} levels of its {levels}, no bootstrapping)"
+        )
+    } else {
+        format!(
+            "parameters: {chosen} (default: the circuit needs {depth} levels, more than {DEFAULT_PRESET}'s {levels}; give --params {DEFAULT_PRESET} to refuse instead)"
+        )
+    }
+}
+
 pub fn run(args: &CompileArgs) -> Result<(), CompileCmdError> {
     let start = Instant::now();
     let model_bytes = std::fs::read(&args.model).map_err(|source| CompileCmdError::Io {
@@ -152,27 +210,25 @@ pub fn run(args: &CompileArgs) -> Result<(), CompileCmdError> {
         source,
     })?;
     let graph = import_model(&args.model)?;
-    let (params_name, params, preset_bootstrap) = match &args.bootstrap_preset {
-        Some(name) => {
-            let (literal, spec) = fhec_runtime::exec::bootstrap_declaration(name)
-                .map_err(|e| CompileCmdError::Params(e.to_string()))?;
-            (name.clone(), literal, Some(spec))
-        }
-        None => (
-            args.params.clone(),
-            CkksParamsLiteral::preset(&args.params)
-                .map_err(|e| CompileCmdError::Params(e.to_string()))?,
-            None,
-        ),
+    // Neither --params, --bootstrap-preset nor --bootstrap-level: compile for the bootstrapping preset,
+    // and recompile for DEFAULT_PRESET when the circuit turns out to fit its levels.
+    let default_choice =
+        args.params.is_none() && args.bootstrap_preset.is_none() && args.bootstrap_level.is_none();
+    let mut target = match (&args.bootstrap_preset, &args.params) {
+        (Some(name), _) => Target::bootstrap_preset(name)?,
+        (None, Some(name)) => Target::preset(name)?,
+        (None, None) if default_choice => Target::bootstrap_preset(DEFAULT_BOOTSTRAP_PRESET)?,
+        (None, None) => Target::preset(DEFAULT_PRESET)?,
     };
     let allow = if args.allow_insecure {
         AllowInsecure::YesForTestsOnly
     } else {
         AllowInsecure::No
     };
-    params.check(allow).map_err(|e| {
+    target.params.check(allow).map_err(|e| {
         CompileCmdError::Params(format!(
-            "{e} (preset {params_name}; test-only presets need --allow-insecure)"
+            "{e} (preset {}; test-only presets need --allow-insecure)",
+            target.params_name
         ))
     })?;
     let conv = ConvStrategy::parse(&args.conv).ok_or_else(|| CompileCmdError::Option {
@@ -185,8 +241,8 @@ pub fn run(args: &CompileArgs) -> Result<(), CompileCmdError> {
         value: args.relu.clone(),
         message: "use minimax or compg".into(),
     })?;
-    let max_level = params.log_q.len().saturating_sub(1) as u32;
-    let bootstrap = match args.bootstrap_level {
+    let max_level = target.params.log_q.len().saturating_sub(1) as u32;
+    match args.bootstrap_level {
         Some(l) if l == 0 || l > max_level => {
             return Err(CompileCmdError::Option {
                 option: "bootstrap-level",
@@ -194,13 +250,15 @@ pub fn run(args: &CompileArgs) -> Result<(), CompileCmdError> {
                 message: format!("must be in 1..={max_level}"),
             })
         }
-        Some(l) => Some(BootstrapSpec {
-            output_level: l,
-            min_input_level: 0,
-            max_abs_input: 1.0,
-        }),
-        None => preset_bootstrap,
-    };
+        Some(l) => {
+            target.bootstrap = Some(BootstrapSpec {
+                output_level: l,
+                min_input_level: 0,
+                max_abs_input: 1.0,
+            })
+        }
+        None => {}
+    }
     let cal_path = match &args.calibration {
         Some(p) => p.clone(),
         None => {
@@ -228,27 +286,34 @@ pub fn run(args: &CompileArgs) -> Result<(), CompileCmdError> {
     let precision_text = args
         .precision
         .map_or_else(|| "auto".to_string(), |p| p.to_string());
-    let options_text = format!(
-        "{} {} {} {} {:?} {}",
-        params_name, args.conv, precision_text, args.relu, args.bootstrap_level, args.range_margin
-    );
     let model_name = args
         .model
         .file_stem()
         .map(|s| s.to_string_lossy().to_string())
         .unwrap_or_default();
-    let options = CompileOptions {
-        params_name,
-        params,
-        bootstrap,
+    let options_for = |target: &Target| CompileOptions {
+        params_name: target.params_name.clone(),
+        params: target.params.clone(),
+        bootstrap: target.bootstrap.clone(),
         precision_bits: args
             .precision
             .unwrap_or(fhec_compiler::state::PRECISION_AUTO),
         conv,
         relu,
         range_margin: args.range_margin,
-        model_name,
-        fingerprint: fingerprint(&model_bytes, &options_text),
+        model_name: model_name.clone(),
+        fingerprint: fingerprint(
+            &model_bytes,
+            &format!(
+                "{} {} {} {} {:?} {}",
+                target.params_name,
+                args.conv,
+                precision_text,
+                args.relu,
+                args.bootstrap_level,
+                args.range_margin
+            ),
+        ),
         source_model: Some(args.model.display().to_string()),
     };
     let pass_list: Option<Vec<String>> = args.passes.as_ref().map(|p| {
@@ -265,7 +330,7 @@ pub fn run(args: &CompileArgs) -> Result<(), CompileCmdError> {
         if !list.contains(&"manage-scales") {
             let (state, printed) = run_pipeline(
                 graph,
-                options,
+                options_for(&target),
                 calibration,
                 Some(list),
                 args.print_ir_after_all,
@@ -279,18 +344,37 @@ pub fn run(args: &CompileArgs) -> Result<(), CompileCmdError> {
     }
     // The bootstrapping circuit's rotation keys belong in the report's key count; building the circuit
     // takes about 1.5 s at 2^16, so it runs beside the compile.
-    let boot_rotations = args
+    let boot_rotations = target
         .bootstrap_preset
         .clone()
         .map(|name| std::thread::spawn(move || fhec_runtime::exec::bootstrap_rotations(&name)));
     let mut out = compile(
-        graph,
-        options,
-        calibration,
+        graph.clone(),
+        options_for(&target),
+        calibration.clone(),
         pass_refs.as_deref(),
         args.print_ir_after_all,
     )?;
-    if let Some(handle) = boot_rotations {
+    let mut choice_note = None;
+    if default_choice {
+        let shallow = Target::preset(DEFAULT_PRESET)?;
+        let levels = shallow.params.log_q.len().saturating_sub(1) as u32;
+        let depth = out.state.depth_needed;
+        if depth.is_some_and(|d| d <= levels) {
+            // The lowering does not depend on the modulus chain (same ring degree), so the depth is
+            // the one the shallow preset's compile would count.
+            out = compile(
+                graph,
+                options_for(&shallow),
+                calibration,
+                pass_refs.as_deref(),
+                args.print_ir_after_all,
+            )?;
+            target = shallow;
+        }
+        choice_note = Some(default_choice_note(depth, &target.params_name, levels));
+    }
+    if let (Some(handle), Some(_)) = (boot_rotations, &target.bootstrap_preset) {
         let rotations = handle
             .join()
             .map_err(|_| {
@@ -330,9 +414,18 @@ pub fn run(args: &CompileArgs) -> Result<(), CompileCmdError> {
             );
             obj.insert("plan_bytes".into(), serde_json::Value::from(bytes.len()));
             obj.insert("compile_seconds".into(), serde_json::Value::from(seconds));
+            if let Some(note) = &choice_note {
+                obj.insert(
+                    "params_choice".into(),
+                    serde_json::Value::String(note.clone()),
+                );
+            }
         }
         println!("{}", serde_json::to_string_pretty(&v)?);
     } else {
+        if let Some(note) = &choice_note {
+            println!("{note}");
+        }
         print!("{}", out.report.to_text());
         println!(
             "plan written to {} ({} bytes) in {seconds:.2} s",

@@ -14,9 +14,12 @@
 //!   level left to rescale the product is bootstrapped first; with several operands, each one low on
 //!   levels is refreshed. This keeps the count minimal along a chain; it does not search placements.
 
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap, HashSet};
 
 use fhec_ir::plan::{CtId, CtOp, Instr};
+
+use crate::cost::{instrs_seconds, CostTable};
+use crate::state::PlacementSummary;
 
 use crate::error::CompileError;
 use crate::pass::Pass;
@@ -42,6 +45,8 @@ struct Emitter<'a> {
     rescaled: HashMap<CtId, M>,
     dropped: HashMap<(CtId, u32), M>,
     booted: HashMap<CtId, M>,
+    /// Hinted (unmanaged) values refreshed at their hint.
+    refreshed_hints: HashSet<CtId>,
     bootstrap: Option<fhec_ir::plan::BootstrapSpec>,
     node: Option<u32>,
     node_name: String,
@@ -162,73 +167,47 @@ fn depths(instrs: &[Instr]) -> (HashMap<CtId, u32>, Vec<usize>) {
     (d, first_at)
 }
 
-impl Pass for ManageScales {
-    fn name(&self) -> &'static str {
-        "manage-scales"
-    }
-    fn doc(&self) -> &'static str {
-        "waterline rescaling, level assignment and bootstrap placement by {level, scale} simulation"
-    }
-    fn run(&self, state: &mut CompileState) -> Result<(), CompileError> {
-        if state.managed {
-            return Ok(());
-        }
-        let plan = state.plan.as_mut().ok_or(CompileError::MissingState {
-            pass: "manage-scales",
-            what: "a plan",
-            needs: "lower",
-        })?;
-        let params = plan.params.clone();
-        let delta = f64::from(params.log_default_scale);
-        let available = plan.max_level();
-        let (depth, first_at) = depths(&plan.instrs);
-        let needed = depth.values().copied().max().unwrap_or(0);
-        state.depth_needed = Some(needed);
-        let node_name = |k: usize| -> String {
-            plan.instrs
-                .get(k)
-                .and_then(|i| i.node)
-                .and_then(|n| plan.nodes.get(n as usize))
-                .cloned()
-                .unwrap_or_default()
-        };
-        if plan.bootstrap.is_none() && needed > available {
-            let k = first_at.get(available as usize + 1).copied().unwrap_or(0);
-            return Err(CompileError::DepthExhausted {
-                node: node_name(k),
-                needed,
-                available,
-            });
-        }
-        let input_level = if plan.bootstrap.is_some() {
-            // Inputs start as high as the chain's primes match the waterline: above that a bootstrapping
-            // chain holds the bootstrap's own (larger) primes, and a rescale by one of them would leave
-            // a product below the waterline.
-            (1..=available)
-                .take_while(|&l| params.log_q.get(l as usize) == Some(&params.log_default_scale))
-                .last()
-                .unwrap_or(available)
-        } else {
-            needed
-        };
+/// The inputs of one scheduling of the unmanaged plan: the same for every placement tried.
+struct Schedule<'a> {
+    instrs: &'a [Instr],
+    nodes: &'a [String],
+    hints: &'a BTreeMap<CtId, u32>,
+    log_q: &'a [u32],
+    delta: f64,
+    bootstrap: Option<fhec_ir::plan::BootstrapSpec>,
+    input_level: u32,
+    needed: u32,
+    available: u32,
+}
+
+impl<'a> Schedule<'a> {
+    /// Emits the managed instructions: the greedy schedule, plus a refresh at every hinted value in
+    /// `forced` (unmanaged ids) that has used any level since its last refresh. Returns the emitter
+    /// and each unmanaged value's managed counterpart.
+    fn emit(
+        &self,
+        forced: &HashSet<CtId>,
+    ) -> Result<(Emitter<'a>, HashMap<CtId, M>), CompileError> {
+        let delta = self.delta;
+        let input_level = self.input_level;
         let mut em = Emitter {
-            out: Vec::with_capacity(plan.instrs.len() * 2),
+            out: Vec::with_capacity(self.instrs.len() * 2),
             next: 0,
-            log_q: &params.log_q,
+            log_q: self.log_q,
             delta,
             rescaled: HashMap::new(),
             dropped: HashMap::new(),
             booted: HashMap::new(),
-            bootstrap: plan.bootstrap.clone(),
+            refreshed_hints: HashSet::new(),
+            bootstrap: self.bootstrap.clone(),
             node: None,
             node_name: String::new(),
-            needed,
-            available,
+            needed: self.needed,
+            available: self.available,
         };
-        let mut cur: HashMap<CtId, M> = HashMap::new();
-        let mut hints = state.level_hints.clone();
-        let instrs = std::mem::take(&mut plan.instrs);
-        for ins in &instrs {
+        let mut cur: HashMap<CtId, M> = HashMap::with_capacity(self.instrs.len());
+        let mut hints = self.hints.clone();
+        for ins in self.instrs {
             // Refresh a node's input before the node when its lowering needs more levels than are left
             // (only with bootstrapping; the hint is consumed at the first use).
             if let Some(spec) = em.bootstrap.clone() {
@@ -241,8 +220,10 @@ impl Pass for ManageScales {
                     };
                     em.node = ins.node;
                     let m = em.rescale(m)?;
-                    if need < spec.output_level && m.level < need + spec.min_input_level {
+                    let short = need < spec.output_level && m.level < need + spec.min_input_level;
+                    if short || (forced.contains(&v) && m.level < spec.output_level) {
                         let b = em.boot(m)?;
+                        em.refreshed_hints.insert(v);
                         cur.insert(v, b);
                     } else {
                         cur.insert(v, m);
@@ -252,7 +233,7 @@ impl Pass for ManageScales {
             em.node = ins.node;
             em.node_name = ins
                 .node
-                .and_then(|n| plan.nodes.get(n as usize))
+                .and_then(|n| self.nodes.get(n as usize))
                 .cloned()
                 .unwrap_or_default();
             let get = |v: CtId| {
@@ -383,6 +364,168 @@ impl Pass for ManageScales {
             };
             cur.insert(ins.out, m);
         }
+        Ok((em, cur))
+    }
+}
+
+/// Sweeps of the placement search (each tries every group once; the bundled models settle in 2).
+const PLACEMENT_SWEEPS: usize = 3;
+
+/// The hinted values grouped by (first consumer's node, unmanaged depth), in order of first use: the
+/// ciphertexts of one tensor at one layer or stage boundary, which a placement refreshes together.
+fn hint_groups(instrs: &[Instr], hints: &BTreeMap<CtId, u32>) -> Vec<Vec<CtId>> {
+    let (depth, _) = depths(instrs);
+    let mut index: HashMap<(Option<u32>, u32), usize> = HashMap::new();
+    let mut groups: Vec<Vec<CtId>> = Vec::new();
+    let mut seen: HashSet<CtId> = HashSet::new();
+    for ins in instrs {
+        for v in ins.op.operands() {
+            if !hints.contains_key(&v) || !seen.insert(v) {
+                continue;
+            }
+            let key = (ins.node, depth.get(&v).copied().unwrap_or(0));
+            let k = *index.entry(key).or_insert_with(|| {
+                groups.push(Vec::new());
+                groups.len() - 1
+            });
+            groups[k].push(v);
+        }
+    }
+    groups
+}
+
+fn bootstraps_in(instrs: &[Instr]) -> usize {
+    instrs
+        .iter()
+        .filter(|i| matches!(i.op, CtOp::Bootstrap { .. }))
+        .count()
+}
+
+/// Bootstrap placement by predicted time. The greedy schedule refreshes a value as late as possible,
+/// which minimises the refreshes along a chain of equal width but not where the ciphertext count
+/// changes: a refresh of 2 ciphertexts at the end of a ReLU may be replaced by an earlier one that
+/// leaves the levels for the next layer, whose single output ciphertext is then refreshed instead.
+/// The search (coordinate descent) tries, group by group in plan order, forcing a refresh at a hint
+/// group the current placement does not refresh (the greedy rule then places the rest), keeps it when
+/// the predicted seconds (`cost.rs`: a bootstrap plus every op at its level) drop, and sweeps again
+/// until nothing improves. Each trial is one scheduling pass over the plan.
+fn place_bootstraps<'a>(
+    ctx: &Schedule<'a>,
+    table: &CostTable,
+) -> Result<((Emitter<'a>, HashMap<CtId, M>), PlacementSummary), CompileError> {
+    let groups = hint_groups(ctx.instrs, ctx.hints);
+    let mut forced: HashSet<CtId> = HashSet::new();
+    let mut best = ctx.emit(&forced)?;
+    let mut best_seconds = instrs_seconds(table, &best.0.out);
+    let mut summary = PlacementSummary {
+        greedy_seconds: best_seconds,
+        greedy_bootstraps: bootstraps_in(&best.0.out),
+        seconds: best_seconds,
+        bootstraps: 0,
+        forced_groups: 0,
+        groups: groups.len(),
+        tried: 1,
+    };
+    for _ in 0..PLACEMENT_SWEEPS {
+        let mut improved = false;
+        for group in &groups {
+            if group.iter().all(|v| best.0.refreshed_hints.contains(v)) {
+                continue;
+            }
+            let mut trial = forced.clone();
+            trial.extend(group.iter().copied());
+            summary.tried += 1;
+            // A placement that runs out of depth somewhere is not a candidate.
+            let Ok(candidate) = ctx.emit(&trial) else {
+                continue;
+            };
+            let seconds = instrs_seconds(table, &candidate.0.out);
+            if seconds < best_seconds * (1.0 - 1e-9) {
+                best = candidate;
+                best_seconds = seconds;
+                forced = trial;
+                summary.forced_groups += 1;
+                improved = true;
+            }
+        }
+        if !improved {
+            break;
+        }
+    }
+    summary.seconds = best_seconds;
+    summary.bootstraps = bootstraps_in(&best.0.out);
+    Ok((best, summary))
+}
+
+impl Pass for ManageScales {
+    fn name(&self) -> &'static str {
+        "manage-scales"
+    }
+    fn doc(&self) -> &'static str {
+        "waterline rescaling, level assignment and bootstrap placement by {level, scale} simulation"
+    }
+    fn run(&self, state: &mut CompileState) -> Result<(), CompileError> {
+        if state.managed {
+            return Ok(());
+        }
+        let plan = state.plan.as_mut().ok_or(CompileError::MissingState {
+            pass: "manage-scales",
+            what: "a plan",
+            needs: "lower",
+        })?;
+        let params = plan.params.clone();
+        let delta = f64::from(params.log_default_scale);
+        let available = plan.max_level();
+        let (depth, first_at) = depths(&plan.instrs);
+        let needed = depth.values().copied().max().unwrap_or(0);
+        state.depth_needed = Some(needed);
+        let node_name = |k: usize| -> String {
+            plan.instrs
+                .get(k)
+                .and_then(|i| i.node)
+                .and_then(|n| plan.nodes.get(n as usize))
+                .cloned()
+                .unwrap_or_default()
+        };
+        if plan.bootstrap.is_none() && needed > available {
+            let k = first_at.get(available as usize + 1).copied().unwrap_or(0);
+            return Err(CompileError::DepthExhausted {
+                node: node_name(k),
+                needed,
+                available,
+            });
+        }
+        let instrs = std::mem::take(&mut plan.instrs);
+        let input_level = if plan.bootstrap.is_some() {
+            // Inputs start as high as the chain's primes match the waterline: above that a bootstrapping
+            // chain holds the bootstrap's own (larger) primes, and a rescale by one of them would leave
+            // a product below the waterline.
+            (1..=available)
+                .take_while(|&l| params.log_q.get(l as usize) == Some(&params.log_default_scale))
+                .last()
+                .unwrap_or(available)
+        } else {
+            needed
+        };
+        let ctx = Schedule {
+            instrs: &instrs,
+            nodes: &plan.nodes,
+            hints: &state.level_hints,
+            log_q: &params.log_q,
+            delta,
+            bootstrap: plan.bootstrap.clone(),
+            input_level,
+            needed,
+            available,
+        };
+        let (mut em, cur) = match &plan.bootstrap {
+            Some(_) => {
+                let (scheduled, summary) = place_bootstraps(&ctx, &CostTable::new(&params))?;
+                state.placement = Some(summary);
+                scheduled
+            }
+            None => ctx.emit(&HashSet::new())?,
+        };
         // Signatures: inputs at the input level; outputs brought down to the waterline.
         for sig in &mut plan.inputs {
             for c in &mut sig.cts {
