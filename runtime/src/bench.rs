@@ -157,6 +157,232 @@ pub fn ckks_ours(config: &BenchConfig) -> Result<Vec<BenchRow>, RuntimeError> {
     Ok(rows)
 }
 
+/// The operations of the per-level benchmark (`level_ops`): the evaluator ops a bootstrap runs, each
+/// through its allocating form (what callers pay, copies included). `ntt` is an INTT and an NTT of one
+/// polynomial at the level, `drop_level` drops one prime.
+pub const LEVEL_OPS: [&str; 11] = [
+    "mul_relin_rescale",
+    "rotate",
+    "conjugate",
+    "tensor",
+    "rescale",
+    "mul_plain",
+    "mul_const",
+    "add",
+    "sub",
+    "drop_level",
+    "ntt",
+];
+
+/// One row of the per-level benchmark: one op at one ciphertext level on one thread count.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LevelRow {
+    pub op: String,
+    pub preset: String,
+    pub log_n: u32,
+    /// The ciphertext level (q_0..q_level).
+    pub level: usize,
+    /// Bits of q_level, the prime a rescale at this level divides by.
+    pub top_prime_bits: u32,
+    /// How many of q_0..q_level are above 2^51 (outside the IFMA kernels' range).
+    pub wide_primes: usize,
+    pub threads: usize,
+    /// Median wall time, ms.
+    pub ours_ms: f64,
+    /// Median process CPU time (all threads), ms.
+    pub ours_cpu_ms: f64,
+    /// Median 1-thread wall time / median wall time of this row, both from the same interleaved
+    /// repetitions (absent when 1 thread was not measured).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub speedup: Option<f64>,
+}
+
+/// What `level_ops` measures.
+#[derive(Clone, Debug)]
+pub struct LevelBenchConfig {
+    /// A bootstrapping preset (`BOOT_N16_L10`) or a CKKS preset (`N16_L30`).
+    pub preset: String,
+    /// Ciphertext levels; those above the preset's top level are skipped.
+    pub levels: Vec<usize>,
+    pub threads: Vec<usize>,
+    pub reps: usize,
+    /// Restrict to these ops (all of `LEVEL_OPS` when empty).
+    pub ops: Vec<String>,
+}
+
+impl Default for LevelBenchConfig {
+    fn default() -> Self {
+        Self {
+            preset: crate::bootstrap::params::BOOT_N16.into(),
+            levels: vec![27, 20, 5],
+            threads: vec![1, 2],
+            reps: 7,
+            ops: Vec::new(),
+        }
+    }
+}
+
+/// The parameters of a bootstrapping preset's chain, or of a CKKS preset (never insecure ones).
+fn bench_parameters(preset: &str) -> Result<Parameters, RuntimeError> {
+    match crate::bootstrap::BootstrapPreset::named(preset) {
+        Ok(boot) => Parameters::new(&boot.literal, AllowInsecure::No),
+        Err(_) => Parameters::preset(preset, AllowInsecure::No),
+    }
+}
+
+/// Times the evaluator's ops at several levels of one preset, on every thread count of the config. The
+/// thread counts alternate inside each repetition (after one warm-up each), so that the speed-ups are
+/// paired same-run ratios of medians. Rows come in the order level, op, threads.
+pub fn level_ops(config: &LevelBenchConfig) -> Result<Vec<LevelRow>, RuntimeError> {
+    let wanted = |op: &str| config.ops.is_empty() || config.ops.iter().any(|o| o == op);
+    let params = bench_parameters(&config.preset)?;
+    let mut kg = KeyGenerator::new(&params)?;
+    let pk = kg.public_key();
+    let keys = kg.evaluation_keys(&[1], wanted("conjugate"));
+    let encoder = Encoder::new(&params);
+    let mut encryptor = Encryptor::new(&params, pk)?;
+    let eval = Evaluator::new(&params, keys)?;
+    let ring = params.ring();
+    let slots = params.slots();
+    let values: Vec<Complex64> = (0..slots)
+        .map(|i| Complex64::new(((i * 7919) % 2001) as f64 / 1000.0 - 1.0, 0.0))
+        .collect();
+    let pools = config
+        .threads
+        .iter()
+        .map(|&t| {
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(t)
+                .build()
+                .map_err(|_| RuntimeError::Internal {
+                    what: "could not build the rayon pool",
+                })
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    let median = |v: &mut Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
+    };
+    let round3 = |x: f64| (x * 1000.0).round() / 1000.0;
+    let mut rows = Vec::new();
+    for &level in config.levels.iter().filter(|&&l| l <= params.max_level()) {
+        let scale = params.default_scale();
+        let pt = encoder.encode_complex(&values, slots, level, scale)?;
+        let ct = encryptor.encrypt(&pt)?;
+        let plain = encoder.encode_complex(&values, slots, level, params.q()[level] as f64)?;
+        let mut poly = ct.polys[0].clone();
+        let top_prime_bits = 64 - params.q()[level].leading_zeros();
+        let wide_primes = params.q()[..=level]
+            .iter()
+            .filter(|&&q| q >= 1 << 51)
+            .count();
+        for op in LEVEL_OPS.iter().filter(|op| wanted(op)) {
+            if level == 0 && matches!(*op, "mul_relin_rescale" | "rescale" | "drop_level") {
+                continue;
+            }
+            let mut run = || -> Result<(), RuntimeError> {
+                match *op {
+                    "mul_relin_rescale" => eval.mul_relin_rescale(&ct, &ct).map(drop),
+                    "rotate" => eval.rotate(&ct, 1).map(drop),
+                    "conjugate" => eval.conjugate(&ct).map(drop),
+                    "tensor" => eval.mul_no_relin(&ct, &ct).map(drop),
+                    "rescale" => eval.rescale(&ct).map(drop),
+                    "mul_plain" => eval.mul_plain(&ct, &plain).map(drop),
+                    "mul_const" => eval.mul_const_real(&ct, 0.75).map(drop),
+                    "add" => eval.add(&ct, &ct).map(drop),
+                    "sub" => eval.sub(&ct, &ct).map(drop),
+                    "drop_level" => eval.drop_level(&ct, level - 1).map(drop),
+                    _ => {
+                        ring.to_coeff(&mut poly);
+                        ring.to_ntt(&mut poly);
+                        Ok(())
+                    }
+                }
+            };
+            let mut wall = vec![Vec::new(); pools.len()];
+            let mut cpu = vec![Vec::new(); pools.len()];
+            for rep in 0..config.reps.max(1) + 1 {
+                for (t, pool) in pools.iter().enumerate() {
+                    let (w, c) = pool.install(|| -> Result<(f64, f64), RuntimeError> {
+                        let start = Instant::now();
+                        let start_cpu = cpu_time::ProcessTime::try_now().ok();
+                        run()?;
+                        let c = start_cpu
+                            .and_then(|t| t.try_elapsed().ok())
+                            .map_or(f64::NAN, |d| d.as_secs_f64() * 1e3);
+                        Ok((start.elapsed().as_secs_f64() * 1e3, c))
+                    })?;
+                    // Repetition 0 warms up (pools, buffers, caches).
+                    if rep > 0 {
+                        wall[t].push(w);
+                        cpu[t].push(c);
+                    }
+                }
+            }
+            let medians: Vec<(f64, f64)> = wall
+                .iter_mut()
+                .zip(cpu.iter_mut())
+                .map(|(w, c)| (median(w), median(c)))
+                .collect();
+            let single = config
+                .threads
+                .iter()
+                .position(|&t| t == 1)
+                .map(|i| medians[i].0);
+            for (&threads, &(w, c)) in config.threads.iter().zip(&medians) {
+                rows.push(LevelRow {
+                    op: op.to_string(),
+                    preset: config.preset.clone(),
+                    log_n: params.log_n(),
+                    level,
+                    top_prime_bits,
+                    wide_primes,
+                    threads,
+                    ours_ms: round3(w),
+                    ours_cpu_ms: round3(c),
+                    speedup: single.map(|s| (s / w * 1000.0).round() / 1000.0),
+                });
+            }
+        }
+    }
+    Ok(rows)
+}
+
+/// Prints `level_ops` rows as a table, one line per (level, op) with every thread count side by side.
+pub fn level_table(rows: &[LevelRow]) -> String {
+    let mut out = String::from(
+        "| level | top prime | >2^51 primes | op | threads: wall ms (CPU ms) | speed-up |\n|---|---|---|---|---|---|\n",
+    );
+    let mut i = 0;
+    while i < rows.len() {
+        let first = &rows[i];
+        let group: Vec<&LevelRow> = rows[i..]
+            .iter()
+            .take_while(|r| r.level == first.level && r.op == first.op)
+            .collect();
+        let times: Vec<String> = group
+            .iter()
+            .map(|r| format!("{}: {:.2} ({:.2})", r.threads, r.ours_ms, r.ours_cpu_ms))
+            .collect();
+        let speedups: Vec<String> = group
+            .iter()
+            .filter(|r| r.threads != 1)
+            .filter_map(|r| r.speedup.map(|s| format!("{s:.2}x")))
+            .collect();
+        out.push_str(&format!(
+            "| {} | {} bits | {} | {} | {} | {} |\n",
+            first.level,
+            first.top_prime_bits,
+            first.wide_primes,
+            first.op,
+            times.join(", "),
+            speedups.join(", ")
+        ));
+        i += group.len();
+    }
+    out
+}
+
 /// Fills `openfhe_ms` and `ratio` of our rows from OpenFHE's single-thread rows (same op and log_n):
 /// every one of our rows, whatever its thread count, is compared with OpenFHE on one thread, as the issue
 /// asks. OpenFHE rows without a match are appended as they are.

@@ -6,8 +6,13 @@
 //! `--profile [PRESET [THREADS]]` prints the per-phase times of one rotation's key switch (wall time with
 //! more than one thread); `--conversions [PRESET]`
 //! the paired scalar/IFMA basis-conversion times.
+//! `--levels [--preset BOOT_N16_L10] [--at 27,20,5] [--threads 1,2] [--reps 7] [--ops add,rotate] [--json]`
+//! times every evaluator op at those ciphertext levels, the thread counts interleaved per repetition
+//! (paired speed-ups), and prints a table (or the rows as JSON).
 
-use fhec_runtime::bench::{ckks_ours, merge_openfhe, BenchConfig, BenchRow};
+use fhec_runtime::bench::{
+    ckks_ours, level_ops, level_table, merge_openfhe, BenchConfig, BenchRow, LevelBenchConfig,
+};
 
 fn list(value: &str) -> Vec<String> {
     value
@@ -40,6 +45,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         }
         return Ok(());
     }
+    if std::env::args().nth(1).as_deref() == Some("--levels") {
+        return levels(args.skip(1));
+    }
     while let Some(flag) = args.next() {
         let value = args.next().ok_or_else(|| format!("{flag} needs a value"))?;
         match flag.as_str() {
@@ -62,5 +70,36 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         rows = merge_openfhe(&rows, &theirs);
     }
     println!("{}", serde_json::to_string(&rows)?);
+    Ok(())
+}
+
+/// `--levels`: the per-level op benchmark.
+fn levels(mut args: impl Iterator<Item = String>) -> Result<(), Box<dyn std::error::Error>> {
+    let mut config = LevelBenchConfig::default();
+    let mut json = false;
+    let numbers = |v: &str| -> Result<Vec<usize>, std::num::ParseIntError> {
+        list(v).iter().map(|s| s.parse()).collect()
+    };
+    while let Some(flag) = args.next() {
+        if flag == "--json" {
+            json = true;
+            continue;
+        }
+        let value = args.next().ok_or_else(|| format!("{flag} needs a value"))?;
+        match flag.as_str() {
+            "--preset" => config.preset = value,
+            "--at" => config.levels = numbers(&value)?,
+            "--threads" => config.threads = numbers(&value)?,
+            "--reps" => config.reps = value.parse()?,
+            "--ops" => config.ops = list(&value),
+            _ => return Err(format!("unknown flag {flag}").into()),
+        }
+    }
+    let rows = level_ops(&config)?;
+    if json {
+        println!("{}", serde_json::to_string(&rows)?);
+    } else {
+        print!("{}", level_table(&rows));
+    }
     Ok(())
 }

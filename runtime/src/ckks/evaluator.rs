@@ -29,7 +29,8 @@ use crate::error::RuntimeError;
 use crate::ring::automorphism::{
     galois_element_for_conjugation, galois_element_for_rotation, ntt_permutation,
 };
-use crate::ring::{limbs, Form, RnsPoly};
+use crate::ring::limbs::{self, Pointwise};
+use crate::ring::{Form, RnsPoly, ShoupConst};
 
 /// Relative tolerance for "equal scales": scales are products and quotients of primes and powers of two
 /// in f64, so equal scales agree to about 1e-15; anything beyond 1e-9 is a real mismatch.
@@ -151,39 +152,79 @@ impl Evaluator {
         self.check_ct("add", a)?;
         self.check_ct("add", b)?;
         self.check_pair("add", a, b.level, b.scale, b.slots)?;
+        self.combine_assign(a, b, Pointwise::Add);
+        Ok(())
+    }
+
+    /// a op= b over every limb of every polynomial in one parallel loop (b of higher degree: a gets
+    /// zero polynomials first).
+    fn combine_assign(&self, a: &mut Ciphertext, b: &Ciphertext, op: Pointwise) {
         let ring = self.params.ring();
         while a.polys.len() < b.polys.len() {
             a.polys.push(ring.zero(a.level + 1, 0, Form::Ntt));
         }
-        for (x, y) in a.polys.iter_mut().zip(&b.polys) {
-            ring.add_assign(x, y);
+        let count = b.polys.len();
+        ring.for_each_limb_of(&mut a.polys[..count], |k, i, m, x| {
+            limbs::pointwise_assign(m, op, x, b.polys[k].limb(i))
+        });
+    }
+
+    /// a op b into fresh (pooled) polynomials in one parallel pass; a copy and an in-place pass where the
+    /// degrees differ.
+    fn combine(&self, a: &Ciphertext, b: &Ciphertext, op: Pointwise) -> Ciphertext {
+        if a.polys.len() != b.polys.len() {
+            let mut r = a.clone();
+            self.combine_assign(&mut r, b, op);
+            return r;
         }
-        Ok(())
+        let q_len = a.level + 1;
+        let polys = self.params.ring().map_limbs_of(
+            a.polys.len(),
+            |_| (q_len, 0, Form::Ntt),
+            |k, i, m, out| limbs::pointwise(m, op, a.polys[k].limb(i), b.polys[k].limb(i), out),
+        );
+        Ciphertext {
+            polys,
+            level: a.level,
+            scale: a.scale,
+            slots: a.slots,
+            fingerprint: a.fingerprint,
+        }
+    }
+
+    /// The checks of add and sub.
+    fn check_additive(
+        &self,
+        op: &'static str,
+        a: &Ciphertext,
+        b: &Ciphertext,
+    ) -> Result<(), RuntimeError> {
+        self.check_ct(op, a)?;
+        self.check_ct(op, b)?;
+        self.check_pair(op, a, b.level, b.scale, b.slots)
     }
 
     pub fn add(&self, a: &Ciphertext, b: &Ciphertext) -> Result<Ciphertext, RuntimeError> {
-        let mut r = a.clone();
-        self.add_assign(&mut r, b)?;
-        Ok(r)
+        self.check_additive("add", a, b)?;
+        Ok(self.combine(a, b, Pointwise::Add))
     }
 
     pub fn sub_assign(&self, a: &mut Ciphertext, b: &Ciphertext) -> Result<(), RuntimeError> {
-        let mut nb = b.clone();
-        self.neg_assign(&mut nb)?;
-        self.add_assign(a, &nb)
+        self.check_additive("sub", a, b)?;
+        self.combine_assign(a, b, Pointwise::Sub);
+        Ok(())
     }
 
     pub fn sub(&self, a: &Ciphertext, b: &Ciphertext) -> Result<Ciphertext, RuntimeError> {
-        let mut r = a.clone();
-        self.sub_assign(&mut r, b)?;
-        Ok(r)
+        self.check_additive("sub", a, b)?;
+        Ok(self.combine(a, b, Pointwise::Sub))
     }
 
     pub fn neg_assign(&self, a: &mut Ciphertext) -> Result<(), RuntimeError> {
         self.check_ct("neg", a)?;
-        a.polys
-            .iter_mut()
-            .for_each(|p| self.params.ring().neg_assign(p));
+        self.params
+            .ring()
+            .for_each_limb_of(&mut a.polys, |_, _, m, x| limbs::neg_assign(m, x));
         Ok(())
     }
 
@@ -213,6 +254,37 @@ impl Evaluator {
 
     /// ct * pt; the scales multiply. Levels must agree.
     pub fn mul_plain_assign(&self, a: &mut Ciphertext, pt: &Plaintext) -> Result<(), RuntimeError> {
+        self.check_mul_plain(a, pt)?;
+        self.params
+            .ring()
+            .for_each_limb_of(&mut a.polys, |_, i, m, x| {
+                limbs::pointwise_assign(m, Pointwise::Mul, x, pt.poly.limb(i))
+            });
+        a.scale *= pt.scale;
+        Ok(())
+    }
+
+    pub fn mul_plain(&self, a: &Ciphertext, pt: &Plaintext) -> Result<Ciphertext, RuntimeError> {
+        self.check_mul_plain(a, pt)?;
+        let q_len = a.level + 1;
+        let polys = self.params.ring().map_limbs_of(
+            a.polys.len(),
+            |_| (q_len, 0, Form::Ntt),
+            |k, i, m, out| {
+                limbs::pointwise(m, Pointwise::Mul, a.polys[k].limb(i), pt.poly.limb(i), out)
+            },
+        );
+        Ok(Ciphertext {
+            polys,
+            level: a.level,
+            scale: a.scale * pt.scale,
+            slots: a.slots,
+            fingerprint: a.fingerprint,
+        })
+    }
+
+    /// The checks of mul_plain.
+    fn check_mul_plain(&self, a: &Ciphertext, pt: &Plaintext) -> Result<(), RuntimeError> {
         self.check_ct("mul_plain", a)?;
         self.check_plain(pt)?;
         if a.level != pt.level {
@@ -229,29 +301,22 @@ impl Evaluator {
                 right: pt.slots,
             });
         }
-        a.polys
-            .iter_mut()
-            .for_each(|p| self.params.ring().mul_assign(p, &pt.poly));
-        a.scale *= pt.scale;
         Ok(())
-    }
-
-    pub fn mul_plain(&self, a: &Ciphertext, pt: &Plaintext) -> Result<Ciphertext, RuntimeError> {
-        let mut r = a.clone();
-        self.mul_plain_assign(&mut r, pt)?;
-        Ok(r)
     }
 
     /// Multiplies by an integer; the scale is unchanged.
     pub fn mul_integer_assign(&self, a: &mut Ciphertext, k: i64) -> Result<(), RuntimeError> {
         self.check_ct("mul_integer", a)?;
         let ring = self.params.ring();
-        let residues: Vec<u64> = (0..=a.level)
-            .map(|i| ring.modulus(a.level + 1, i).reduce_i64(k))
+        let residues: Vec<ShoupConst> = (0..=a.level)
+            .map(|i| {
+                let m = ring.modulus(a.level + 1, i);
+                ShoupConst::new(m, m.reduce_i64(k))
+            })
             .collect();
-        a.polys
-            .iter_mut()
-            .for_each(|p| ring.mul_rns_scalar_assign(p, &residues));
+        ring.for_each_limb_of(&mut a.polys, |_, i, m, x| {
+            limbs::mul_const_assign(m, x, residues[i])
+        });
         Ok(())
     }
 
@@ -289,11 +354,24 @@ impl Evaluator {
             });
         }
         let ring = self.params.ring();
-        let re = self.constant_residues(a.level, c.re * const_scale);
-        let mut out = a.clone();
-        out.polys
-            .iter_mut()
-            .for_each(|p| ring.mul_rns_scalar_assign(p, &re));
+        let q_len = a.level + 1;
+        let re: Vec<ShoupConst> = self
+            .constant_residues(a.level, c.re * const_scale)
+            .into_iter()
+            .enumerate()
+            .map(|(i, r)| ShoupConst::new(ring.modulus(q_len, i), r))
+            .collect();
+        let mut out = Ciphertext {
+            polys: ring.map_limbs_of(
+                a.polys.len(),
+                |_| (q_len, 0, Form::Ntt),
+                |k, i, m, o| limbs::mul_const(m, a.polys[k].limb(i), re[i], o),
+            ),
+            level: a.level,
+            scale: a.scale,
+            slots: a.slots,
+            fingerprint: a.fingerprint,
+        };
         if c.im != 0.0 {
             let im = self.constant_residues(a.level, c.im * const_scale);
             let mut unit = self.imaginary_unit(a.level);
@@ -381,16 +459,8 @@ impl Evaluator {
             .enumerate()
             .for_each(|(i, ((o0, o1), o2))| {
                 let m = ring.modulus(q_len, i);
-                let (x0, x1, y0, y1) = (a0.limb(i), a1.limb(i), b0.limb(i), b1.limb(i));
-                if tensor_limb_simd([x0, x1, y0, y1], m.value(), [o0, o1, o2]) {
-                    return;
-                }
-                for c in 0..n {
-                    o0[c] = m.mul(x0[c], y0[c]);
-                    o1[c] = m
-                        .reduce_u128(x0[c] as u128 * y1[c] as u128 + x1[c] as u128 * y0[c] as u128);
-                    o2[c] = m.mul(x1[c], y1[c]);
-                }
+                let x = [a0.limb(i), a1.limb(i), b0.limb(i), b1.limb(i)];
+                limbs::tensor(m, x, [o0, o1, o2]);
             });
         Ok(Ciphertext {
             polys: vec![d0, d1, d2],
@@ -504,18 +574,28 @@ impl Evaluator {
             });
         }
         let level = a.level;
-        for p in a.polys.iter_mut() {
-            rescale_poly(&self.params, p);
-        }
+        a.polys = rescale_polys(&self.params, &a.polys);
         a.level = level - 1;
         a.scale /= self.params.q()[level] as f64;
         Ok(())
     }
 
     pub fn rescale(&self, a: &Ciphertext) -> Result<Ciphertext, RuntimeError> {
-        let mut r = a.clone();
-        self.rescale_assign(&mut r)?;
-        Ok(r)
+        self.check_ct("rescale", a)?;
+        if a.level == 0 {
+            return Err(RuntimeError::LevelTooLow {
+                op: "rescale",
+                level: 0,
+                needed: 1,
+            });
+        }
+        Ok(Ciphertext {
+            polys: rescale_polys(&self.params, &a.polys),
+            level: a.level - 1,
+            scale: a.scale / self.params.q()[a.level] as f64,
+            slots: a.slots,
+            fingerprint: a.fingerprint,
+        })
     }
 
     /// Drops primes down to `level` without changing the scale.
@@ -534,9 +614,22 @@ impl Evaluator {
     }
 
     pub fn drop_level(&self, a: &Ciphertext, level: usize) -> Result<Ciphertext, RuntimeError> {
-        let mut r = a.clone();
-        self.drop_level_assign(&mut r, level)?;
-        Ok(r)
+        self.check_ct("drop_level", a)?;
+        if level > a.level {
+            return Err(RuntimeError::LevelTooHigh {
+                op: "drop_level",
+                level,
+                current: a.level,
+            });
+        }
+        // Only the kept limbs are copied (in parallel, into pooled buffers).
+        Ok(Ciphertext {
+            polys: a.polys.iter().map(|p| p.q_prefix(level + 1)).collect(),
+            level,
+            scale: a.scale,
+            slots: a.slots,
+            fingerprint: a.fingerprint,
+        })
     }
 
     /// Declares a new scale without touching the data (the caller asserts the values are rescaled by
@@ -695,63 +788,48 @@ impl Evaluator {
     }
 }
 
-/// One limb of the tensor product on the AVX-512 IFMA path; false (nothing written) where the CPU or the
-/// sizes do not allow it.
-#[cfg(target_arch = "x86_64")]
-#[expect(
-    unsafe_code,
-    reason = "calls the IFMA kernel after checking the CPU and the bounds"
-)]
-fn tensor_limb_simd(x: [&[u64]; 4], p: u64, o: [&mut [u64]; 3]) -> bool {
-    use crate::ring::ifma;
-    let n = o[0].len();
-    if !n.is_multiple_of(8) || !ifma::inner_product_fits(2, p) || !ifma::available() {
-        return false;
-    }
-    let [o0, o1, o2] = o;
-    // SAFETY: the CPU has IFMA (checked above); the kernel asserts the lengths and the bound.
-    unsafe {
-        ifma::tensor_limb(
-            x[0],
-            x[1],
-            x[2],
-            x[3],
-            &ifma::FoldConsts::new(p),
-            o0,
-            o1,
-            o2,
-        )
-    };
-    true
-}
-
-#[cfg(not(target_arch = "x86_64"))]
-fn tensor_limb_simd(_: [&[u64]; 4], _: u64, _: [&mut [u64]; 3]) -> bool {
-    false
-}
-
 /// Divides an NTT-form polynomial over q_0..q_l by q_l with rounding, leaving q_0..q_{l-1}.
 pub(crate) fn rescale_poly(params: &Parameters, p: &mut RnsPoly) {
+    let mut out = rescale_polys(params, std::slice::from_ref(p));
+    if let Some(r) = out.pop() {
+        *p = r;
+    }
+}
+
+/// `rescale_poly` of several polynomials over the same q_0..q_l, into fresh (pooled) ones: the INTTs of
+/// their last limbs run side by side, then every output limb of every polynomial is one task of a
+/// single parallel loop (centred reduction, NTT and the division written straight into the output).
+pub(crate) fn rescale_polys(params: &Parameters, polys: &[RnsPoly]) -> Vec<RnsPoly> {
     let ring = params.ring();
     let n = params.n();
-    let level = p.q_len() - 1;
-    let mut last = p.limb(level).to_vec();
+    let Some(level) = polys.first().map(|p| p.q_len() - 1) else {
+        return Vec::new();
+    };
     let last_plan = ring.plan(level + 1, level);
-    last_plan.inverse(&mut last);
     let ql = *last_plan.modulus();
+    let lasts: Vec<Vec<u64>> = polys
+        .par_iter()
+        .map(|p| {
+            let mut last = crate::ring::scratch::take(n);
+            last.copy_from_slice(p.limb(level));
+            last_plan.inverse(&mut last);
+            last
+        })
+        .collect();
     let inv = params.rescale_inv(level);
-    p.truncate_q(level);
-    p.data_mut()
-        .par_chunks_mut(n)
-        .enumerate()
-        .for_each(|(i, limb)| {
-            let plan = ring.plan(level, i);
-            let m = plan.modulus();
+    let out = ring.map_limbs_of(
+        polys.len(),
+        |_| (level, 0, Form::Ntt),
+        |k, i, m, limb| {
             // x - [x]_{q_l} (centred) is divisible by q_l and (x - [x]_{q_l}) / q_l = round(x / q_l).
-            let mut t: Vec<u64> = last.iter().map(|&v| m.reduce_i64(ql.center(v))).collect();
-            plan.forward(&mut t);
-            // limb = (limb - t) / q_l: the kernel works in place over its second operand.
-            limbs::sub_mul_const(m, limb, &mut t, inv[i]);
-            limb.copy_from_slice(&t);
-        });
+            limbs::reduce_centred(m, &ql, &lasts[k], limb);
+            ring.plan(level, i).forward(limb);
+            // limb = (x - limb) / q_l: the kernel works in place over its second operand.
+            limbs::sub_mul_const(m, polys[k].limb(i), limb, inv[i]);
+        },
+    );
+    for last in lasts {
+        crate::ring::scratch::give(last);
+    }
+    out
 }

@@ -288,8 +288,8 @@ fn inner_product(
     (out0, out1)
 }
 
-/// One limb of the key inner product on the AVX-512 IFMA path; false (nothing written) where the CPU or
-/// the sizes do not allow it.
+/// One limb of the key inner product on the AVX-512 IFMA path (primes below 2^51) or the 64-bit AVX-512
+/// one (below 2^60); false (nothing written) where the CPU or the sizes do not allow either.
 #[cfg(target_arch = "x86_64")]
 #[expect(
     clippy::too_many_arguments,
@@ -311,15 +311,37 @@ fn ip_limb_simd(
     o0: &mut [u64],
     o1: &mut [u64],
 ) -> bool {
-    use crate::ring::ifma;
+    use crate::ring::{avx512, ifma};
     let digits = dec.digits.len();
     let terms = digits + lift.is_some() as usize;
-    if !n.is_multiple_of(8) || !ifma::inner_product_fits(terms, p) || !ifma::available() {
+    if !n.is_multiple_of(8) {
         return false;
     }
     let xs: Vec<&[u64]> = dec.digits.iter().map(|x| x.limb(i)).collect();
     let bs: Vec<&[u64]> = key.b[..digits].iter().map(|b| b.limb(ki)).collect();
     let as_: Vec<&[u64]> = key.a[..digits].iter().map(|a| a.limb(ki)).collect();
+    if !ifma::inner_product_fits(terms, p) || !ifma::available() {
+        // The 60-bit limbs (the bootstrap's EvalMod, CoeffsToSlots and special primes): 30-bit split
+        // products on AVX-512 F + DQ.
+        if terms > avx512::SPLIT_TERMS || !avx512::split_fits(p) || !avx512::available() {
+            return false;
+        }
+        // SAFETY: the CPU has AVX-512 F + DQ and the bounds hold (checked above); the kernel asserts
+        // the lengths.
+        unsafe {
+            avx512::inner_product_split_limb(
+                &xs,
+                &bs,
+                &as_,
+                perm,
+                lift,
+                &avx512::SplitFold::new(p),
+                o0,
+                o1,
+            )
+        };
+        return true;
+    }
     let consts = ifma::FoldConsts::new(p);
     // SAFETY: the CPU has IFMA (checked above); the kernels assert the lengths and the bound.
     match lift {
@@ -473,18 +495,38 @@ mod tests {
         }
     }
 
-    /// The IFMA and the scalar key inner products agree exactly, with and without the automorphism, at
-    /// the top level and at a lower one (fewer digits, truncated key limbs).
+    /// The vector and the scalar key inner products agree exactly, with and without the automorphism, at
+    /// the top level and at a lower one (fewer digits, truncated key limbs): on 40-50-bit primes (IFMA)
+    /// and on the bootstrap chain's 60-bit ones (the 64-bit AVX-512 kernel).
     #[test]
     fn simd_and_scalar_inner_products_agree() {
-        let params =
-            Parameters::preset("TEST_INSECURE_N11_L6", AllowInsecure::YesForTestsOnly).unwrap();
+        let boot = crate::bootstrap::BootstrapPreset::named(
+            crate::bootstrap::params::TEST_INSECURE_BOOT_N11,
+        )
+        .unwrap();
+        let sets = [
+            (
+                Parameters::preset("TEST_INSECURE_N11_L6", AllowInsecure::YesForTestsOnly).unwrap(),
+                5,
+            ),
+            (
+                Parameters::new(&boot.literal, AllowInsecure::YesForTestsOnly).unwrap(),
+                boot.literal.log_q.len() - 1,
+            ),
+        ];
+        for (params, top) in sets {
+            inner_products_agree(&params, top);
+        }
+    }
+
+    fn inner_products_agree(params: &Parameters, top: usize) {
+        let params = params.clone();
         let mut kg = KeyGenerator::new(&params).unwrap();
         let g = galois_element_for_rotation(3, params.n());
-        let key = kg.galois_key_up_to(g, 5);
+        let key = kg.galois_key_up_to(g, top);
         let perm = ntt_permutation(params.eval_exponents(), g);
         let mut rng = crate::ckks::sampling::os_seeded_rng().unwrap();
-        for level in [5, 2] {
+        for level in [top, 2] {
             let c = uniform_poly(params.ring(), &mut rng, level + 1, 0);
             let dec = decompose(&params, &c);
             for p in [None, Some(perm.as_slice())] {

@@ -31,6 +31,19 @@ pub struct BasisConverter {
     /// The 52-bit Shoup tables of the AVX-512 IFMA path, when this CPU has it and every prime is below
     /// 2^51 (see `ring/ifma.rs`); `None` selects the scalar path.
     simd: Option<SimdTables>,
+    /// The tables of the 64-bit AVX-512 path (`ring/avx512.rs`, 30-bit split products), used where the
+    /// IFMA path is not (some prime at or above 2^51, e.g. the bootstrap's 60-bit ones) and every prime is
+    /// below 2^60.
+    wide: Option<WideTables>,
+}
+
+/// Per target prime, the 30-bit halves of its row of `hat_mod_to` and its fold constants.
+#[derive(Clone, Debug)]
+struct WideTables {
+    rows_lo: Vec<Vec<u64>>,
+    rows_hi: Vec<Vec<u64>>,
+    #[cfg(target_arch = "x86_64")]
+    folds: Vec<crate::ring::avx512::SplitFold>,
 }
 
 /// Shoup companions (beta = 2^52) of the conversion constants, for `ring/ifma.rs`.
@@ -61,7 +74,43 @@ impl BasisConverter {
         }
         conv.inv_from = Some(from.iter().map(|m| 1.0 / m.value() as f64).collect());
         conv.simd = conv.simd_tables();
+        conv.wide = conv.wide_tables();
         conv
+    }
+
+    /// The 64-bit AVX-512 tables where the IFMA path does not serve and every prime is below 2^60.
+    fn wide_tables(&self) -> Option<WideTables> {
+        #[cfg(target_arch = "x86_64")]
+        {
+            use crate::ring::avx512;
+            let fits = self
+                .from
+                .iter()
+                .chain(&self.to)
+                .all(|m| avx512::split_fits(m.value()));
+            if self.simd.is_some() || !fits || !avx512::available() {
+                return None;
+            }
+            let half = |f: fn(u64) -> u64| -> Vec<Vec<u64>> {
+                self.hat_mod_to
+                    .iter()
+                    .map(|row| row.iter().map(|&w| f(w)).collect())
+                    .collect()
+            };
+            Some(WideTables {
+                rows_lo: half(|w| w & ((1 << 30) - 1)),
+                rows_hi: half(|w| w >> 30),
+                folds: self
+                    .to
+                    .iter()
+                    .map(|p| avx512::SplitFold::new(p.value()))
+                    .collect(),
+            })
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            None
+        }
     }
 
     /// The IFMA tables if the CPU and the primes allow the IFMA path.
@@ -123,15 +172,16 @@ impl BasisConverter {
         }
     }
 
-    /// Whether `convert` takes the AVX-512 IFMA path.
+    /// Whether `convert` takes a vector path (AVX-512 IFMA, or the 64-bit AVX-512 one).
     pub fn uses_simd(&self) -> bool {
-        self.simd.is_some()
+        self.simd.is_some() || self.wide.is_some()
     }
 
     /// The same converter restricted to the scalar path (for tests and paired benchmarks).
     pub fn scalar_only(&self) -> Self {
         Self {
             simd: None,
+            wide: None,
             ..self.clone()
         }
     }
@@ -176,8 +226,10 @@ impl BasisConverter {
             terms_per_reduction,
             inv_from: None,
             simd: None,
+            wide: None,
         };
         conv.simd = conv.simd_tables();
+        conv.wide = conv.wide_tables();
         conv
     }
 
@@ -211,6 +263,16 @@ impl BasisConverter {
             per_block.into_par_iter().enumerate().for_each_init(
                 || vec![0u64; block * k],
                 |y, (b, mut outs)| self.convert_block_simd(simd, n, input, b * block, y, &mut outs),
+            );
+            return;
+        }
+        #[cfg(target_arch = "x86_64")]
+        if let Some(wide) = self.wide.as_ref().filter(|_| block.is_multiple_of(8)) {
+            per_block.into_par_iter().enumerate().for_each_init(
+                || (vec![0u64; block * k], vec![0u64; 2 * block * k]),
+                |(y, split), (b, mut outs)| {
+                    self.convert_block_wide(wide, n, input, b * block, y, split, &mut outs)
+                },
             );
             return;
         }
@@ -321,6 +383,64 @@ impl BasisConverter {
         );
     }
 
+    /// One block of `convert` on the 64-bit AVX-512 path: y limb-major (the same residues and the same f64
+    /// quotient as the scalar path), split into 30-bit halves once, then one split dot product per output
+    /// limb.
+    #[cfg(target_arch = "x86_64")]
+    #[expect(
+        unsafe_code,
+        reason = "calls the AVX-512 kernels; `wide` exists only if the CPU has AVX-512 F + DQ"
+    )]
+    #[expect(
+        clippy::too_many_arguments,
+        reason = "one block's input, scratch and outputs"
+    )]
+    fn convert_block_wide(
+        &self,
+        wide: &WideTables,
+        n: usize,
+        input: &[u64],
+        start: usize,
+        y: &mut [u64],
+        split: &mut [u64],
+        outs: &mut [&mut [u64]],
+    ) {
+        use crate::ring::avx512;
+        let block = outs.first().map_or(0, |o| o.len());
+        let from_len = self.from.len();
+        for (i, (qi, w)) in self.from.iter().zip(&self.hat_inv).enumerate() {
+            let xi = &input[i * n + start..i * n + start + block];
+            // SAFETY: `wide` is built only when `avx512::available()`; lengths match, block % 8 == 0.
+            unsafe {
+                avx512::mul_shoup_raw(
+                    xi.as_ptr(),
+                    y[i * block..(i + 1) * block].as_mut_ptr(),
+                    block,
+                    w.w,
+                    w.shoup,
+                    qi.value(),
+                )
+            };
+        }
+        if let Some(inv) = &self.inv_from {
+            let (ys, u) = y.split_at_mut(from_len * block);
+            // SAFETY: as above.
+            unsafe { avx512::round_quotient_exact(ys, inv, &mut u[..block]) };
+        }
+        // SAFETY: as above; every y is below its prime (< 2^60) or is the quotient u <= k.
+        unsafe { avx512::split_rows(y, block, split) };
+        for (((lo, hi), fold), out) in wide
+            .rows_lo
+            .iter()
+            .zip(&wide.rows_hi)
+            .zip(&wide.folds)
+            .zip(outs.iter_mut())
+        {
+            // SAFETY: as above; the rows' constants are below their target prime (< 2^60).
+            unsafe { avx512::dot_block_split(split, lo, hi, fold, out) };
+        }
+    }
+
     /// One block of `convert` on the IFMA path: y limb-major (k rows of `block` words), then one dot
     /// product per output limb.
     #[cfg(target_arch = "x86_64")]
@@ -389,21 +509,31 @@ mod tests {
         /// The IFMA path and the scalar path give the same residues, for plain and centred conversions,
         /// block lengths with and without a tail (16, 48, 256 coefficients) and 1..=18 source primes.
         /// (The centred rounding could differ only within ~2^-40 of a half, never hit by random inputs.)
-        /// Up to 15 terms of 50-bit primes take the folded dot product, more take the lazy Shoup one.
+        /// Up to 15 terms of 50-bit primes take the folded dot product, more take the lazy Shoup one; with
+        /// 60-bit primes, more than 8 terms are summed in several split groups.
         #[test]
         fn simd_and_scalar_conversions_agree(
             seed in any::<u64>(),
             from_len in 1usize..=18,
             to_len in 1usize..=6,
             n in prop::sample::select(vec![16usize, 48, 256]),
-            bits in prop::sample::select(vec![40u32, 50]),
+            from_bits in prop::sample::select(vec![40u32, 50, 60]),
+            to_bits in prop::sample::select(vec![40u32, 50, 60]),
         ) {
-            let primes: Vec<Modulus> = ntt_primes(bits, 256, from_len + to_len, &[])
+            // Source and target primes of their own sizes: 40/50-bit ones take the IFMA path, any 60-bit
+            // one the 64-bit AVX-512 path (the bootstrap's chain mixes them).
+            let qs: Vec<Modulus> = ntt_primes(from_bits, 256, from_len, &[])
                 .unwrap()
                 .into_iter()
                 .map(Modulus::new)
                 .collect();
-            let (qs, ps) = primes.split_at(from_len);
+            let used: Vec<u64> = qs.iter().map(|m| m.value()).collect();
+            let ps: Vec<Modulus> = ntt_primes(to_bits, 256, to_len, &used)
+                .unwrap()
+                .into_iter()
+                .map(Modulus::new)
+                .collect();
+            let (qs, ps) = (&qs[..], &ps[..]);
             let mut s = seed | 1;
             let input: Vec<u64> = (0..from_len * n)
                 .map(|idx| {

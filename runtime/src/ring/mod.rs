@@ -4,6 +4,8 @@
 #[cfg(feature = "fast-alloc")]
 mod allocator;
 pub mod automorphism;
+#[cfg(target_arch = "x86_64")]
+pub mod avx512;
 pub mod basis;
 pub mod harvey;
 #[cfg(target_arch = "x86_64")]

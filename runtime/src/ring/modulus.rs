@@ -39,6 +39,13 @@ impl Modulus {
         self.q
     }
 
+    /// (bits of q, floor(2^(2 bits) / q)): the constants of `mul`'s Barrett reduction, for the vector
+    /// kernels that reproduce it (`ring/avx512.rs`).
+    #[inline(always)]
+    pub fn barrett_consts(&self) -> (u32, u64) {
+        (self.bits, self.mu)
+    }
+
     /// x mod q for any 128-bit x (SEAL's barrett_reduce_128).
     #[inline(always)]
     pub fn reduce_u128(&self, x: u128) -> u64 {
@@ -88,6 +95,12 @@ impl Modulus {
             r -= self.q;
         }
         r
+    }
+
+    /// floor(2^128 / q) >> 64: the constant of `reduce`'s one-word Barrett reduction.
+    #[inline(always)]
+    pub fn reduce_const(&self) -> u64 {
+        self.barrett_hi
     }
 
     /// x mod q for a 64-bit x.

@@ -4,7 +4,8 @@
 use rayon::prelude::*;
 
 use crate::error::RuntimeError;
-use crate::ring::modulus::Modulus;
+use crate::ring::limbs::{self, Pointwise};
+use crate::ring::modulus::{Modulus, ShoupConst};
 use crate::ring::ntt::NttPlan;
 use crate::ring::scratch;
 
@@ -37,7 +38,9 @@ impl Clone for RnsPoly {
     fn clone(&self) -> Self {
         let data = if self.data.len() >= POOLED_WORDS {
             let mut data = scratch::take(self.data.len());
-            data.copy_from_slice(&self.data);
+            // Limb by limb on the threads: a serial copy of a 28-limb polynomial at 2^16 (14 MB) was a
+            // serial millisecond inside every allocating evaluator op.
+            copy_limbs(&mut data, &self.data, self.n);
             data
         } else {
             self.data.clone()
@@ -165,14 +168,46 @@ impl RnsPoly {
 
     /// A copy of the first `q_len` q limbs only.
     pub fn q_prefix(&self, q_len: usize) -> Self {
+        let words = q_len * self.n;
+        let data = if words >= POOLED_WORDS {
+            let mut data = scratch::take(words);
+            copy_limbs(&mut data, &self.data[..words], self.n);
+            data
+        } else {
+            self.data[..words].to_vec()
+        };
         Self {
             n: self.n,
             q_len,
             p_len: 0,
             form: self.form,
-            data: self.data[..q_len * self.n].to_vec(),
+            data,
         }
     }
+
+    /// A polynomial over a pooled buffer whose contents are unspecified: for outputs that the caller
+    /// writes in full.
+    pub fn pooled_uninit(n: usize, q_len: usize, p_len: usize, form: Form) -> Self {
+        let words = n * (q_len + p_len);
+        Self {
+            n,
+            q_len,
+            p_len,
+            form,
+            data: if words >= POOLED_WORDS {
+                scratch::take(words)
+            } else {
+                vec![0; words]
+            },
+        }
+    }
+}
+
+/// dst = src, limb by limb in parallel (`n` words per limb).
+fn copy_limbs(dst: &mut [u64], src: &[u64], n: usize) {
+    dst.par_chunks_mut(n)
+        .zip(src.par_chunks(n))
+        .for_each(|(d, s)| d.copy_from_slice(s));
 }
 
 /// The moduli and NTT plans of a ring: the q chain and the special primes.
@@ -261,6 +296,49 @@ impl RingContext {
             .for_each(|(i, (x, y))| f(self.modulus(q_len, i), x, y));
     }
 
+    /// Applies `f(poly, limb_index, modulus, limb)` to every limb of every polynomial of `polys`, in one
+    /// parallel loop over all of them (a ciphertext's two polynomials give the threads twice the limbs
+    /// to share: at low levels a loop per polynomial left one thread idle at each polynomial's end).
+    pub fn for_each_limb_of(
+        &self,
+        polys: &mut [RnsPoly],
+        f: impl Fn(usize, usize, &Modulus, &mut [u64]) + Sync + Send,
+    ) {
+        let n = self.n;
+        let tasks: Vec<(usize, usize, usize, &mut [u64])> = polys
+            .iter_mut()
+            .enumerate()
+            .flat_map(|(k, p)| {
+                let q_len = p.q_len;
+                p.data
+                    .chunks_mut(n)
+                    .enumerate()
+                    .map(move |(i, limb)| (k, i, q_len, limb))
+            })
+            .collect();
+        tasks
+            .into_par_iter()
+            .for_each(|(k, i, q_len, limb)| f(k, i, self.modulus(q_len, i), limb));
+    }
+
+    /// New polynomials out_k with `shape(k)` = (q_len, p_len, form), every limb written by
+    /// `f(k, limb_index, modulus, out_limb)` in one parallel loop over all of them.
+    pub fn map_limbs_of(
+        &self,
+        count: usize,
+        shape: impl Fn(usize) -> (usize, usize, Form),
+        f: impl Fn(usize, usize, &Modulus, &mut [u64]) + Sync + Send,
+    ) -> Vec<RnsPoly> {
+        let mut out: Vec<RnsPoly> = (0..count)
+            .map(|k| {
+                let (q_len, p_len, form) = shape(k);
+                RnsPoly::pooled_uninit(self.n, q_len, p_len, form)
+            })
+            .collect();
+        self.for_each_limb_of(&mut out, f);
+        out
+    }
+
     pub fn to_ntt(&self, a: &mut RnsPoly) {
         if a.form == Form::Coeff {
             self.for_each_limb(a, |_, plan, limb| plan.forward(limb));
@@ -277,28 +355,25 @@ impl RingContext {
 
     pub fn add_assign(&self, a: &mut RnsPoly, b: &RnsPoly) {
         self.zip_limbs(a, b, |m, x, y| {
-            x.iter_mut().zip(y).for_each(|(x, &y)| *x = m.add(*x, y))
+            limbs::pointwise_assign(m, Pointwise::Add, x, y)
         });
     }
 
     pub fn sub_assign(&self, a: &mut RnsPoly, b: &RnsPoly) {
         self.zip_limbs(a, b, |m, x, y| {
-            x.iter_mut().zip(y).for_each(|(x, &y)| *x = m.sub(*x, y))
+            limbs::pointwise_assign(m, Pointwise::Sub, x, y)
         });
     }
 
     pub fn neg_assign(&self, a: &mut RnsPoly) {
-        self.for_each_limb(a, |_, plan, limb| {
-            let m = plan.modulus();
-            limb.iter_mut().for_each(|x| *x = m.neg(*x));
-        });
+        self.for_each_limb(a, |_, plan, limb| limbs::neg_assign(plan.modulus(), limb));
     }
 
     /// Pointwise product (both in NTT form).
     pub fn mul_assign(&self, a: &mut RnsPoly, b: &RnsPoly) {
         debug_assert!(a.form == Form::Ntt && b.form == Form::Ntt);
         self.zip_limbs(a, b, |m, x, y| {
-            x.iter_mut().zip(y).for_each(|(x, &y)| *x = m.mul(*x, y))
+            limbs::pointwise_assign(m, Pointwise::Mul, x, y)
         });
     }
 
@@ -321,8 +396,7 @@ impl RingContext {
     pub fn mul_rns_scalar_assign(&self, a: &mut RnsPoly, c: &[u64]) {
         self.for_each_limb(a, |i, plan, limb| {
             let m = plan.modulus();
-            let w = m.shoup(c[i]);
-            limb.iter_mut().for_each(|x| *x = m.mul_shoup(*x, c[i], w));
+            limbs::mul_const_assign(m, limb, ShoupConst::new(m, c[i]));
         });
     }
 
