@@ -15,9 +15,11 @@
 //! scheme). Each baby combination's constants are encoded at the scale that lands the result exactly on the
 //! scale its consumer needs, so ciphertexts at different scales are never added.
 
+use std::borrow::Cow;
 use std::collections::BTreeMap;
 
 use num_complex::Complex64;
+use rayon::prelude::*;
 
 use crate::bootstrap::profile;
 use crate::ckks::{Ciphertext, Evaluator};
@@ -142,29 +144,31 @@ impl EvalModPoly {
                 level: x.level,
                 needed: self.depth(),
             })?;
-        let mut powers = Powers::new(eval, x.clone());
-        for &j in levels.keys() {
-            powers.get(j)?;
-        }
+        let powers = Powers::compute(eval, x, levels.keys().copied())?;
         let top = top as usize;
         let target = eval.params().q()[top] as f64;
-        let mut y = eval_recursive(eval, &mut powers, &self.coeffs, self.baby, top, target)?;
+        let mut y = eval_recursive(eval, &powers, &self.coeffs, self.baby, top, target)?;
+        drop(powers);
         for _ in 0..self.double_angles {
-            let mut sq =
-                profile::timed("product + relinearisation", y.level, 1, || eval.mul(&y, &y))?;
+            // 2 y^2 - 1, the rescale fused into the relinearisation's ModDown; the doubling and the
+            // constant after it (exact integer and constant operations at the rescaled scale).
+            let mut sq = product(eval, &y, &y)?;
             eval.mul_integer_assign(&mut sq, 2)?;
-            eval.rescale_assign(&mut sq)?;
             eval.add_const_assign(&mut sq, Complex64::new(-1.0, 0.0))?;
             y = sq;
         }
         if self.arcsine {
             // y + (y / 6) y^2 in two levels: y/6 and y^2 side by side, their product, y added at the
             // product's scale before the rescale.
-            let mut sixth = eval.mul_const_real(&y, 1.0 / 6.0)?;
-            eval.rescale_assign(&mut sixth)?;
-            let mut sq =
-                profile::timed("product + relinearisation", y.level, 1, || eval.mul(&y, &y))?;
-            eval.rescale_assign(&mut sq)?;
+            let (sixth, sq) = rayon::join(
+                || -> Result<Ciphertext, RuntimeError> {
+                    let mut sixth = eval.mul_const_real(&y, 1.0 / 6.0)?;
+                    eval.rescale_assign(&mut sixth)?;
+                    Ok(sixth)
+                },
+                || product(eval, &y, &y),
+            );
+            let (sixth, sq) = (sixth?, sq?);
             let mut cube = profile::timed("product + relinearisation", sixth.level, 1, || {
                 eval.mul(&sixth, &sq)
             })?;
@@ -249,56 +253,135 @@ fn max_target_level(coeffs: &[f64], baby: usize, levels: &BTreeMap<usize, i64>) 
     }
 }
 
-/// The Chebyshev powers of one ciphertext, computed on demand.
-struct Powers<'a> {
-    eval: &'a Evaluator,
+/// a * b relinearised and rescaled in one step (the rescale fused into the relinearisation's ModDown:
+/// one ModDown instead of a ModDown and a rescale of each polynomial).
+fn product(eval: &Evaluator, a: &Ciphertext, b: &Ciphertext) -> Result<Ciphertext, RuntimeError> {
+    profile::timed(
+        "product + relinearisation + rescale (fused)",
+        a.level,
+        1,
+        || eval.mul_relin_rescale(a, b),
+    )
+}
+
+/// `ct` at `level` (borrowed when it is there already: a drop is a copy).
+fn at_level<'c>(
+    eval: &Evaluator,
+    ct: &'c Ciphertext,
+    level: usize,
+) -> Result<Cow<'c, Ciphertext>, RuntimeError> {
+    if ct.level == level {
+        Ok(Cow::Borrowed(ct))
+    } else {
+        eval.drop_level(ct, level).map(Cow::Owned)
+    }
+}
+
+/// The Chebyshev powers T_j of one ciphertext that a polynomial evaluation needs.
+struct Powers {
     t: BTreeMap<usize, Ciphertext>,
 }
 
-impl<'a> Powers<'a> {
-    fn new(eval: &'a Evaluator, x: Ciphertext) -> Self {
+impl Powers {
+    /// T_1 = `x` and every power in `wanted` with the ones they are built from (T_j = 2 T_a T_b - T_{b-a},
+    /// a = j/2, b = j - a), in rounds: the powers whose factors are ready are computed side by side
+    /// (T_3 and T_4; T_5 to T_8). Each power is computed by the same operations whatever the order, so
+    /// the result does not depend on the thread count.
+    fn compute(
+        eval: &Evaluator,
+        x: &Ciphertext,
+        wanted: impl IntoIterator<Item = usize>,
+    ) -> Result<Self, RuntimeError> {
+        let mut needed = std::collections::BTreeSet::new();
+        let mut stack: Vec<usize> = wanted.into_iter().filter(|&j| j > 1).collect();
+        while let Some(j) = stack.pop() {
+            if j > 1 && needed.insert(j) {
+                let a = j / 2;
+                stack.extend([a, j - a, j - 2 * a]);
+            }
+        }
         let mut t = BTreeMap::new();
-        t.insert(1, x);
-        Self { eval, t }
+        t.insert(1, x.clone());
+        while !needed.is_empty() {
+            let ready: Vec<usize> = needed
+                .iter()
+                .copied()
+                .filter(|&j| {
+                    let a = j / 2;
+                    [a, j - a, j - 2 * a]
+                        .iter()
+                        .all(|k| *k == 0 || t.contains_key(k))
+                })
+                .collect();
+            if ready.is_empty() {
+                return Err(RuntimeError::Internal {
+                    what: "EvalMod Chebyshev powers with a missing factor",
+                });
+            }
+            let done = ready
+                .par_iter()
+                .map(|&j| Self::power(eval, &t, j).map(|c| (j, c)))
+                .collect::<Result<Vec<_>, RuntimeError>>()?;
+            for (j, c) in done {
+                needed.remove(&j);
+                t.insert(j, c);
+            }
+        }
+        Ok(Self { t })
     }
 
-    fn get(&mut self, j: usize) -> Result<Ciphertext, RuntimeError> {
-        if let Some(c) = self.t.get(&j) {
-            return Ok(c.clone());
-        }
+    /// T_j from the powers in `t`.
+    fn power(
+        eval: &Evaluator,
+        t: &BTreeMap<usize, Ciphertext>,
+        j: usize,
+    ) -> Result<Ciphertext, RuntimeError> {
+        let missing = RuntimeError::Internal {
+            what: "EvalMod Chebyshev power computed before its factors",
+        };
         let a = j / 2;
         let b = j - a;
-        let ta = self.get(a)?;
-        let tb = self.get(b)?;
-        let eval = self.eval;
+        let (ta, tb) = (
+            t.get(&a).ok_or(missing.clone())?,
+            t.get(&b).ok_or(missing.clone())?,
+        );
         let level = ta.level.min(tb.level);
-        let ta = eval.drop_level(&ta, level)?;
-        let tb = eval.drop_level(&tb, level)?;
+        let ta = at_level(eval, ta, level)?;
+        let tb = at_level(eval, tb, level)?;
+        if a == b {
+            // T_2a = 2 T_a^2 - 1 (the rescale fused into the product; doubling and constant after it).
+            let mut prod = product(eval, &ta, &tb)?;
+            eval.mul_integer_assign(&mut prod, 2)?;
+            eval.add_const_assign(&mut prod, Complex64::new(-1.0, 0.0))?;
+            return Ok(prod);
+        }
         let mut prod = profile::timed("product + relinearisation", ta.level, 1, || {
             eval.mul(&ta, &tb)
         })?;
         eval.mul_integer_assign(&mut prod, 2)?;
-        if a == b {
-            // T_2a = 2 T_a^2 - 1.
-            eval.add_const_assign(&mut prod, Complex64::new(-1.0, 0.0))?;
-        } else {
-            // T_{2a+1} = 2 T_a T_{a+1} - T_1, with T_1 brought to the product's scale before the rescale.
-            let t1 = self.get(b - a)?;
-            let t1 = eval.drop_level(&t1, level)?;
-            let t1 =
-                eval.mul_const_with_scale(&t1, Complex64::new(-1.0, 0.0), prod.scale / t1.scale)?;
-            eval.add_assign(&mut prod, &t1)?;
-        }
+        // T_{2a+1} = 2 T_a T_{a+1} - T_1, with T_1 brought to the product's scale before the rescale (so
+        // this product keeps its separate rescale).
+        let t1 = at_level(eval, t.get(&(b - a)).ok_or(missing)?, level)?;
+        let t1 =
+            eval.mul_const_with_scale(&t1, Complex64::new(-1.0, 0.0), prod.scale / t1.scale)?;
+        eval.add_assign(&mut prod, &t1)?;
         eval.rescale_assign(&mut prod)?;
-        self.t.insert(j, prod.clone());
         Ok(prod)
+    }
+
+    fn get(&self, j: usize) -> Result<&Ciphertext, RuntimeError> {
+        self.t.get(&j).ok_or(RuntimeError::Internal {
+            what: "EvalMod Chebyshev power not computed",
+        })
     }
 }
 
-/// Evaluates sum c_j T_j at `level` with scale exactly `scale`.
+/// Evaluates sum c_j T_j at `level` with scale exactly `scale`. The two halves of each split (q T_m and
+/// r) are evaluated side by side, as are the terms of a baby polynomial; their sums are exact (mod q),
+/// so the result does not depend on the thread count.
 fn eval_recursive(
     eval: &Evaluator,
-    powers: &mut Powers<'_>,
+    powers: &Powers,
     coeffs: &[f64],
     baby: usize,
     level: usize,
@@ -310,12 +393,16 @@ fn eval_recursive(
         None => {
             let l = level + 1;
             let pre_scale = scale * q(l);
+            let terms = (1..=degree.max(1))
+                .into_par_iter()
+                .map(|i| {
+                    let c = coeffs.get(i).copied().unwrap_or(0.0);
+                    let ti = at_level(eval, powers.get(i)?, l)?;
+                    eval.mul_const_with_scale(&ti, Complex64::new(c, 0.0), pre_scale / ti.scale)
+                })
+                .collect::<Result<Vec<_>, RuntimeError>>()?;
             let mut acc: Option<Ciphertext> = None;
-            for i in 1..=degree.max(1) {
-                let c = coeffs.get(i).copied().unwrap_or(0.0);
-                let ti = eval.drop_level(&powers.get(i)?, l)?;
-                let term =
-                    eval.mul_const_with_scale(&ti, Complex64::new(c, 0.0), pre_scale / ti.scale)?;
+            for term in terms {
                 match acc.as_mut() {
                     None => acc = Some(term),
                     Some(a) => {
@@ -335,17 +422,19 @@ fn eval_recursive(
         }
         Some(m) => {
             let (qc, rc) = split(coeffs, m);
-            let tm = powers.get(m)?;
             let l = level + 1;
-            let tm = eval.drop_level(&tm, l)?;
-            let qct = eval_recursive(eval, powers, &qc, baby, l, scale * q(l) / tm.scale)?;
-            let mut prod = profile::timed("product + relinearisation", qct.level, 1, || {
-                eval.mul(&qct, &tm)
-            })?;
-            eval.rescale_assign(&mut prod)?;
-            eval.set_scale(&mut prod, scale)?;
-            let rct = eval_recursive(eval, powers, &rc, baby, level, scale)?;
-            eval.add_assign(&mut prod, &rct)?;
+            let tm = at_level(eval, powers.get(m)?, l)?;
+            let (prod, rct) = rayon::join(
+                || -> Result<Ciphertext, RuntimeError> {
+                    let qct = eval_recursive(eval, powers, &qc, baby, l, scale * q(l) / tm.scale)?;
+                    let mut prod = product(eval, &qct, &tm)?;
+                    eval.set_scale(&mut prod, scale)?;
+                    Ok(prod)
+                },
+                || eval_recursive(eval, powers, &rc, baby, level, scale),
+            );
+            let mut prod = prod?;
+            eval.add_assign(&mut prod, &rct?)?;
             Ok(prod)
         }
     }

@@ -417,6 +417,22 @@ impl BsgsPlan {
         ct: &Ciphertext,
         target_scale: f64,
     ) -> Result<Ciphertext, RuntimeError> {
+        let mut out = self.apply_before_rescale(eval, encoder, ct, target_scale)?;
+        eval.rescale_assign(&mut out)?;
+        eval.set_scale(&mut out, target_scale)?;
+        Ok(out)
+    }
+
+    /// `apply` without its final rescale: the sum of the products at `ct.level`, whose scale becomes
+    /// `target_scale` once rescaled. For a caller that adds something at this scale first (where
+    /// key-switch noise, which is absolute, is far below the signal).
+    pub fn apply_before_rescale(
+        &self,
+        eval: &Evaluator,
+        encoder: &Encoder,
+        ct: &Ciphertext,
+        target_scale: f64,
+    ) -> Result<Ciphertext, RuntimeError> {
         if ct.slots != self.slots {
             return Err(RuntimeError::SlotMismatch {
                 op: "linear transform",
@@ -448,32 +464,42 @@ impl BsgsPlan {
             .map(|&i| i as usize)
             .zip(rotated.iter())
             .collect();
-        // Buffers of this transform's plaintexts, reused from group to group.
-        let spare: std::cell::RefCell<Vec<Vec<u64>>> = std::cell::RefCell::new(Vec::new());
-        // inner_j = sum_i rot_{-jg}(diag) ⊙ rot_i(x), one giant group at a time.
+        // Buffers of this transform's plaintexts, reused from group to group (a lock: groups are encoded
+        // side by side).
+        let spare: std::sync::Mutex<Vec<Vec<u64>>> = std::sync::Mutex::new(Vec::new());
+        let take_buffer = || {
+            spare
+                .lock()
+                .map(|mut v| v.pop().unwrap_or_default())
+                .unwrap_or_default()
+        };
+        // inner_j = sum_i rot_{-jg}(diag) ⊙ rot_i(x), one giant group at a time, its diagonals encoded
+        // side by side.
         let inner = |j: i64| -> Result<Option<Ciphertext>, RuntimeError> {
             let Some(group) = self.groups.get(&j) else {
                 return Ok(None);
             };
-            let mut terms = Vec::with_capacity(group.len());
-            for (i, diag) in group {
-                let buffer = spare.borrow_mut().pop().unwrap_or_default();
-                let pt = profile::timed("diagonal encoding", level, 1, || {
-                    self.encode_diagonal(encoder, diag, level, pt_scale, buffer)
-                })?;
-                let x = *baby_of.get(i).ok_or(RuntimeError::Internal {
-                    what: "BSGS baby rotation missing from the hoisted set",
-                })?;
-                terms.push((x, pt));
-            }
+            let terms = group
+                .par_iter()
+                .map(|(i, diag)| {
+                    let buffer = take_buffer();
+                    let pt = profile::timed("diagonal encoding", level, 1, || {
+                        self.encode_diagonal(encoder, diag, level, pt_scale, buffer)
+                    })?;
+                    let x = *baby_of.get(i).ok_or(RuntimeError::Internal {
+                        what: "BSGS baby rotation missing from the hoisted set",
+                    })?;
+                    Ok((x, pt))
+                })
+                .collect::<Result<Vec<_>, RuntimeError>>()?;
             let sum = profile::timed("plaintext multiply-add", level, terms.len(), || {
                 multiply_accumulate(eval, &terms)
             });
             // The plaintexts' buffers serve the next group's encodings (kept here, not in the key
             // switches' pool, which they would crowd out: that cost the key switches 30-60%).
-            spare
-                .borrow_mut()
-                .extend(terms.into_iter().map(|(_, pt)| pt.poly.into_data()));
+            if let Ok(mut v) = spare.lock() {
+                v.extend(terms.into_iter().map(|(_, pt)| pt.poly.into_data()));
+            }
             sum.map(Some)
         };
         let g = self.giant_step as i64;
@@ -482,6 +508,8 @@ impl BsgsPlan {
                 eval.rotate(c, k)
             })
         };
+        // Additions mod q are exact, so the order in which the parts below are summed does not change a
+        // bit of the result: the side-by-side evaluation equals the sequential one.
         let add_into = |acc: &mut Option<Ciphertext>, c: Option<Ciphertext>| match (acc.as_mut(), c)
         {
             (_, None) => Ok(()),
@@ -494,45 +522,68 @@ impl BsgsPlan {
         let mut total: Option<Ciphertext> = None;
         match self.scheme {
             GiantSteps::Direct => {
-                for &j in self.groups.keys() {
-                    let Some(sum) = inner(j)? else { continue };
-                    let k = self.left(j * g);
-                    let sum = if k == 0 { sum } else { rotate(&sum, k as i64)? };
-                    add_into(&mut total, Some(sum))?;
+                // Every giant group is independent: all of them side by side.
+                let parts = self
+                    .groups
+                    .keys()
+                    .copied()
+                    .collect::<Vec<i64>>()
+                    .into_par_iter()
+                    .map(|j| -> Result<Option<Ciphertext>, RuntimeError> {
+                        let Some(sum) = inner(j)? else {
+                            return Ok(None);
+                        };
+                        let k = self.left(j * g);
+                        Ok(Some(if k == 0 { sum } else { rotate(&sum, k as i64)? }))
+                    })
+                    .collect::<Result<Vec<_>, RuntimeError>>()?;
+                for part in parts {
+                    add_into(&mut total, part)?;
                 }
             }
             GiantSteps::Horner => {
                 let (lo, hi) = self.giant_range();
-                add_into(&mut total, inner(0)?)?;
                 // Positive indices hi..1 with rot_g, negative ones lo..-1 with rot_{-g} (as the left rotation
-                // slots - g, the key `rotations` lists), each from the
-                // outermost inwards: acc <- rot(acc) + inner_j, and one last rotation into the total.
-                let chains: [(Vec<i64>, i64); 2] = [
-                    ((1..=hi).rev().collect(), self.left(g) as i64),
-                    ((lo..=-1).collect(), self.left(-g) as i64),
-                ];
-                for (indices, step) in chains {
+                // slots - g, the key `rotations` lists), each from the outermost inwards:
+                // acc <- rot(acc) + inner_j, and one last rotation into the total. The two chains and
+                // inner_0 are independent and run side by side; within a chain the next group's
+                // encodings and products run beside the rotation of the accumulator.
+                let chain = |indices: Vec<i64>,
+                             step: i64|
+                 -> Result<Option<Ciphertext>, RuntimeError> {
                     let mut acc: Option<Ciphertext> = None;
                     for j in indices {
-                        if let Some(a) = acc.take() {
-                            acc = Some(rotate(&a, step)?);
+                        match acc.take() {
+                            Some(a) => {
+                                let (rotated, part) = rayon::join(|| rotate(&a, step), || inner(j));
+                                drop(a);
+                                acc = Some(rotated?);
+                                add_into(&mut acc, part?)?;
+                            }
+                            None => add_into(&mut acc, inner(j)?)?,
                         }
-                        add_into(&mut acc, inner(j)?)?;
                     }
-                    if let Some(a) = acc {
-                        add_into(&mut total, Some(rotate(&a, step)?))?;
-                    }
-                }
+                    acc.map(|a| rotate(&a, step)).transpose()
+                };
+                let (positive, (negative, zero)) = rayon::join(
+                    || chain((1..=hi).rev().collect(), self.left(g) as i64),
+                    || {
+                        rayon::join(
+                            || chain((lo..=-1).collect(), self.left(-g) as i64),
+                            || inner(0),
+                        )
+                    },
+                );
+                add_into(&mut total, zero?)?;
+                add_into(&mut total, positive?)?;
+                add_into(&mut total, negative?)?;
             }
         }
-        let mut out = match total {
-            Some(t) => t,
+        match total {
+            Some(t) => Ok(t),
             // The zero map: ct * 0 keeps the bookkeeping consistent.
-            None => eval.mul_const_with_scale(ct, Complex64::new(0.0, 0.0), pt_scale)?,
-        };
-        eval.rescale_assign(&mut out)?;
-        eval.set_scale(&mut out, target_scale)?;
-        Ok(out)
+            None => eval.mul_const_with_scale(ct, Complex64::new(0.0, 0.0), pt_scale),
+        }
     }
 }
 

@@ -130,6 +130,18 @@ impl BootstrapCircuit {
         self.params.max_level() - self.depth()
     }
 
+    /// The power of two that lifts a raised ciphertext's scale `label` to about the top prime (1 if it is
+    /// there already): see `Bootstrapper::bootstrap_timed`.
+    fn scale_boost(&self, label: f64) -> u64 {
+        let top = self.params.q()[self.params.max_level()] as f64;
+        let log = (top / label).log2().floor();
+        if log >= 1.0 {
+            1u64 << (log as u32).min(20)
+        } else {
+            1
+        }
+    }
+
     /// Ratio gap = N / (2n) of the sparse packing (1 when full).
     fn gap(&self) -> usize {
         self.params.n() / 2 / self.layout.slots
@@ -272,6 +284,16 @@ impl Bootstrapper {
         let gap = self.circuit.gap();
         let label = params.q()[0] as f64 * self.circuit.boot.k_range * gap as f64;
         self.eval.set_scale(&mut x, label)?;
+        // Key-switch noise is absolute (~2^7.7 per coefficient at 2^16) and every error in u reaches m
+        // multiplied by q_0 K / Delta = 2^14: at the label q_0 K = 2^54 the first transform's baby
+        // rotations alone added 2^-23 to m, as much as the input's encryption noise. Multiplying by an
+        // exact integer (no level; t stays far below Q_L) lifts the scale to about the top prime, where
+        // that noise is 2^-29, and the first diagonals' scale drops from 2^66 to 2^60 (no i128 path).
+        let boost = self.circuit.scale_boost(label);
+        if boost > 1 {
+            self.eval.mul_integer_assign(&mut x, boost as i64)?;
+            self.eval.set_scale(&mut x, label * boost as f64)?;
+        }
         for k in self.circuit.trace_rotations() {
             let r = profile::timed("trace rotation (key switch)", x.level, 1, || {
                 self.eval.rotate(&x, k)
@@ -335,15 +357,23 @@ impl Bootstrapper {
             } else {
                 (log_share + z.scale.log2() - (params.q()[z.level] as f64).log2()).exp2()
             };
-            z = plan.apply(&self.eval, &self.encoder, &z, target)?;
+            if remaining == 1 && layout.is_full() && self.circuit.boot.real_slots {
+                // y + conj y before the last rescale, at the products' scale (~2^79), where the
+                // conjugation's key-switch noise vanishes, and with one rescale rounding for the sum
+                // (after the rescale both cost 2^-24 each at the output scale 2^40).
+                let mut sum = plan.apply_before_rescale(&self.eval, &self.encoder, &z, target)?;
+                let conj = profile::timed("conjugation (key switch)", sum.level, 1, || {
+                    self.eval.conjugate(&sum)
+                })?;
+                self.eval.add_assign(&mut sum, &conj)?;
+                self.eval.rescale_assign(&mut sum)?;
+                self.eval.set_scale(&mut sum, target)?;
+                z = sum;
+            } else {
+                z = plan.apply(&self.eval, &self.encoder, &z, target)?;
+            }
         }
         self.eval.set_scale(&mut z, reference)?;
-        if layout.is_full() && self.circuit.boot.real_slots {
-            let conj = profile::timed("conjugation (key switch)", z.level, 1, || {
-                self.eval.conjugate(&z)
-            })?;
-            self.eval.add_assign(&mut z, &conj)?;
-        }
         z.slots = layout.slots;
         lap("slots_to_coeffs", "", &mut phases);
         Ok((z, phases))

@@ -248,3 +248,57 @@ fn simd_and_scalar_multiply_accumulate_agree() {
         assert_eq!(simd.polys, scalar.polys, "{count} terms");
     }
 }
+
+/// The circuit runs independent operations side by side (the two Horner chains and the encodings of a
+/// transform, the Chebyshev powers of equal depth and the halves of each split in EvalMod); every part is
+/// computed by the same operations whatever the schedule and the parts are summed mod q, which is exact.
+/// So a bootstrap on 2 or 3 threads must equal the one on a single thread (sequential execution) bit for
+/// bit, for full and sparse packing.
+#[test]
+fn bootstrap_is_bit_identical_on_one_two_and_three_threads() {
+    for name in [
+        TEST_INSECURE_BOOT_N11,
+        crate::bootstrap::params::TEST_INSECURE_BOOT_N11_SPARSE,
+    ] {
+        let preset = BootstrapPreset::named(name).unwrap();
+        let params = Parameters::new(&preset.literal, AllowInsecure::YesForTestsOnly).unwrap();
+        let circuit = BootstrapCircuit::new(&params, &preset.boot).unwrap();
+        let mut keygen = KeyGenerator::new(&params).unwrap();
+        let pk = keygen.public_key();
+        let keys = generate_keys(&circuit, &mut keygen, &[], false).unwrap();
+        let boot = Bootstrapper::new(circuit, keys).unwrap();
+        let encoder = Encoder::new(&params);
+        let mut enc = Encryptor::new(&params, pk).unwrap();
+        let dec = Decryptor::new(keygen.into_secret_key()).unwrap();
+        let slots = 1usize << preset.boot.log_slots;
+        let x = sweep(slots, 0.0);
+        let pt = encoder
+            .encode_complex(&x, slots, 0, params.default_scale())
+            .unwrap();
+        let ct = enc.encrypt(&pt).unwrap();
+        let on = |threads: usize| {
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap()
+                .install(|| boot.bootstrap(&ct).unwrap())
+        };
+        let serial = on(1);
+        for threads in [2, 3] {
+            let parallel = on(threads);
+            assert_eq!(parallel.level, serial.level, "{name}, {threads} threads");
+            assert_eq!(parallel.scale, serial.scale, "{name}, {threads} threads");
+            assert!(
+                parallel.polys == serial.polys,
+                "{name}: {threads} threads differ from one"
+            );
+        }
+        // And the result is still a bootstrap (the bar of bootstrap_refresh.rs).
+        let got = encoder
+            .decode_complex(&dec.decrypt(&serial).unwrap())
+            .unwrap();
+        let bits = precision_bits(&got, &x);
+        eprintln!("{name}: {bits:.2} bits, identical on 1, 2 and 3 threads");
+        assert!(bits >= 20.0, "{name}: {bits:.2} bits");
+    }
+}
