@@ -521,7 +521,45 @@ impl Evaluator {
         a: &Ciphertext,
         b: &Ciphertext,
     ) -> Result<Ciphertext, RuntimeError> {
+        self.mul_relin_rescale_with(a, b, None)
+    }
+
+    /// (a * b + addend), relinearised and rescaled: `addend` (degree 1, at a's level and at the product's
+    /// scale a.scale * b.scale) joins the tensor product before the fused ModDown + rescale, so that a
+    /// product plus a term (Chebyshev's 2 T_a T_b - T_c) pays one ModDown instead of a ModDown and a
+    /// rescale of its own.
+    pub fn mul_relin_rescale_add(
+        &self,
+        a: &Ciphertext,
+        b: &Ciphertext,
+        addend: &Ciphertext,
+    ) -> Result<Ciphertext, RuntimeError> {
+        self.check_ct("mul_relin_rescale_add", addend)?;
+        self.check_degree("mul_relin_rescale_add", addend)?;
+        self.check_pair(
+            "mul_relin_rescale_add",
+            addend,
+            a.level,
+            a.scale * b.scale,
+            a.slots,
+        )?;
+        self.mul_relin_rescale_with(a, b, Some(addend))
+    }
+
+    fn mul_relin_rescale_with(
+        &self,
+        a: &Ciphertext,
+        b: &Ciphertext,
+        addend: Option<&Ciphertext>,
+    ) -> Result<Ciphertext, RuntimeError> {
         let mut t = self.mul_no_relin(a, b)?;
+        if let Some(addend) = addend {
+            self.params
+                .ring()
+                .for_each_limb_of(&mut t.polys[..2], |k, i, m, x| {
+                    limbs::pointwise_assign(m, Pointwise::Add, x, addend.polys[k].limb(i))
+                });
+        }
         if t.level == 0 {
             return Err(RuntimeError::LevelTooLow {
                 op: "mul_relin_rescale",
@@ -749,8 +787,10 @@ impl Evaluator {
             return Ok(vec![self.apply_galois_single(a, key, perm)]);
         }
         let dec = decompose(&self.params, &a.polys[1]);
+        // The rotations side by side: each key switch is limb-parallel too, but at low levels its loops
+        // are too short to keep both threads busy.
         Ok(keys
-            .into_iter()
+            .into_par_iter()
             .map(|key| match key {
                 None => a.clone(),
                 Some((key, perm)) => self.apply_galois(a, &dec, key, perm),

@@ -209,6 +209,29 @@ fn multiplications_and_rescale() {
         "{}",
         bits(&k.decrypt(&c), &prod)
     );
+    // A product plus a term at the product's scale, through one fused ModDown + rescale: the same bar
+    // (the addend's own encryption noise is at the product's scale, divided by q_level with the rest).
+    let c_vals = values(k.params.slots(), 10);
+    let addend_pt = k
+        .encoder
+        .encode_complex(
+            &c_vals,
+            k.params.slots(),
+            ca.level(),
+            ca.scale() * cb.scale(),
+        )
+        .unwrap();
+    let addend = k.encryptor.encrypt(&addend_pt).unwrap();
+    let fused = k.eval.mul_relin_rescale_add(&ca, &cb, &addend).unwrap();
+    let want: Vec<_> = prod.iter().zip(&c_vals).map(|(p, c)| p + c).collect();
+    assert_eq!(fused.level(), c.level());
+    assert!(scales_close(fused.scale(), c.scale()));
+    assert!(bits(&k.decrypt(&fused), &want) > 22.0);
+    // An addend at another scale is refused.
+    assert!(matches!(
+        k.eval.mul_relin_rescale_add(&ca, &cb, &ca),
+        Err(RuntimeError::ScaleMismatch { .. })
+    ));
     // Without relinearisation the degree-2 ciphertext still decrypts.
     let c2 = k.eval.mul_no_relin(&ca, &cb).unwrap();
     assert_eq!(c2.degree(), 2);
