@@ -582,15 +582,16 @@ pub fn key_switch_profile_threads(
     })
 }
 
-/// Paired single-thread comparison of the scalar and the AVX-512 IFMA basis conversions at the top level
-/// of `preset`: the ModUp of digit 0 and the (centred) ModDown, thread CPU ms, median of `reps`, the two
+/// Paired single-thread comparison of the scalar and the vector (AVX-512 IFMA, or 64-bit AVX-512 where a
+/// prime is at or above 2^51) basis conversions at the top level of `preset` (a CKKS or a bootstrapping
+/// preset): the ModUp of digit 0 and the (centred) ModDown, thread CPU ms, median of `reps`, the two
 /// paths alternating within each repetition. Rows: (conversion, scalar_ms, simd_ms or NaN without IFMA).
 pub fn conversion_comparison(
     preset: &str,
     reps: usize,
 ) -> Result<Vec<(String, f64, f64)>, RuntimeError> {
     use cpu_time::ThreadTime;
-    let params = Parameters::preset(preset, AllowInsecure::No)?;
+    let params = bench_parameters(preset)?;
     let n = params.n();
     let level = params.max_level();
     let modup = params.modup(level, 0).clone();

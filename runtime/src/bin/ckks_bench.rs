@@ -39,7 +39,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         let preset = std::env::args().nth(2).unwrap_or_else(|| "N16_L30".into());
         for (name, scalar, simd) in fhec_runtime::bench::conversion_comparison(&preset, 9)? {
             println!(
-                "{name:<26} scalar {scalar:>8.2} ms  ifma {simd:>8.2} ms  ({:.2}x, thread CPU time)",
+                "{name:<26} scalar {scalar:>8.2} ms  vector {simd:>8.2} ms  ({:.2}x, thread CPU time)",
                 scalar / simd
             );
         }

@@ -401,9 +401,57 @@ pub unsafe fn round_quotient_exact(y: &[u64], inv: &[f64], u: &mut [u64]) {
     }
 }
 
-/// out[c] = sum_i y_i[c] * w[i] mod p for a block: `split` holds the 30-bit halves of `w.len()` rows of
-/// `out.len()` words (row 2i the low halves of y_i, row 2i + 1 the high ones, every y_i below 2^60),
-/// `w_lo`/`w_hi` the halves of the constants w[i] < p. Terms are summed `SPLIT_TERMS` at a time.
+/// Montgomery constants of `redc_split` for one modulus p < 2^60: -p^-1 mod 2^64.
+#[derive(Clone, Copy, Debug)]
+pub struct RedcConsts {
+    p: u64,
+    p_neg_inv: u64,
+}
+
+impl RedcConsts {
+    pub fn new(p: u64) -> Self {
+        // p^-1 mod 2^64 by Newton's iteration (each step doubles the correct low bits; p odd).
+        let mut inv = p;
+        for _ in 0..6 {
+            inv = inv.wrapping_mul(2u64.wrapping_sub(p.wrapping_mul(inv)));
+        }
+        Self {
+            p,
+            p_neg_inv: inv.wrapping_neg(),
+        }
+    }
+
+    /// w 2^64 mod p: the form in which `dot_block_split` takes its constants.
+    pub fn to_montgomery(&self, w: u64) -> u64 {
+        (((w as u128) << 64) % self.p as u128) as u64
+    }
+}
+
+/// T 2^-64 mod p, fully reduced, for T = d0 + d1 2^30 + d2 2^60 below p 2^64 (Montgomery's REDC of the
+/// 128-bit T: m = T (-p^-1) mod 2^64, (T + m p) / 2^64 lies in [0, 2p)).
+#[inline(always)]
+unsafe fn redc_split(d: [__m512i; 3], k: &RedcConsts) -> __m512i {
+    let one = _mm512_set1_epi64(1);
+    let lo1 = _mm512_add_epi64(d[0], _mm512_slli_epi64::<30>(d[1]));
+    let c1 = _mm512_cmplt_epu64_mask(lo1, d[0]);
+    let lo = _mm512_add_epi64(lo1, _mm512_slli_epi64::<60>(d[2]));
+    let c2 = _mm512_cmplt_epu64_mask(lo, lo1);
+    let hi = _mm512_add_epi64(_mm512_srli_epi64::<34>(d[1]), _mm512_srli_epi64::<4>(d[2]));
+    let hi = _mm512_mask_add_epi64(hi, c1, hi, one);
+    let hi = _mm512_mask_add_epi64(hi, c2, hi, one);
+    let pv = _mm512_set1_epi64(k.p as i64);
+    let m = _mm512_mullo_epi64(lo, _mm512_set1_epi64(k.p_neg_inv as i64));
+    // lo + (m p mod 2^64) is 0 mod 2^64: it carries exactly when lo is not 0.
+    let t = _mm512_add_epi64(hi, mul_hi(m, pv));
+    let t = _mm512_mask_add_epi64(t, _mm512_test_epi64_mask(lo, lo), t, one);
+    sub_if_ge(t, pv)
+}
+
+/// out[c] = sum_i y_i[c] * w[i] mod p for a block: `split` holds the 30-bit halves of `w_lo.len()` rows
+/// of `out.len()` words (row 2i the low halves of y_i, row 2i + 1 the high ones, every y_i below 2^60),
+/// `w_lo`/`w_hi` the halves of the constants in Montgomery form (`RedcConsts::to_montgomery` of w[i] <
+/// p). Terms are summed `SPLIT_TERMS` at a time, each group reduced by one `redc_split`; two vectors of
+/// coefficients per pass share the constants' broadcasts.
 ///
 /// # Safety
 /// As `pointwise_raw`; `split.len() == 2 w_lo.len() out.len()`, `w_hi.len() == w_lo.len()`, `out.len()`
@@ -413,7 +461,7 @@ pub unsafe fn dot_block_split(
     split: &[u64],
     w_lo: &[u64],
     w_hi: &[u64],
-    k: &SplitFold,
+    k: &RedcConsts,
     out: &mut [u64],
 ) {
     let block = out.len();
@@ -426,21 +474,34 @@ pub unsafe fn dot_block_split(
     );
     let pv = _mm512_set1_epi64(k.p as i64);
     let zero = _mm512_setzero_si512();
-    for c in (0..block).step_by(8) {
-        let mut total = zero;
+    let row =
+        |r: usize, c: usize| _mm512_loadu_epi64(split.as_ptr().add(r * block + c) as *const i64);
+    let mut c = 0;
+    while c < block {
+        let pair = c + 16 <= block;
+        let (mut total0, mut total1) = (zero, zero);
         for start in (0..terms).step_by(SPLIT_TERMS) {
-            let mut d = [zero; 3];
+            let (mut d0, mut d1) = ([zero; 3], [zero; 3]);
             for i in start..(start + SPLIT_TERMS).min(terms) {
-                let xl = _mm512_loadu_epi64(split.as_ptr().add(2 * i * block + c) as *const i64);
-                let xh =
-                    _mm512_loadu_epi64(split.as_ptr().add((2 * i + 1) * block + c) as *const i64);
                 let wl = _mm512_set1_epi64(*w_lo.get_unchecked(i) as i64);
                 let wh = _mm512_set1_epi64(*w_hi.get_unchecked(i) as i64);
-                mac_split(&mut d, xl, xh, wl, wh);
+                mac_split(&mut d0, row(2 * i, c), row(2 * i + 1, c), wl, wh);
+                if pair {
+                    mac_split(&mut d1, row(2 * i, c + 8), row(2 * i + 1, c + 8), wl, wh);
+                }
             }
-            total = sub_if_ge(_mm512_add_epi64(total, fold_split(d, k)), pv);
+            total0 = sub_if_ge(_mm512_add_epi64(total0, redc_split(d0, k)), pv);
+            if pair {
+                total1 = sub_if_ge(_mm512_add_epi64(total1, redc_split(d1, k)), pv);
+            }
         }
-        _mm512_storeu_epi64(out.as_mut_ptr().add(c) as *mut i64, total);
+        _mm512_storeu_epi64(out.as_mut_ptr().add(c) as *mut i64, total0);
+        if pair {
+            _mm512_storeu_epi64(out.as_mut_ptr().add(c + 8) as *mut i64, total1);
+            c += 16;
+        } else {
+            c += 8;
+        }
     }
 }
 

@@ -37,13 +37,14 @@ pub struct BasisConverter {
     wide: Option<WideTables>,
 }
 
-/// Per target prime, the 30-bit halves of its row of `hat_mod_to` and its fold constants.
+/// Per target prime, the 30-bit halves of its row of `hat_mod_to` in Montgomery form and its REDC
+/// constants.
 #[derive(Clone, Debug)]
 struct WideTables {
     rows_lo: Vec<Vec<u64>>,
     rows_hi: Vec<Vec<u64>>,
     #[cfg(target_arch = "x86_64")]
-    folds: Vec<crate::ring::avx512::SplitFold>,
+    folds: Vec<crate::ring::avx512::RedcConsts>,
 }
 
 /// Shoup companions (beta = 2^52) of the conversion constants, for `ring/ifma.rs`.
@@ -91,8 +92,21 @@ impl BasisConverter {
             if self.simd.is_some() || !fits || !avx512::available() {
                 return None;
             }
+            let folds: Vec<avx512::RedcConsts> = self
+                .to
+                .iter()
+                .map(|p| avx512::RedcConsts::new(p.value()))
+                .collect();
+            // The row constants in Montgomery form (w 2^64 mod p_j), so that one REDC per output gives
+            // the plain residue.
+            let montgomery: Vec<Vec<u64>> = self
+                .hat_mod_to
+                .iter()
+                .zip(&folds)
+                .map(|(row, k)| row.iter().map(|&w| k.to_montgomery(w)).collect())
+                .collect();
             let half = |f: fn(u64) -> u64| -> Vec<Vec<u64>> {
-                self.hat_mod_to
+                montgomery
                     .iter()
                     .map(|row| row.iter().map(|&w| f(w)).collect())
                     .collect()
@@ -100,11 +114,7 @@ impl BasisConverter {
             Some(WideTables {
                 rows_lo: half(|w| w & ((1 << 30) - 1)),
                 rows_hi: half(|w| w >> 30),
-                folds: self
-                    .to
-                    .iter()
-                    .map(|p| avx512::SplitFold::new(p.value()))
-                    .collect(),
+                folds,
             })
         }
         #[cfg(not(target_arch = "x86_64"))]
