@@ -10,7 +10,9 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use fhec_ir::ckks_params::AllowInsecure;
-use fhec_runtime::bench::{ckks_ours, merge_openfhe, BenchConfig, BenchRow};
+use fhec_runtime::bench::{
+    ckks_ours, level_ops, level_table, merge_openfhe, BenchConfig, BenchRow, LevelBenchConfig,
+};
 use fhec_runtime::bootstrap::bench::{bootstrap_ours, BootstrapRow};
 use fhec_runtime::bootstrap::params::BOOT_N16;
 use fhec_runtime::bootstrap::BootstrapPreset;
@@ -56,6 +58,14 @@ struct CkksArgs {
     /// Ring degrees as log2 N, comma-separated: 14 (5 levels), 15 (14 levels), 16 (30 levels, dnum 3).
     #[arg(long, value_delimiter = ',', default_value = "14,15,16")]
     log_n: Vec<u32>,
+    /// Instead: time every evaluator op (mul_relin_rescale, rotate, conjugate, tensor, rescale,
+    /// mul_plain, mul_const, add, sub, drop_level, ntt) at the levels of `--at` of this preset (a CKKS or
+    /// a bootstrapping one, e.g. BOOT_N16_L10), the thread counts interleaved per repetition; no OpenFHE.
+    #[arg(long)]
+    per_level: Option<String>,
+    /// Ciphertext levels for `--per-level`.
+    #[arg(long, value_delimiter = ',', default_value = "27,20,5")]
+    at: Vec<usize>,
     #[command(flatten)]
     common: Common,
 }
@@ -92,6 +102,21 @@ fn ckks_preset(log_n: u32) -> Result<&'static str, CliError> {
 }
 
 fn run_ckks(args: CkksArgs) -> Result<(), CliError> {
+    if let Some(preset) = &args.per_level {
+        let rows = level_ops(&LevelBenchConfig {
+            preset: preset.clone(),
+            levels: args.at.clone(),
+            threads: args.common.threads.clone(),
+            reps: args.common.reps.unwrap_or(7),
+            ops: Vec::new(),
+        })
+        .map_err(runtime_err)?;
+        if args.common.json {
+            return print_json(&rows);
+        }
+        print!("{}", level_table(&rows));
+        return Ok(());
+    }
     let presets = args
         .log_n
         .iter()
