@@ -187,6 +187,9 @@ impl BootstrapCircuit {
     }
 }
 
+/// How far above q_{l-1} CoeffsToSlots' intermediate outputs are kept (2^4; see `bootstrap_timed`).
+const C2S_HEADROOM: f64 = 16.0;
+
 /// Seconds spent in each phase of one bootstrap, in order.
 pub type PhaseTimes = Vec<(&'static str, f64)>;
 
@@ -279,21 +282,12 @@ impl Bootstrapper {
             self.eval.set_scale(&mut low, doubled)?;
         }
         let input_scale = low.scale;
-        let mut x = self.mod_raise(&low)?;
         // Decoded values become t / (q_0 K) (times gap after the trace) by relabelling the scale.
         let gap = self.circuit.gap();
         let label = params.q()[0] as f64 * self.circuit.boot.k_range * gap as f64;
-        self.eval.set_scale(&mut x, label)?;
-        // Key-switch noise is absolute (~2^7.7 per coefficient at 2^16) and every error in u reaches m
-        // multiplied by q_0 K / Delta = 2^14: at the label q_0 K = 2^54 the first transform's baby
-        // rotations alone added 2^-23 to m, as much as the input's encryption noise. Multiplying by an
-        // exact integer (no level; t stays far below Q_L) lifts the scale to about the top prime, where
-        // that noise is 2^-29, and the first diagonals' scale drops from 2^66 to 2^60 (no i128 path).
         let boost = self.circuit.scale_boost(label);
-        if boost > 1 {
-            self.eval.mul_integer_assign(&mut x, boost as i64)?;
-            self.eval.set_scale(&mut x, label * boost as f64)?;
-        }
+        let mut x = self.mod_raise(&low, boost)?;
+        self.eval.set_scale(&mut x, label * boost as f64)?;
         for k in self.circuit.trace_rotations() {
             let r = profile::timed("trace rotation (key switch)", x.level, 1, || {
                 self.eval.rotate(&x, k)
@@ -302,9 +296,34 @@ impl Bootstrapper {
         }
         x.slots = layout.view();
         lap("mod_raise", "coeffs_to_slots", &mut phases);
-        for plan in &self.circuit.c2s {
-            let target = params.q()[x.level - 1] as f64;
-            x = plan.apply(&self.eval, &self.encoder, &x, target)?;
+        let c2s_stages = self.circuit.c2s.len();
+        // EvalMod runs on x + conj x unless both halves of a complex full packing need it.
+        let real_half = !layout.is_full() || self.circuit.boot.real_slots;
+        let mut c2s_out: Option<Ciphertext> = None;
+        for (i, plan) in self.circuit.c2s.iter().enumerate() {
+            let last = i + 1 == c2s_stages;
+            // The intermediate outputs 2^C2S_HEADROOM_BITS above q_{l-1}: the next stage's baby
+            // rotations add absolute key-switch noise (~2^18 per slot), which reaches m amplified by
+            // q_0 K / Delta times the remaining DFT stages; the next diagonals' scale is as much lower
+            // (2^56, still far above their rounding's share). The last stage delivers q_{l-1} exactly
+            // (EvalMod's scale management starts from it).
+            let headroom = if last { 1.0 } else { C2S_HEADROOM };
+            let target = params.q()[x.level - 1] as f64 * headroom;
+            if last && real_half {
+                // x + conj x before the last rescale, at the products' scale (~2^120): the
+                // conjugation's noise is then nothing, while after the rescale (at 2^60) it reached m
+                // as ~2^-20.7, the largest error of the bootstrap.
+                let mut sum = plan.apply_before_rescale(&self.eval, &self.encoder, &x, target)?;
+                let conj = profile::timed("conjugation (key switch)", sum.level, 1, || {
+                    self.eval.conjugate(&sum)
+                })?;
+                self.eval.add_assign(&mut sum, &conj)?;
+                self.eval.rescale_assign(&mut sum)?;
+                self.eval.set_scale(&mut sum, target)?;
+                c2s_out = Some(sum);
+            } else {
+                x = plan.apply(&self.eval, &self.encoder, &x, target)?;
+            }
         }
         // Full packing of complex slots needs EvalMod on both halves of the coefficients; real slots need
         // the real half only (`dft::halve_constant_coefficient`), sparse packing holds both in one.
@@ -315,10 +334,12 @@ impl Bootstrapper {
             "eval_mod"
         };
         lap("coeffs_to_slots", evalmod_phase, &mut phases);
-        let conj = profile::timed("conjugation (key switch)", x.level, 1, || {
-            self.eval.conjugate(&x)
-        })?;
-        let y = if both_halves {
+        let y = if let Some(sum) = c2s_out {
+            self.circuit.evalmod.eval(&self.eval, &sum)?
+        } else if both_halves {
+            let conj = profile::timed("conjugation (key switch)", x.level, 1, || {
+                self.eval.conjugate(&x)
+            })?;
             let re = self.eval.add(&x, &conj)?;
             let mut im = self.eval.sub(&x, &conj)?;
             self.mul_by_i(&mut im, true)?;
@@ -328,6 +349,9 @@ impl Bootstrapper {
             self.mul_by_i(&mut im, false)?;
             self.eval.add(&re, &im)?
         } else {
+            let conj = profile::timed("conjugation (key switch)", x.level, 1, || {
+                self.eval.conjugate(&x)
+            })?;
             let y = self.eval.add(&x, &conj)?;
             self.circuit.evalmod.eval(&self.eval, &y)?
         };
@@ -396,8 +420,13 @@ impl Bootstrapper {
         Ok((out, phases, entries))
     }
 
-    /// Encapsulation, ModRaise to the top level, and the switch back to the dense secret.
-    fn mod_raise(&self, ct: &Ciphertext) -> Result<Ciphertext, RuntimeError> {
+    /// Encapsulation, ModRaise to the top level, multiplication by `boost` and the switch back to the
+    /// dense secret. The raised ciphertext encrypts t = Delta m + q_0 I, whose size (< q_0 K) is far
+    /// below Q_L, so multiplying by an exact integer is free and costs no level; the key switches that
+    /// follow add absolute noise (the back-switch ~2^10 per coefficient, ~2^-22 of m at Delta = 2^40,
+    /// as much as the input's encryption noise), which boost divides (`scale_boost`: to about the top
+    /// prime, 2^6 at N = 2^16; C2S's first diagonals then need 2^60, not 2^66: no i128 encoding).
+    fn mod_raise(&self, ct: &Ciphertext, boost: u64) -> Result<Ciphertext, RuntimeError> {
         let params = &self.circuit.params;
         let (c0, c1) = profile::timed("encapsulation (key switch mod q_0 p')", 0, 1, || {
             self.to_sparse
@@ -413,7 +442,15 @@ impl Bootstrapper {
             params.ring().to_ntt(&mut r);
             r
         };
-        let (mut r0, r1) = profile::timed("ModRaise", top, 1, || (raise(&c0), raise(&c1)));
+        let (mut r0, mut r1) = profile::timed("ModRaise", top, 1, || (raise(&c0), raise(&c1)));
+        if boost > 1 {
+            let ring = params.ring();
+            let residues: Vec<u64> = (0..=top)
+                .map(|i| ring.modulus(top + 1, i).reduce_i64(boost as i64))
+                .collect();
+            ring.mul_rns_scalar_assign(&mut r0, &residues);
+            ring.mul_rns_scalar_assign(&mut r1, &residues);
+        }
         check_key_level("bootstrap", &self.from_sparse, top, || {
             "the switch back from the sparse secret".into()
         })?;
