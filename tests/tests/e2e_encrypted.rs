@@ -21,7 +21,8 @@ use fhec_ir::{interpret, Graph, Op};
 use fhec_runtime::ckks::Parameters;
 use fhec_runtime::exec::files::{eval_keys_to_bytes, EvalKeyFile};
 use fhec_runtime::exec::{
-    encrypt_inputs, generate_keys, key_memory, ExecOptions, PlanDecryptor, PlanExecutor, Schedule,
+    encrypt_inputs, generate_keys, key_memory, key_window_loads, ExecOptions, PlanDecryptor,
+    PlanExecutor, Schedule,
 };
 
 const PRESET: &str = "TEST_INSECURE_N12_L8";
@@ -172,6 +173,97 @@ fn lazily_loaded_keys_give_the_same_ciphertexts_as_keys_held_throughout() {
     }
     // Eager holds them all from the start.
     assert_eq!(want.stats.key_loads, 0);
+}
+
+/// A byte budget on the key window: keys beyond it are dropped (the one used furthest in the future
+/// first) and read again at their next use. Every budget, down to zero (only the running batch's keys
+/// held), gives the ciphertexts of the server holding every key, in order and in parallel; each early
+/// drop costs exactly one more load; a tighter budget holds fewer key bytes at once.
+#[test]
+fn a_key_window_budget_gives_the_same_ciphertexts_and_holds_fewer_keys() {
+    let (_, out) = compile_small("e2e-window-budget");
+    let plan = &out.plan;
+    let params = Parameters::new(&plan.params, AllowInsecure::YesForTestsOnly).unwrap();
+    let keys = generate_keys(plan, &params, None).unwrap();
+    let file_bytes = eval_keys_to_bytes(plan, &keys.eval);
+    let window_keys = keys.eval.galois_elements().count();
+    let eager = PlanExecutor::new(plan, &params, keys.eval).unwrap();
+    let lazy = PlanExecutor::from_key_file(
+        plan,
+        &params,
+        EvalKeyFile::from_bytes(file_bytes, plan, &params, "eval.keys").unwrap(),
+    )
+    .unwrap();
+    let x = frames(&[1, 8], 1, 37, 1.0).unwrap().remove(0)[0]
+        .data
+        .clone();
+    let cts = encrypt_inputs(plan, &params, &keys.public, std::slice::from_ref(&x)).unwrap();
+    let want = eager.run(cts.clone(), &ExecOptions::default()).unwrap();
+    let run = |schedule: Schedule, budget: Option<u64>| {
+        lazy.run(
+            cts.clone(),
+            &ExecOptions {
+                schedule,
+                key_window_bytes: budget,
+                ..ExecOptions::default()
+            },
+        )
+        .unwrap()
+    };
+    for schedule in [Schedule::Sequential, Schedule::Parallel { width: 2 }] {
+        let free = run(schedule, None);
+        assert_eq!(free.stats.key_evictions, 0);
+        let unbounded = free.stats.peak_window_key_bytes;
+        let half = run(schedule, Some(unbounded / 2));
+        let none = run(schedule, Some(0));
+        for (name, r) in [("no budget", &free), ("half", &half), ("zero", &none)] {
+            assert!(
+                r.outputs == want.outputs,
+                "{schedule:?}, {name}: outputs differ"
+            );
+            let s = &r.stats;
+            assert_eq!(
+                s.key_loads,
+                window_keys + s.key_evictions,
+                "{schedule:?}, {name}: {s:?}"
+            );
+        }
+        assert!(none.stats.key_evictions > 0, "{:?}", none.stats);
+        if schedule == Schedule::Sequential {
+            // In order the run does exactly what `key_window_loads` predicts from the plan.
+            for (budget, r) in [
+                (None, &free),
+                (Some(unbounded / 2), &half),
+                (Some(0), &none),
+            ] {
+                let predicted = key_window_loads(plan, &params, budget).unwrap();
+                assert_eq!(predicted.loads, r.stats.key_loads, "{budget:?}");
+                assert_eq!(predicted.evictions, r.stats.key_evictions, "{budget:?}");
+                assert_eq!(
+                    predicted.peak_bytes, r.stats.peak_window_key_bytes,
+                    "{budget:?}"
+                );
+            }
+        }
+        assert!(
+            none.stats.peak_window_key_bytes < unbounded,
+            "{schedule:?}: {:?}",
+            none.stats
+        );
+        assert!(
+            half.stats.peak_window_key_bytes <= unbounded,
+            "{:?}",
+            half.stats
+        );
+        eprintln!(
+            "{schedule:?}: window peak {unbounded} B unbounded, {} B at half ({} early drops), {} B at \
+             zero ({} early drops)",
+            half.stats.peak_window_key_bytes,
+            half.stats.key_evictions,
+            none.stats.peak_window_key_bytes,
+            none.stats.key_evictions
+        );
+    }
 }
 
 /// The parallel schedule's bound is in bytes: with no room beyond what the oldest instruction needs it

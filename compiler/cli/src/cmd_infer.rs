@@ -9,7 +9,9 @@ use fhec_ir::npy::read_npy;
 use fhec_ir::{interpret, split_frames, Graph};
 use serde_json::json;
 
-use crate::encrypted_infer::{self, InferSettings, InferTarget, ScheduleArg};
+use crate::encrypted_infer::{
+    self, InferSettings, InferTarget, ScheduleArg, DEFAULT_KEY_WINDOW_MIB,
+};
 use crate::error::CliError;
 
 #[derive(Debug, clap::Args)]
@@ -44,6 +46,11 @@ pub struct Args {
     /// twice what the plan needs in order; it never holds less than that).
     #[arg(long, value_name = "MIB")]
     live_memory_mib: Option<u64>,
+    /// Encrypted inference: most MiB of the plan's own rotation keys to hold at once (each is otherwise held from
+    /// its first to its last use); beyond it the key used furthest in the future is dropped and read
+    /// again when needed. The keys of the running instruction's hoist group are always held.
+    #[arg(long, value_name = "MIB", default_value_t = DEFAULT_KEY_WINDOW_MIB)]
+    key_window_mib: u64,
 }
 
 pub fn run(args: Args) -> Result<(), CliError> {
@@ -125,6 +132,7 @@ fn settings<'a>(args: &Args, frames: Option<&'a std::path::Path>) -> InferSettin
         allow_insecure: args.allow_insecure,
         schedule: args.schedule.schedule(),
         live_bytes_limit: encrypted_infer::mib(args.live_memory_mib),
+        key_window_bytes: encrypted_infer::mib(Some(args.key_window_mib)),
     }
 }
 

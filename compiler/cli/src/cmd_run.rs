@@ -11,6 +11,7 @@ use fhec_runtime::exec::{progress_bar, ExecOptions, PlanExecutor};
 
 use crate::encrypted_infer::{
     exec_err, key_load_line, mib, peak_rss_bytes, write_atomic, BoundPlan, ScheduleArg,
+    DEFAULT_KEY_WINDOW_MIB,
 };
 use crate::error::CliError;
 
@@ -40,6 +41,11 @@ pub struct Args {
     /// in order; it never holds less than that).
     #[arg(long, value_name = "MIB")]
     live_memory_mib: Option<u64>,
+    /// Most MiB of the plan's own rotation keys to hold at once (each is otherwise held from
+    /// its first to its last use); beyond it the key used furthest in the future is dropped and read
+    /// again when needed. The keys of the running instruction's hoist group are always held.
+    #[arg(long, value_name = "MIB", default_value_t = DEFAULT_KEY_WINDOW_MIB)]
+    key_window_mib: u64,
 }
 
 pub fn run(args: Args) -> Result<(), CliError> {
@@ -69,6 +75,7 @@ pub fn run(args: Args) -> Result<(), CliError> {
                 progress: Some(pb.clone()),
                 schedule: args.schedule.schedule(),
                 live_bytes_limit: mib(args.live_memory_mib),
+                key_window_bytes: mib(Some(args.key_window_mib)),
             },
         )
         .map_err(exec_err)?;
@@ -93,6 +100,8 @@ pub fn run(args: Args) -> Result<(), CliError> {
             "key_load_seconds": s.key_load_seconds,
             "peak_window_keys": s.peak_window_keys,
             "peak_window_key_bytes": s.peak_window_key_bytes,
+            "key_evictions": s.key_evictions,
+            "peak_cached_plaintexts": s.peak_cached_plaintexts,
             "schedule": format!("{:?}", args.schedule),
             "peak_rss_bytes": peak_rss_bytes(),
         });

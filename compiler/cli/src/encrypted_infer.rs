@@ -200,12 +200,14 @@ pub fn write_keys(
 /// The summary line of a run's key loading.
 pub fn key_load_line(stats: &ExecStats) -> String {
     format!(
-        "keys: {:.2} GiB resident, {} loaded at first use ({:.1} s), at most {} ({:.2} GiB) held at once",
+        "keys: {:.2} GiB resident, {} loaded at first use ({:.1} s), at most {} ({:.2} GiB) held at once, \
+         {} dropped early for the window budget",
         stats.resident_key_bytes as f64 / GIB,
         stats.key_loads,
         stats.key_load_seconds,
         stats.peak_window_keys,
-        stats.peak_window_key_bytes as f64 / GIB
+        stats.peak_window_key_bytes as f64 / GIB,
+        stats.key_evictions
     )
 }
 
@@ -382,6 +384,10 @@ struct RunReport {
     key_load_seconds: f64,
     peak_window_keys: usize,
     peak_window_key_bytes: u64,
+    /// Window keys dropped under `--key-window-mib` before their last use (each read again).
+    key_evictions: usize,
+    /// Most plaintexts (encoded constants) cached at once.
+    peak_cached_plaintexts: usize,
 }
 
 /// The ReLU approximation of `fhec compile`'s default (`--relu`), which `infer MODEL.onnx` uses too.
@@ -422,9 +428,20 @@ pub struct InferSettings<'a> {
     pub schedule: Schedule,
     /// Most bytes of live ciphertexts the parallel schedule may hold (`--live-memory-mib`).
     pub live_bytes_limit: Option<u64>,
+    /// Most bytes of the plan's own rotation keys held at once (`--key-window-mib`).
+    pub key_window_bytes: Option<u64>,
 }
 
-/// `--live-memory-mib` in bytes.
+/// The default of `--key-window-mib` on `run` and `infer`. Rule: the issue's 8 GiB server target
+/// minus what the bundled model's server holds besides the window (4.65 GiB of resident keys, 1.36 GiB
+/// of live ciphertexts in order, ~1.4 GiB of plaintexts, the bootstrap's working set and the process)
+/// leaves about 0.6 GiB; the model's largest hoist group needs 0.76 GiB (23 keys) at once, which the
+/// window holds regardless, so any budget up to that gives the same peak. 768 MiB: predicted +45 key
+/// reads on the bundled model (159 -> 204, `key_window` in bench/navigation/exec_bench), against
+/// 2.12 GiB held unbounded.
+pub const DEFAULT_KEY_WINDOW_MIB: u64 = 768;
+
+/// `--live-memory-mib` (or `--key-window-mib`) in bytes.
 pub fn mib(v: Option<u64>) -> Option<u64> {
     v.map(|m| m.saturating_mul(1 << 20))
 }
@@ -661,6 +678,7 @@ pub fn run(target: InferTarget<'_>, settings: &InferSettings<'_>) -> Result<(), 
                     progress: Some(pb.clone()),
                     schedule: settings.schedule,
                     live_bytes_limit: settings.live_bytes_limit,
+                    key_window_bytes: settings.key_window_bytes,
                 },
             )
             .map_err(exec_err)?;
@@ -685,6 +703,8 @@ pub fn run(target: InferTarget<'_>, settings: &InferSettings<'_>) -> Result<(), 
             resident_key_bytes: st.resident_key_bytes,
             peak_window_keys: st.peak_window_keys,
             peak_window_key_bytes: st.peak_window_key_bytes,
+            key_evictions: st.key_evictions,
+            peak_cached_plaintexts: st.peak_cached_plaintexts,
             instructions: st.instructions,
             rotations: st.rotations,
             hoisted_rotations: st.hoisted_rotations,

@@ -1,14 +1,19 @@
 //! Prints the bootstrapping benchmark rows as JSON (our side of `fhec bench bootstrap --json`).
 //!
 //! Run: `cargo run --release -p fhec-runtime --bin bootstrap_bench -- [--preset BOOT_N16_L10]
-//!       [--threads 1,2] [--reps 3] [--plan] [--profile]`
+//!       [--threads 1,2] [--reps 3] [--plan] [--profile] [--one-process]`
 //! `--profile` runs one bootstrap on the first thread count and prints the per-operation profile.
 //! `--encode` times one diagonal's encoding at the top level by each path (thread CPU, median of 7).
 //! `--plan` prints the circuit (depth, rotations, diagonals, key size) without generating keys. Test-only
 //! presets (`TEST_INSECURE_*`) are accepted here because a benchmark never protects data.
+//! The timed rows run the server side in a second process of this executable (`--serve DIR`, which
+//! loads the keys and the input the client side wrote into DIR, bootstraps and prints its report as
+//! JSON), so that `peak_rss_bytes` is a server's; `--one-process` keeps everything in one process.
 
 use fhec_ir::ckks_params::AllowInsecure;
-use fhec_runtime::bootstrap::bench::{bootstrap_ours, bootstrap_profile};
+use fhec_runtime::bootstrap::bench::{
+    bootstrap_one_process, bootstrap_ours, bootstrap_profile, serve,
+};
 use fhec_runtime::bootstrap::profile::totals;
 use fhec_runtime::bootstrap::{BootstrapCircuit, BootstrapPreset};
 use fhec_runtime::ckks::Parameters;
@@ -20,10 +25,14 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mut plan_only = false;
     let mut profile = false;
     let mut encode = false;
+    let mut one_process = false;
+    let mut serve_dir: Option<std::path::PathBuf> = None;
     let mut args = std::env::args().skip(1);
     while let Some(flag) = args.next() {
         match flag.as_str() {
             "--plan" => plan_only = true,
+            "--one-process" => one_process = true,
+            "--serve" => serve_dir = Some(args.next().ok_or("--serve needs a directory")?.into()),
             "--profile" => profile = true,
             "--encode" => encode = true,
             "--preset" => preset = args.next().ok_or("--preset needs a value")?,
@@ -44,6 +53,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     } else {
         AllowInsecure::No
     };
+    if let Some(dir) = serve_dir {
+        let report = serve(&dir, &preset, &threads, reps, allow)?;
+        println!("{}", serde_json::to_string(&report)?);
+        return Ok(());
+    }
     if plan_only {
         let p = BootstrapPreset::named(&preset)?;
         let params = Parameters::new(&p.literal, allow)?;
@@ -61,6 +75,31 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             (rotations.len() + 3) as f64 * key_mb / 1024.0,
             circuit.diagonal_count(),
             circuit.evalmod().max_error(20_000).log2(),
+        );
+        // The same keys cut to the levels the circuit uses them at (what key generation makes).
+        let levels = circuit.key_levels();
+        let at = |level: usize| {
+            (params.digits_at(level) * 2 * (level + 1 + params.p().len()) * params.n() * 8) as f64
+        };
+        let cut: f64 = levels.rotations.values().map(|&l| at(l)).sum::<f64>()
+            + at(levels.conjugation)
+            + at(levels.relinearization)
+            + at(params.max_level());
+        println!(
+            "keys at the levels they serve (+ the switch back from the sparse secret at the top): \
+             {:.2} GiB; conjugation and relinearisation at level {}, rotations (step: level) {:?}",
+            cut / (1u64 << 30) as f64,
+            levels.conjugation,
+            rotations
+                .iter()
+                .map(|&k| {
+                    let g = fhec_runtime::ring::automorphism::galois_element_for_rotation(
+                        k,
+                        params.n(),
+                    );
+                    (k, levels.rotations.get(&g).copied().unwrap_or(0))
+                })
+                .collect::<Vec<_>>()
         );
         println!("rotations: {rotations:?}");
         return Ok(());
@@ -104,7 +143,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         }
         return Ok(());
     }
-    let rows = bootstrap_ours(&preset, &threads, reps, allow, true)?;
+    let rows = if one_process {
+        bootstrap_one_process(&preset, &threads, reps, allow, true)?
+    } else {
+        bootstrap_ours(&preset, &threads, reps, allow, true)?
+    };
     println!("{}", serde_json::to_string(&rows)?);
     Ok(())
 }

@@ -1,7 +1,17 @@
 //! The bootstrapping benchmark: wall time of `Bootstrapper::bootstrap` (median of `reps` runs after a
 //! warm-up) inside rayon pools of the given thread counts, the mean precision in bits of the refreshed
-//! values (uniform reals in [-1, 1]) against the inputs, and the process's peak resident set size.
+//! values (uniform reals in [-1, 1]) against the inputs, and the peak resident set size.
+//!
+//! Memory is measured on what a server is: `bootstrap_split` generates the keys on the client side and
+//! writes them one by one into a temporary directory with the encrypted input, then runs the server
+//! side in a process of its own (`bootstrap_bench --serve DIR`, see `serve`), which loads only the
+//! evaluation keys and the ciphertext and bootstraps; its VmHWM is `peak_rss_bytes`. The client's
+//! secret key, key generation's temporaries and the allocator's freed-but-kept pages are in the other
+//! process (`process_peak_rss_bytes`). `bootstrap_ours` (what `fhec bench bootstrap` calls) does that
+//! when a `bootstrap_bench` executable sits beside the running one, else runs everything in one process
+//! as before, and `memory_scope` says which figure the row holds.
 
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use num_complex::Complex64;
@@ -15,6 +25,7 @@ use crate::bootstrap::{
 use crate::ckks::sampling::os_seeded_rng;
 use crate::ckks::{Ciphertext, Decryptor, Encoder, Encryptor, KeyGenerator, Parameters};
 use crate::error::RuntimeError;
+use crate::exec::ExecError;
 use fhec_ir::ckks_params::AllowInsecure;
 
 /// One row, as in the CKKS benchmark (`op` = "bootstrap"; `levels` = levels left after a bootstrap) plus
@@ -55,7 +66,26 @@ pub struct BootstrapRow {
     /// Wall time of each phase in the median run, in milliseconds.
     #[serde(default)]
     pub phase_ms: Vec<(String, f64)>,
+    /// What `peak_rss_bytes` covers: `"server process"` (a process that loads only the bootstrapping
+    /// keys and the input ciphertext, then bootstraps: keys plus working set plus the process's own few
+    /// MiB) or `"one process"` (key generation, the client's keys and the bootstrap in one process, the
+    /// only figure before session 4; empty in rows of other tools).
+    #[serde(default)]
+    pub memory_scope: String,
+    /// Peak resident set size of the process that generated the keys (the client; in `"one process"`
+    /// scope the same process as `peak_rss_bytes`).
+    #[serde(default)]
+    pub process_peak_rss_bytes: u64,
+    /// Resident set size of the server process once its keys are loaded and its bootstrapper is built,
+    /// before the first bootstrap (0 in `"one process"` scope).
+    #[serde(default)]
+    pub server_loaded_rss_bytes: u64,
 }
+
+/// `memory_scope` of a row measured in a separate server process.
+pub const SERVER_PROCESS: &str = "server process";
+/// `memory_scope` of a row measured with client and server in one process.
+pub const ONE_PROCESS: &str = "one process";
 
 /// A field of /proc/self/status in bytes (Linux), 0 where unavailable.
 fn status_bytes(field: &str) -> u64 {
@@ -147,15 +177,7 @@ impl Setup {
         let mut enc = Encryptor::new(&params, pk)?;
         let dec = Decryptor::new(keygen.into_secret_key())?;
         let slots = 1usize << preset.boot.log_slots;
-        let mut rng = os_seeded_rng()?;
-        let x: Vec<Complex64> = (0..slots)
-            .map(|_| {
-                Complex64::new(
-                    (rng.next_u64() >> 11) as f64 / (1u64 << 52) as f64 - 1.0,
-                    0.0,
-                )
-            })
-            .collect();
+        let x = uniform_reals(slots)?;
         let ct = enc.encrypt(&encoder.encode_complex(&x, slots, 0, params.default_scale())?)?;
         Ok(Self {
             params,
@@ -204,8 +226,46 @@ pub fn bootstrap_profile(
 }
 
 /// Runs the benchmark for a preset (see `BootstrapPreset::named`). Key generation shows a progress bar
-/// when `progress`.
+/// when `progress`. The server side runs in its own process (`bootstrap_split`) when a
+/// `bootstrap_bench` executable is beside the running one (`cargo build --release -p fhec-runtime
+/// --bins` next to `fhec`), else in this process (`bootstrap_one_process`); see `memory_scope`.
 pub fn bootstrap_ours(
+    preset_name: &str,
+    threads: &[usize],
+    reps: usize,
+    allow: AllowInsecure,
+    progress: bool,
+) -> Result<Vec<BootstrapRow>, RuntimeError> {
+    let Some(server) = server_executable() else {
+        if progress {
+            eprintln!(
+                "no bootstrap_bench beside this executable: client and server share one process \
+                 (peak_rss_bytes includes the client)"
+            );
+        }
+        return bootstrap_one_process(preset_name, threads, reps, allow, progress);
+    };
+    bootstrap_split(preset_name, threads, reps, allow, progress, &server).map_err(|e| match e {
+        ExecError::Runtime(e) => e,
+        other => {
+            // RuntimeError has no variant for files and processes; say what failed here.
+            eprintln!("bootstrap benchmark: {other}");
+            RuntimeError::Internal {
+                what: "the bootstrap benchmark's server process failed (message above)",
+            }
+        }
+    })
+}
+
+/// The `bootstrap_bench` executable beside the running one, if there is one.
+fn server_executable() -> Option<PathBuf> {
+    let exe = std::env::current_exe().ok()?;
+    let server = exe.parent()?.join("bootstrap_bench");
+    server.is_file().then_some(server)
+}
+
+/// The benchmark with key generation, client and server in this process (`memory_scope` "one process").
+pub fn bootstrap_one_process(
     preset_name: &str,
     threads: &[usize],
     reps: usize,
@@ -266,7 +326,388 @@ pub fn bootstrap_ours(
             phase_ms: median
                 .map(|m| m.2.iter().map(|(p, s)| (p.to_string(), s * 1e3)).collect())
                 .unwrap_or_default(),
+            memory_scope: ONE_PROCESS.into(),
+            process_peak_rss_bytes: peak_rss_bytes(),
+            server_loaded_rss_bytes: 0,
         });
     }
     Ok(rows)
+}
+
+/// What the server process did for one thread count.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ServerRun {
+    pub threads: usize,
+    /// Per timed run: wall and process-CPU milliseconds, and each phase's wall milliseconds.
+    pub ms: Vec<f64>,
+    pub cpu_ms: Vec<f64>,
+    pub phase_ms: Vec<Vec<(String, f64)>>,
+    /// Output files (in the exchange directory) of every run, warm-up included.
+    pub outputs: Vec<String>,
+}
+
+/// The server process's report (its stdout, JSON).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ServerReport {
+    pub runs: Vec<ServerRun>,
+    /// VmRSS with the keys loaded and the bootstrapper built, and VmHWM at the end.
+    pub loaded_rss_bytes: u64,
+    pub peak_rss_bytes: u64,
+}
+
+const INPUT_FILE: &str = "input.ct";
+const ENCAPSULATION_FILE: &str = "encapsulation.keys";
+const KEY_PREFIX: &str = "key-";
+
+fn io_err(path: &Path) -> impl Fn(std::io::Error) -> ExecError + '_ {
+    move |e| ExecError::BadFile {
+        file: path.display().to_string(),
+        what: e.to_string(),
+    }
+}
+
+fn write_file(path: &Path, bytes: &[u8]) -> Result<(), ExecError> {
+    std::fs::write(path, bytes).map_err(io_err(path))
+}
+
+fn read_file(path: &Path) -> Result<Vec<u8>, ExecError> {
+    std::fs::read(path).map_err(io_err(path))
+}
+
+/// The client side's state between writing the server's inputs and reading its outputs.
+struct Client {
+    params: Parameters,
+    levels: usize,
+    keygen_s: f64,
+    key_bytes: u64,
+    encoder: Encoder,
+    dec: Decryptor,
+    x: Vec<Complex64>,
+}
+
+/// Generates the keys (each written to `dir` as soon as it is made, then dropped: one CKKS file per
+/// switching key, the encapsulation keys) and the encrypted input.
+fn write_server_inputs(
+    preset_name: &str,
+    allow: AllowInsecure,
+    progress: bool,
+    dir: &Path,
+) -> Result<Client, ExecError> {
+    let preset = BootstrapPreset::named(preset_name)?;
+    let params = Parameters::new(&preset.literal, allow)?;
+    let circuit = BootstrapCircuit::new(&params, &preset.boot)?;
+    let levels = circuit.output_level();
+    let start = Instant::now();
+    let mut keygen = KeyGenerator::new(&params)?;
+    let pk = keygen.public_key();
+    let mut key_bytes = 0u64;
+    let mut failure: Option<ExecError> = None;
+    let (to_sparse, from_sparse) = crate::bootstrap::keys::BootstrapKeyGenerator::new(&mut keygen)?
+        .generate_streaming(
+            &circuit.key_levels(),
+            preset.boot.ephemeral_hamming_weight,
+            preset.boot.ephemeral_prime_bits,
+            progress,
+            &mut |tag, key| {
+                key_bytes += key.size_bytes() as u64;
+                let mut one = crate::ckks::EvaluationKeys {
+                    fingerprint: params.fingerprint(),
+                    relin: None,
+                    galois: std::collections::BTreeMap::new(),
+                };
+                let name = match tag {
+                    Some(g) => {
+                        one.galois.insert(g, key);
+                        format!("{KEY_PREFIX}{g}")
+                    }
+                    None => {
+                        one.relin = Some(key);
+                        format!("{KEY_PREFIX}relin")
+                    }
+                };
+                if let Err(e) = write_file(&dir.join(name), &one.to_bytes()) {
+                    failure.get_or_insert(e);
+                }
+                Ok(())
+            },
+        )?;
+    if let Some(e) = failure {
+        return Err(e);
+    }
+    key_bytes += (from_sparse.size_bytes() + 4 * params.n() * 8) as u64;
+    write_file(
+        &dir.join(ENCAPSULATION_FILE),
+        &crate::ckks::serial::encapsulation_keys_to_bytes(&params, &to_sparse, &from_sparse),
+    )?;
+    let keygen_s = start.elapsed().as_secs_f64();
+    let encoder = Encoder::new(&params);
+    let mut enc = Encryptor::new(&params, pk)?;
+    let dec = Decryptor::new(keygen.into_secret_key())?;
+    let slots = 1usize << preset.boot.log_slots;
+    let x = uniform_reals(slots)?;
+    let ct = enc.encrypt(&encoder.encode_complex(&x, slots, 0, params.default_scale())?)?;
+    write_file(&dir.join(INPUT_FILE), &ct.to_bytes())?;
+    Ok(Client {
+        params,
+        levels,
+        keygen_s,
+        key_bytes,
+        encoder,
+        dec,
+        x,
+    })
+}
+
+/// `slots` uniform reals in [-1, 1] from the CSPRNG.
+fn uniform_reals(slots: usize) -> Result<Vec<Complex64>, RuntimeError> {
+    let mut rng = os_seeded_rng()?;
+    Ok((0..slots)
+        .map(|_| {
+            Complex64::new(
+                (rng.next_u64() >> 11) as f64 / (1u64 << 52) as f64 - 1.0,
+                0.0,
+            )
+        })
+        .collect())
+}
+
+/// The server side, in the process that calls it: loads the evaluation keys and the input from `dir`
+/// (written by the client side of `bootstrap_split`), then on each thread count bootstraps one warm-up
+/// and `reps` timed runs (reps = 0: a single timed run), writing every output into `dir`.
+pub fn serve(
+    dir: &Path,
+    preset_name: &str,
+    threads: &[usize],
+    reps: usize,
+    allow: AllowInsecure,
+) -> Result<ServerReport, ExecError> {
+    let preset = BootstrapPreset::named(preset_name)?;
+    let params = Parameters::new(&preset.literal, allow)?;
+    let circuit = BootstrapCircuit::new(&params, &preset.boot)?;
+    let mut eval = crate::ckks::EvaluationKeys {
+        fingerprint: params.fingerprint(),
+        relin: None,
+        galois: std::collections::BTreeMap::new(),
+    };
+    let mut names: Vec<PathBuf> = std::fs::read_dir(dir)
+        .map_err(io_err(dir))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| {
+            p.file_name()
+                .and_then(|n| n.to_str())
+                .is_some_and(|n| n.starts_with(KEY_PREFIX))
+        })
+        .collect();
+    names.sort();
+    // One key file at a time: its bytes are freed before the next is read.
+    for path in names {
+        let one = crate::ckks::EvaluationKeys::from_bytes(&params, &read_file(&path)?)?;
+        if let Some(k) = one.relin {
+            eval.relin = Some(k);
+        }
+        eval.galois.extend(one.galois);
+    }
+    let (to_sparse, from_sparse) = crate::ckks::serial::encapsulation_keys_from_bytes(
+        &params,
+        &read_file(&dir.join(ENCAPSULATION_FILE))?,
+    )?;
+    let boot = Bootstrapper::new(
+        circuit,
+        crate::bootstrap::BootstrappingKeys {
+            eval,
+            to_sparse,
+            from_sparse,
+        },
+    )?;
+    let ct = Ciphertext::from_bytes(&params, &read_file(&dir.join(INPUT_FILE))?)?;
+    let loaded_rss_bytes = rss_bytes();
+    let mut runs = Vec::new();
+    for &t in threads {
+        let mut run = ServerRun {
+            threads: t,
+            ms: Vec::new(),
+            cpu_ms: Vec::new(),
+            phase_ms: Vec::new(),
+            outputs: Vec::new(),
+        };
+        pool(t)?.install(|| -> Result<(), ExecError> {
+            let warmups = usize::from(reps > 0);
+            for rep in 0..warmups + reps.max(1) {
+                let start = Instant::now();
+                let cpu_start = cpu_time::ProcessTime::try_now().ok();
+                let (out, phases) = boot.bootstrap_timed(&ct)?;
+                let ms = start.elapsed().as_secs_f64() * 1e3;
+                let cpu_ms = cpu_start.map_or(f64::NAN, |c| c.elapsed().as_secs_f64() * 1e3);
+                let name = format!("out-{t}-{rep}.ct");
+                write_file(&dir.join(&name), &out.to_bytes())?;
+                run.outputs.push(name);
+                if rep >= warmups {
+                    run.ms.push(ms);
+                    run.cpu_ms.push(cpu_ms);
+                    run.phase_ms.push(
+                        phases
+                            .iter()
+                            .map(|(p, s)| (p.to_string(), s * 1e3))
+                            .collect(),
+                    );
+                }
+            }
+            Ok(())
+        })?;
+        runs.push(run);
+    }
+    Ok(ServerReport {
+        runs,
+        loaded_rss_bytes,
+        peak_rss_bytes: peak_rss_bytes(),
+    })
+}
+
+/// The rows from the server's report: the median run's times, the precision of every output
+/// (decrypted here, on the client side) and the server's memory.
+fn rows_from_report(
+    client: &Client,
+    report: &ServerReport,
+    dir: &Path,
+    client_peak: u64,
+) -> Result<Vec<BootstrapRow>, ExecError> {
+    let mut rows = Vec::new();
+    for run in &report.runs {
+        let mut bits = Vec::new();
+        for name in &run.outputs {
+            let out = Ciphertext::from_bytes(&client.params, &read_file(&dir.join(name))?)?;
+            let got = client.encoder.decode_complex(&client.dec.decrypt(&out)?)?;
+            bits.push(precision_bits(&got, &client.x));
+        }
+        let mut order: Vec<usize> = (0..run.ms.len()).collect();
+        order.sort_by(|&a, &b| run.ms[a].total_cmp(&run.ms[b]));
+        let median = order.get(order.len() / 2).copied();
+        rows.push(BootstrapRow {
+            op: "bootstrap".into(),
+            log_n: client.params.log_n(),
+            levels: client.levels,
+            threads: run.threads,
+            ours_ms: median.map(|m| run.ms[m]),
+            ours_cpu_ms: median.map(|m| run.cpu_ms[m]).filter(|c| c.is_finite()),
+            openfhe_ms: None,
+            openfhe_cpu_ms: None,
+            ratio: None,
+            precision_bits: bits.iter().sum::<f64>() / bits.len().max(1) as f64,
+            peak_rss_bytes: report.peak_rss_bytes,
+            key_bytes: client.key_bytes,
+            keygen_s: client.keygen_s,
+            keygen_peak_rss_bytes: client_peak,
+            phase_ms: median
+                .and_then(|m| run.phase_ms.get(m).cloned())
+                .unwrap_or_default(),
+            memory_scope: SERVER_PROCESS.into(),
+            process_peak_rss_bytes: client_peak,
+            server_loaded_rss_bytes: report.loaded_rss_bytes,
+        });
+    }
+    Ok(rows)
+}
+
+/// A fresh exchange directory under the system's temporary directory (removed on drop).
+struct ExchangeDir(PathBuf);
+
+impl ExchangeDir {
+    fn new() -> Result<Self, ExecError> {
+        let mut rng = os_seeded_rng()?;
+        let dir = std::env::temp_dir().join(format!(
+            "fhec-bootstrap-bench-{}-{:016x}",
+            std::process::id(),
+            rng.next_u64()
+        ));
+        std::fs::create_dir(&dir).map_err(io_err(&dir))?;
+        Ok(Self(dir))
+    }
+}
+
+impl Drop for ExchangeDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+/// The benchmark with the server side in its own process: `server` is an executable that runs
+/// `serve` for `--serve DIR --preset NAME --threads LIST --reps R` and prints its `ServerReport` as
+/// JSON (`bootstrap_bench`). `peak_rss_bytes` of the rows is that process's peak.
+pub fn bootstrap_split(
+    preset_name: &str,
+    threads: &[usize],
+    reps: usize,
+    allow: AllowInsecure,
+    progress: bool,
+    server: &Path,
+) -> Result<Vec<BootstrapRow>, ExecError> {
+    let dir = ExchangeDir::new()?;
+    let client = write_server_inputs(preset_name, allow, progress, &dir.0)?;
+    let client_peak = peak_rss_bytes();
+    let list: Vec<String> = threads.iter().map(usize::to_string).collect();
+    let output = std::process::Command::new(server)
+        .arg("--serve")
+        .arg(&dir.0)
+        .args([
+            "--preset",
+            preset_name,
+            "--threads",
+            &list.join(","),
+            "--reps",
+        ])
+        .arg(reps.to_string())
+        .stderr(std::process::Stdio::inherit())
+        .output()
+        .map_err(io_err(server))?;
+    let server_name = server.display().to_string();
+    if !output.status.success() {
+        return Err(ExecError::BadFile {
+            file: server_name,
+            what: format!("the server process failed ({})", output.status),
+        });
+    }
+    let report: ServerReport =
+        serde_json::from_slice(&output.stdout).map_err(|e| ExecError::BadFile {
+            file: server_name,
+            what: format!("its report is not the expected JSON: {e}"),
+        })?;
+    rows_from_report(&client, &report, &dir.0, client_peak)
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)] // tests may unwrap
+
+    use super::*;
+    use crate::bootstrap::params::TEST_INSECURE_BOOT_N11;
+
+    /// The split benchmark's exchange: keys written one by one, read back by the server side, its
+    /// outputs decrypted on the client side to a real bootstrap (20 bits, the bar of the other
+    /// bootstrapping tests), with the server's memory figures filled in. (`serve` is called in this
+    /// process here; the benchmark runs it in its own.)
+    #[test]
+    fn split_benchmark_exchanges_keys_and_outputs() {
+        let dir = ExchangeDir::new().unwrap();
+        let allow = AllowInsecure::YesForTestsOnly;
+        let client = write_server_inputs(TEST_INSECURE_BOOT_N11, allow, false, &dir.0).unwrap();
+        let report = serve(&dir.0, TEST_INSECURE_BOOT_N11, &[1], 1, allow).unwrap();
+        assert_eq!(report.runs.len(), 1);
+        assert_eq!(
+            report.runs[0].outputs.len(),
+            2,
+            "one warm-up and one timed run"
+        );
+        assert!(report.loaded_rss_bytes > 0 && report.peak_rss_bytes >= report.loaded_rss_bytes);
+        let rows = rows_from_report(&client, &report, &dir.0, peak_rss_bytes()).unwrap();
+        assert_eq!(rows[0].memory_scope, SERVER_PROCESS);
+        assert!(
+            rows[0].precision_bits >= 20.0,
+            "{} bits",
+            rows[0].precision_bits
+        );
+        assert!(rows[0].ours_ms.is_some());
+        let path = dir.0.clone();
+        drop(dir);
+        assert!(!path.exists(), "the exchange directory is removed");
+    }
 }

@@ -11,6 +11,7 @@ use num_complex::Complex64;
 use fhec_ir::ckks_params::CkksParamsLiteral;
 use fhec_ir::plan::BootstrapSpec;
 
+use crate::bootstrap::keys::KeyLevels;
 use crate::bootstrap::{
     BootstrapCircuit, BootstrapKeyGenerator, BootstrapPreset, BootstrappingKeys, SparseSwitchKey,
 };
@@ -141,9 +142,10 @@ impl KeyCounts {
     }
 }
 
-/// What one plan's key generation makes. Keys the plan alone uses are level-truncated to the highest
-/// level the plan uses them at (a rotation key at level l holds l + 1 of the q limbs and
-/// ceil((l + 1) / alpha) digits); the bootstrapping circuit's keys are full. For a bootstrapping plan
+/// What one plan's key generation makes. Keys the plan uses are level-truncated to the highest level
+/// it uses them at (a rotation key at level l holds l + 1 of the q limbs and ceil((l + 1) / alpha)
+/// digits); the bootstrapping circuit's keys are full or at the circuit's levels (see
+/// `CIRCUIT_KEYS_AT_THEIR_LEVELS`). For a bootstrapping plan
 /// `crate::bootstrap` makes conjugation, relinearisation and the encapsulation keys.
 struct KeyPlan {
     /// Rotation Galois elements (the plan's and the circuit's) with the level their key serves,
@@ -156,6 +158,13 @@ struct KeyPlan {
     relinearization: Option<usize>,
     bytes: u64,
 }
+
+/// Whether a plan's keygen cuts the bootstrapping circuit's keys to the levels the circuit uses them
+/// at (`BootstrapCircuit::key_levels`: 4.98 -> 4.82 GiB at BOOT_N16_L10, the bootstrap benchmark's
+/// keys). Off until the compiler's key count (`fhec_compiler::cost::key_memory`, which counts the
+/// circuit's keys at full level and is tested equal to `key_counts`) takes the same levels: request in
+/// /work/notes/s4-requests.md.
+const CIRCUIT_KEYS_AT_THEIR_LEVELS: bool = false;
 
 impl KeyPlan {
     fn new(plan: &Plan, params: &Parameters) -> Result<Self, ExecError> {
@@ -181,15 +190,11 @@ impl KeyPlan {
                 _ => {}
             }
         }
-        // Declared rotations no instruction uses still get a (full) key, as the plan lists them.
-        for &k in &plan.rotations {
-            rotation_level
-                .entry(galois_element_for_rotation(k, n))
-                .or_insert(top);
-        }
-        if plan.needs_conjugation && conjugation_level.is_none() {
-            conjugation_level = Some(top);
-        }
+        let declared: std::collections::HashSet<u64> = plan
+            .rotations
+            .iter()
+            .map(|&k| galois_element_for_rotation(k, n))
+            .collect();
         let first_bootstrap = plan
             .instrs
             .iter()
@@ -207,17 +212,32 @@ impl KeyPlan {
         };
         let mut bootstrap_rotations = 0;
         if let Some(c) = &circuit {
-            for k in c.rotations() {
-                let g = galois_element_for_rotation(k, n);
-                if g == 1 {
-                    continue;
-                }
-                if rotation_level.insert(g, top).is_none() {
-                    bootstrap_rotations += 1;
+            // The circuit's keys at the levels the circuit uses them (or the plan's, if higher), or
+            // full (see `CIRCUIT_KEYS_AT_THEIR_LEVELS`).
+            let mut circuit_levels = c.key_levels();
+            if !CIRCUIT_KEYS_AT_THEIR_LEVELS {
+                circuit_levels.rotations.values_mut().for_each(|l| *l = top);
+                circuit_levels.conjugation = top;
+                circuit_levels.relinearization = top;
+            }
+            for (&g, &level) in &circuit_levels.rotations {
+                match rotation_level.get_mut(&g) {
+                    Some(l) => *l = (*l).max(level),
+                    None => {
+                        rotation_level.insert(g, level);
+                        bootstrap_rotations += usize::from(!declared.contains(&g));
+                    }
                 }
             }
+            raise(&mut conjugation_level, circuit_levels.conjugation);
+            raise(&mut relin_level, circuit_levels.relinearization);
+        }
+        // Declared rotations nothing uses still get a (full) key, as the plan lists them.
+        for &g in &declared {
+            rotation_level.entry(g).or_insert(top);
+        }
+        if plan.needs_conjugation && conjugation_level.is_none() {
             conjugation_level = Some(top);
-            relin_level = Some(top);
         }
         let conjugation_element = galois_element_for_conjugation(n);
         let rotations: Vec<(u64, usize)> = rotation_level
@@ -245,6 +265,13 @@ impl KeyPlan {
     fn key_bytes_at(params: &Parameters, level: usize) -> u64 {
         let q_len = level + 1;
         (q_len.div_ceil(params.alpha()) * 2 * (q_len + params.p().len()) * params.n() * 8) as u64
+    }
+
+    fn rotation_sizes(&self, params: &Parameters) -> std::collections::HashMap<u64, u64> {
+        self.rotations
+            .iter()
+            .map(|&(g, l)| (g, Self::key_bytes_at(params, l)))
+            .collect()
     }
 
     fn counts(&self) -> KeyCounts {
@@ -363,6 +390,77 @@ pub fn key_memory(plan: &Plan, params: &Parameters) -> Result<KeyMemory, ExecErr
     Ok(memory)
 }
 
+/// The plan's own rotation keys the in-order run loads under a byte budget on the key window
+/// (`ExecOptions::key_window_bytes`), predicted from the plan: what the executor's window does when it
+/// runs the plan in order (loads before each instruction the keys of its hoist group it lacks, first
+/// dropping, while over the budget, the loaded key whose next use is furthest; drops each key after
+/// its last use). Key sizes are keygen's (level-truncated).
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct WindowLoads {
+    /// Key reads, first loads and reloads together.
+    pub loads: usize,
+    /// Keys dropped before their last use (each causes one reload).
+    pub evictions: usize,
+    pub peak_bytes: u64,
+    pub peak_keys: usize,
+}
+
+/// See [`WindowLoads`]; `budget` None: no bound (loads = the number of window keys).
+pub fn key_window_loads(
+    plan: &Plan,
+    params: &Parameters,
+    budget: Option<u64>,
+) -> Result<WindowLoads, ExecError> {
+    let key_plan = KeyPlan::new(plan, params)?;
+    let resident = crate::exec::keywindow::resident_elements(params, key_plan.circuit.as_ref());
+    let flow = crate::exec::dataflow::Dataflow::new(plan);
+    let window = crate::exec::keywindow::WindowUses::new(plan, params, &flow, &resident);
+    let size = key_plan.rotation_sizes(params);
+    let bytes_of = |g: u64| size.get(&g).copied().unwrap_or(0);
+    let mut loaded: std::collections::BTreeSet<u64> = std::collections::BTreeSet::new();
+    let mut held = 0u64;
+    let mut out = WindowLoads::default();
+    for (i, need) in window.needs.iter().enumerate() {
+        let wanted: Vec<u64> = need
+            .iter()
+            .copied()
+            .filter(|g| !loaded.contains(g))
+            .collect();
+        if !wanted.is_empty() {
+            let incoming: u64 = wanted.iter().map(|&g| bytes_of(g)).sum();
+            while budget.is_some_and(|b| held + incoming > b) {
+                let Some(g) = window.victim(loaded.iter().copied(), &[i], i) else {
+                    break;
+                };
+                loaded.remove(&g);
+                held -= bytes_of(g);
+                out.evictions += 1;
+            }
+            for g in wanted {
+                loaded.insert(g);
+                held += bytes_of(g);
+                out.loads += 1;
+            }
+            out.peak_bytes = out.peak_bytes.max(held);
+            out.peak_keys = out.peak_keys.max(loaded.len());
+        }
+        for &g in need {
+            if window.next_use(g, i + 1) == usize::MAX && loaded.remove(&g) {
+                held -= bytes_of(g);
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// Memory of each rotation key as keygen makes it for `plan` (level-truncated), by Galois element.
+pub(crate) fn rotation_key_sizes(
+    plan: &Plan,
+    params: &Parameters,
+) -> Result<std::collections::HashMap<u64, u64>, ExecError> {
+    Ok(KeyPlan::new(plan, params)?.rotation_sizes(params))
+}
+
 /// Every key `generate_keys` makes for `plan`, by kind.
 pub fn key_counts(plan: &Plan, params: &Parameters) -> Result<KeyCounts, ExecError> {
     Ok(KeyPlan::new(plan, params)?.counts())
@@ -410,12 +508,17 @@ pub fn generate_keys_with(
         if let Some(pb) = progress {
             pb.set_message("conjugation, relinearisation, encapsulation keys");
         }
+        let levels = KeyLevels {
+            rotations: BTreeMap::new(),
+            conjugation: key_plan.conjugation.unwrap_or(0),
+            relinearization: key_plan.relinearization.unwrap_or(0),
+        };
         let BootstrappingKeys {
             eval,
             to_sparse,
             from_sparse,
-        } = BootstrapKeyGenerator::new(&mut keygen)?.generate(
-            &[],
+        } = BootstrapKeyGenerator::new(&mut keygen)?.generate_at_levels(
+            &levels,
             circuit.boot_params().ephemeral_hamming_weight,
             circuit.boot_params().ephemeral_prime_bits,
             false,

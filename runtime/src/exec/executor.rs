@@ -21,9 +21,8 @@ use crate::error::RuntimeError;
 use crate::exec::client::{bootstrap_preset_of, EncapsulationKeys};
 use crate::exec::dataflow::Dataflow;
 use crate::exec::error::ExecError;
-use crate::exec::files::{EvalKeyFile, RELINEARIZATION_TAG};
+use crate::exec::files::EvalKeyFile;
 use crate::exec::keywindow::{rotate_hoisted_with, KeyWindow, LazyKeys};
-use crate::ring::automorphism::{galois_element_for_conjugation, galois_element_for_rotation};
 
 /// Relative tolerance on log2(scale) for values whose scale the executor sets exactly (products with a
 /// plaintext or constant): f64 rounding of products and quotients of scales stays far below it.
@@ -85,6 +84,9 @@ pub struct ExecStats {
     pub key_load_seconds: f64,
     pub peak_window_keys: usize,
     pub peak_window_key_bytes: u64,
+    /// Window keys dropped under `ExecOptions::key_window_bytes` before their last use (each is loaded
+    /// again, and counted again in `key_loads`).
+    pub key_evictions: usize,
 }
 
 impl ExecStats {
@@ -208,6 +210,10 @@ pub struct ExecOptions {
     /// Most bytes of live ciphertexts the parallel schedule may hold (it never holds fewer than the
     /// in-order run needs: the oldest instruction always runs). Default: twice the in-order peak.
     pub live_bytes_limit: Option<u64>,
+    /// Most bytes of the plan's own rotation keys (the key window) to hold at once, for an executor
+    /// reading its key file (`from_key_file`); keys beyond it are dropped, the one used furthest in
+    /// the future first, and read again when needed. None: every key from its first to its last use.
+    pub key_window_bytes: Option<u64>,
 }
 
 /// Which instructions run at the same time. The CKKS kernels use rayon over RNS limbs either way.
@@ -300,17 +306,7 @@ impl<'p> PlanExecutor<'p> {
     ) -> Result<Self, ExecError> {
         check_params(plan, params)?;
         let circuit = bootstrap_circuit(plan, params)?;
-        let n = params.n();
-        let mut resident: HashSet<u64> = [RELINEARIZATION_TAG, galois_element_for_conjugation(n)]
-            .into_iter()
-            .collect();
-        if let Some(c) = &circuit {
-            resident.extend(
-                c.rotations()
-                    .into_iter()
-                    .map(|k| galois_element_for_rotation(k, n)),
-            );
-        }
+        let resident = crate::exec::keywindow::resident_elements(params, circuit.as_ref());
         let keys = file.load_set(resident.iter().copied())?;
         let bootstrap = match circuit {
             Some(_) => file.load_encapsulation()?,
@@ -500,7 +496,7 @@ impl<'p> PlanExecutor<'p> {
             constant_remaining: flow.constant_uses.clone(),
             live_bytes: 0,
             next: 0,
-            window: KeyWindow::new(self.lazy.as_ref()),
+            window: KeyWindow::new(self.lazy.as_ref(), options.key_window_bytes),
         };
         let mut stats = ExecStats::default();
 
@@ -530,7 +526,7 @@ impl<'p> PlanExecutor<'p> {
             stats.widest_batch = stats.widest_batch.max(compute.len());
             state
                 .window
-                .load_for(self.lazy.as_ref(), &self.params, &compute)?;
+                .load_for(self.lazy.as_ref(), &self.params, &compute, state.next)?;
             let computed: Vec<Result<Step, ExecError>> = if compute.len() <= 1 {
                 compute
                     .iter()
@@ -639,6 +635,7 @@ impl<'p> PlanExecutor<'p> {
         stats.key_load_seconds = state.window.load_seconds;
         stats.peak_window_keys = state.window.peak_keys;
         stats.peak_window_key_bytes = state.window.peak_bytes;
+        stats.key_evictions = state.window.evictions;
         stats.seconds = start.elapsed().as_secs_f64();
         Ok(ExecOutput {
             outputs,
@@ -821,7 +818,7 @@ impl<'p> PlanExecutor<'p> {
                 let windowed = self
                     .lazy
                     .as_ref()
-                    .is_some_and(|l| !l.needs[index].is_empty());
+                    .is_some_and(|l| !l.window.needs[index].is_empty());
                 if windowed {
                     let mut ks = vec![steps];
                     for &j in members {

@@ -6,6 +6,11 @@
 //! needs it, and drops it when the last instruction that needs it has run. Instructions further ahead
 //! join a parallel batch only if their window keys are already loaded, so the window grows in plan
 //! order and peak key memory is the resident keys plus the widest in-order window.
+//!
+//! Under a byte budget (`ExecOptions::key_window_bytes`) a load that would exceed it first drops
+//! loaded keys the batch does not need, the one used furthest in the future first; a dropped key is
+//! read again from the file when the oldest instruction needs it. Reloaded keys are the same bytes, so
+//! the ciphertexts do not depend on the budget (tested).
 
 use std::collections::{HashMap, HashSet};
 use std::time::Instant;
@@ -20,27 +25,45 @@ use crate::exec::error::ExecError;
 use crate::exec::files::EvalKeyFile;
 use crate::ring::automorphism::{galois_element_for_rotation, ntt_permutation};
 
-/// Which keys a plan loads lazily from its key file, and who needs them.
+/// The keys held for the whole run by an executor on a key file: relinearisation (tag 0),
+/// conjugation, and the bootstrapping circuit's rotations.
+pub(crate) fn resident_elements(
+    params: &Parameters,
+    circuit: Option<&crate::bootstrap::BootstrapCircuit>,
+) -> HashSet<u64> {
+    let n = params.n();
+    let mut resident: HashSet<u64> = [
+        crate::exec::files::RELINEARIZATION_TAG,
+        crate::ring::automorphism::galois_element_for_conjugation(n),
+    ]
+    .into_iter()
+    .collect();
+    if let Some(c) = circuit {
+        resident.extend(
+            c.rotations()
+                .into_iter()
+                .map(|k| galois_element_for_rotation(k, n)),
+        );
+    }
+    resident
+}
+
+/// Which instructions need which window keys (the plan's rotation keys that are not resident).
 #[derive(Debug)]
-pub(crate) struct LazyKeys {
-    pub file: EvalKeyFile,
+pub(crate) struct WindowUses {
     /// Per instruction, the window keys (Galois elements) its computation needs: a rotation's own, a
     /// hoist leader's whole group's; empty for everything else.
     pub needs: Vec<Vec<u64>>,
     /// Per window key, how many instructions need it.
     pub uses: HashMap<u64, usize>,
+    /// Per window key, the instructions that need it, in plan order (for evicting the key used
+    /// furthest in the future under a byte budget).
+    pub used_at: HashMap<u64, Vec<usize>>,
 }
 
-impl LazyKeys {
-    /// The window keys of `plan`: the Galois elements its rotations use that are not in `resident`.
-    /// Refuses a file that lacks one (at open, not mid-run).
-    pub fn new(
-        plan: &Plan,
-        params: &Parameters,
-        flow: &Dataflow,
-        resident: &HashSet<u64>,
-        file: EvalKeyFile,
-    ) -> Result<Self, ExecError> {
+impl WindowUses {
+    /// The Galois elements `plan`'s rotations use that are not in `resident`, by instruction.
+    pub fn new(plan: &Plan, params: &Parameters, flow: &Dataflow, resident: &HashSet<u64>) -> Self {
         let n = params.n();
         let element = |index: usize| match plan.instrs[index].op {
             CtOp::Rotate { steps, .. } => Some(galois_element_for_rotation(steps, n)),
@@ -48,6 +71,7 @@ impl LazyKeys {
         };
         let mut needs = vec![Vec::new(); plan.instrs.len()];
         let mut uses: HashMap<u64, usize> = HashMap::new();
+        let mut used_at: HashMap<u64, Vec<usize>> = HashMap::new();
         for (index, need) in needs.iter_mut().enumerate() {
             if flow.is_follower[index] {
                 continue;
@@ -60,20 +84,88 @@ impl LazyKeys {
             group.sort_unstable();
             group.dedup();
             for &g in &group {
-                if !file.has(g) {
-                    return Err(ExecError::BadFile {
-                        file: file.name().to_string(),
-                        what: format!(
-                            "holds no key for Galois element {g}, which instruction {index} \
-                             rotates with; re-run fhec keygen for this plan"
-                        ),
-                    });
-                }
                 *uses.entry(g).or_default() += 1;
+                used_at.entry(g).or_default().push(index);
             }
             *need = group;
         }
-        Ok(Self { file, needs, uses })
+        Self {
+            needs,
+            uses,
+            used_at,
+        }
+    }
+
+    /// The first instruction at or after `from` that needs key `g` (`usize::MAX`: none).
+    pub fn next_use(&self, g: u64, from: usize) -> usize {
+        let at = self.used_at.get(&g).map_or(&[][..], Vec::as_slice);
+        at.get(at.partition_point(|&i| i < from))
+            .copied()
+            .unwrap_or(usize::MAX)
+    }
+
+    /// The key to drop to make room, among `loaded`: not one `batch` needs, the one whose next use at
+    /// or after the oldest instruction not yet run (`next`) is furthest (Belady's rule, which
+    /// minimises the reloads of a known sequence of uses; ties to the larger element).
+    pub fn victim(
+        &self,
+        loaded: impl Iterator<Item = u64>,
+        batch: &[usize],
+        next: usize,
+    ) -> Option<u64> {
+        loaded
+            .filter(|g| !batch.iter().any(|&i| self.needs[i].contains(g)))
+            .max_by_key(|&g| (self.next_use(g, next), g))
+    }
+}
+
+/// Which keys a plan loads lazily from its key file, and who needs them.
+#[derive(Debug)]
+pub(crate) struct LazyKeys {
+    pub file: EvalKeyFile,
+    pub window: WindowUses,
+    /// Per window key, its memory once loaded as keygen makes it (level-truncated; the budget's
+    /// estimate before a load).
+    pub sizes: HashMap<u64, u64>,
+}
+
+impl LazyKeys {
+    /// The window keys of `plan` (see `WindowUses`). Refuses a file that lacks one (at open, not
+    /// mid-run).
+    pub fn new(
+        plan: &Plan,
+        params: &Parameters,
+        flow: &Dataflow,
+        resident: &HashSet<u64>,
+        file: EvalKeyFile,
+    ) -> Result<Self, ExecError> {
+        let window = WindowUses::new(plan, params, flow, resident);
+        for (index, need) in window.needs.iter().enumerate() {
+            if let Some(&g) = need.iter().find(|&&g| !file.has(g)) {
+                return Err(ExecError::BadFile {
+                    file: file.name().to_string(),
+                    what: format!(
+                        "holds no key for Galois element {g}, which instruction {index} rotates \
+                         with; re-run fhec keygen for this plan"
+                    ),
+                });
+            }
+        }
+        let sizes = crate::exec::client::rotation_key_sizes(plan, params)?;
+        Ok(Self {
+            file,
+            window,
+            sizes,
+        })
+    }
+
+    /// The memory key `g` takes once loaded (keygen's size; twice what the file stores for a key the
+    /// plan does not predict).
+    fn expanded_bytes(&self, g: u64) -> u64 {
+        self.sizes
+            .get(&g)
+            .copied()
+            .unwrap_or_else(|| 2 * self.file.stored_bytes(g))
     }
 }
 
@@ -95,19 +187,45 @@ pub(crate) struct KeyWindow {
     pub load_seconds: f64,
     pub peak_keys: usize,
     pub peak_bytes: u64,
+    /// Most bytes of window keys to hold (None: no bound). A batch's own keys are always loaded, so
+    /// a budget below one batch's need is exceeded by that need, not refused.
+    budget: Option<u64>,
+    /// Keys dropped for the budget while an instruction still to run needs them (each is read again
+    /// at its next use).
+    pub evictions: usize,
 }
 
 impl KeyWindow {
-    pub fn new(lazy: Option<&LazyKeys>) -> Self {
+    pub fn new(lazy: Option<&LazyKeys>, budget: Option<u64>) -> Self {
         Self {
-            remaining: lazy.map(|l| l.uses.clone()).unwrap_or_default(),
+            remaining: lazy.map(|l| l.window.uses.clone()).unwrap_or_default(),
+            budget,
             ..Self::default()
+        }
+    }
+
+    /// Makes room for `incoming` bytes under the budget by dropping loaded keys `batch` does not need
+    /// (`WindowUses::victim`).
+    fn evict_for(&mut self, lazy: &LazyKeys, batch: &[usize], next: usize, incoming: u64) {
+        let Some(budget) = self.budget else { return };
+        while self.bytes + incoming > budget {
+            let Some(g) = lazy.window.victim(self.keys.keys().copied(), batch, next) else {
+                return;
+            };
+            if let Some(k) = self.keys.remove(&g) {
+                self.bytes -= k.key.size_bytes() as u64;
+                self.evictions += 1;
+            }
         }
     }
 
     /// Whether every window key instruction `index` needs is loaded.
     pub fn ready(&self, lazy: Option<&LazyKeys>, index: usize) -> bool {
-        lazy.is_none_or(|l| l.needs[index].iter().all(|g| self.keys.contains_key(g)))
+        lazy.is_none_or(|l| {
+            l.window.needs[index]
+                .iter()
+                .all(|g| self.keys.contains_key(g))
+        })
     }
 
     /// Loads the window keys the instructions of a batch need (in parallel: each load reads its item
@@ -117,11 +235,12 @@ impl KeyWindow {
         lazy: Option<&LazyKeys>,
         params: &Parameters,
         batch: &[usize],
+        next: usize,
     ) -> Result<(), ExecError> {
         let Some(lazy) = lazy else { return Ok(()) };
         let mut wanted: Vec<u64> = batch
             .iter()
-            .flat_map(|&i| lazy.needs[i].iter().copied())
+            .flat_map(|&i| lazy.window.needs[i].iter().copied())
             .filter(|g| !self.keys.contains_key(g))
             .collect();
         if wanted.is_empty() {
@@ -129,6 +248,8 @@ impl KeyWindow {
         }
         wanted.sort_unstable();
         wanted.dedup();
+        let incoming = wanted.iter().map(|&g| lazy.expanded_bytes(g)).sum();
+        self.evict_for(lazy, batch, next, incoming);
         let start = Instant::now();
         let loaded = wanted
             .into_par_iter()
@@ -152,7 +273,7 @@ impl KeyWindow {
     /// Instruction `index` has run: drops the keys nothing still needs.
     pub fn release(&mut self, lazy: Option<&LazyKeys>, index: usize) {
         let Some(lazy) = lazy else { return };
-        for g in &lazy.needs[index] {
+        for g in &lazy.window.needs[index] {
             if let Some(n) = self.remaining.get_mut(g) {
                 *n = n.saturating_sub(1);
                 if *n == 0 {

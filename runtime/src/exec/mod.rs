@@ -20,8 +20,8 @@ pub mod synthetic;
 
 pub use client::{
     bootstrap_declaration, bootstrap_preset_of, bootstrap_rotations, encrypt_inputs, generate_keys,
-    generate_keys_with, held_key_bytes, key_counts, key_memory, ClientKeys, EncapsulationKeys,
-    KeyCounts, KeyMemory, PlanDecryptor, PlanKeys,
+    generate_keys_with, held_key_bytes, key_counts, key_memory, key_window_loads, ClientKeys,
+    EncapsulationKeys, KeyCounts, KeyMemory, PlanDecryptor, PlanKeys, WindowLoads,
 };
 pub use error::ExecError;
 pub use executor::{ExecOptions, ExecOutput, ExecStats, PlanExecutor, Schedule};
