@@ -84,6 +84,8 @@ pub struct CompileReport {
     pub frames_used_for_prediction: usize,
     /// The bootstrap placement search against the greedy placement (when bootstrapping is declared).
     pub placement: Option<crate::state::PlacementSummary>,
+    /// The bootstrap inputs' scaling into the declared range (when bootstrapping is declared).
+    pub bootstrap_inputs: Option<crate::passes::bootstrap_inputs::BootstrapInputs>,
 }
 
 /// CKKS noise estimate added to the approximation error: a few times the fresh-encryption noise
@@ -256,6 +258,7 @@ pub fn build_report(state: &CompileState, plan: &Plan) -> Result<CompileReport, 
         approximations,
         frames_used_for_prediction: frames.len(),
         placement: state.placement.clone(),
+        bootstrap_inputs: state.bootstrap_inputs.clone(),
     })
 }
 
@@ -297,7 +300,7 @@ impl CompileReport {
             self.input_level,
             self.bootstraps,
             if self.bootstrapping_declared {
-                " (bootstrapping declared by the parameters; simulated as identity)"
+                " (bootstrapping declared by the parameters; simulated with EvalMod's systematic error)"
             } else {
                 ""
             }
@@ -342,6 +345,20 @@ impl CompileReport {
                 p.forced_groups,
                 p.groups,
                 p.tried
+            );
+        }
+        if let Some(b) = &self.bootstrap_inputs {
+            s += &format!(
+                "bootstrap inputs: bound {:.3}, EvalMod error at the waterline <= {:.2e} (simulated, margin included); {} of {} labelled lower (factor <= {:.2}; {} folded into their products, {} by a product and rescale, {} at level 0 left); predicted refresh error <= {:.2e}\n",
+                b.max_bound,
+                b.max_evalmod_error,
+                b.folded + b.inserted,
+                b.bootstraps,
+                b.max_factor,
+                b.folded,
+                b.inserted,
+                b.unscaled,
+                b.max_predicted_error
             );
         }
         for c in &self.convolutions {

@@ -151,6 +151,8 @@ pub struct CompileState {
     /// What the bootstrap placement search found (set by `manage-scales` when bootstrapping is
     /// declared).
     pub placement: Option<PlacementSummary>,
+    /// How the bootstrap inputs were scaled into the declared range (set by `manage-scales`).
+    pub bootstrap_inputs: Option<crate::passes::bootstrap_inputs::BootstrapInputs>,
 }
 
 /// The bootstrap placement search's result against the greedy placement it starts from.
@@ -183,6 +185,7 @@ impl CompileState {
             depth_needed: None,
             level_hints: BTreeMap::new(),
             placement: None,
+            bootstrap_inputs: None,
         }
     }
 }

@@ -191,7 +191,7 @@ pub fn run(args: &SimulateArgs) -> Result<(), CompileCmdError> {
         );
         if report.bootstraps_simulated > 0 {
             println!(
-                "{} bootstraps simulated as identity",
+                "{} bootstraps simulated with EvalMod's systematic error (its noise is not simulated)",
                 report.bootstraps_simulated
             );
         }

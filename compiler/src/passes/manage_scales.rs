@@ -18,6 +18,7 @@ use std::collections::{BTreeMap, HashMap, HashSet};
 
 use fhec_ir::plan::{CtId, CtOp, Instr};
 
+use super::bootstrap_inputs::{scale_bootstrap_inputs, BOUND_FRAMES};
 use crate::cost::{instrs_seconds, CostTable};
 use crate::state::PlacementSummary;
 
@@ -561,6 +562,19 @@ impl Pass for ManageScales {
             }
         }
         plan.instrs = em.out;
+        if plan.bootstrap.is_some() {
+            let frames: Vec<Vec<Vec<f64>>> = state
+                .calibration
+                .iter()
+                .take(BOUND_FRAMES)
+                .map(|f| f.iter().map(|t| t.data.clone()).collect())
+                .collect();
+            state.bootstrap_inputs = Some(scale_bootstrap_inputs(
+                plan,
+                &frames,
+                state.options.range_margin,
+            )?);
+        }
         state.managed = true;
         Ok(())
     }

@@ -1,5 +1,7 @@
-//! One file per pass; see `crate::pass::all_passes` for the default order.
+//! One file per pass; see `crate::pass::all_passes` for the default order. `bootstrap_inputs` is a
+//! step of `manage-scales`.
 
+pub mod bootstrap_inputs;
 pub mod calibrate;
 pub mod collect_rotations;
 pub mod fold_affine;

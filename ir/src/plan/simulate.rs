@@ -1,7 +1,9 @@
 //! The slot-level simulator: runs a plan on cleartext complex slot vectors with the same op semantics as
 //! the CKKS executor (cyclic rotations over the slot count, constants periodic, approximations exactly as
-//! scheduled) but no encryption and no noise. Levels and scales are not tracked here (the verifier does
-//! that); rescaling and level drops leave the message unchanged, bootstrapping is the identity.
+//! scheduled) but no encryption and no noise. Levels are not tracked here (the verifier does that);
+//! rescaling and level drops leave the message unchanged. A bootstrap applies EvalMod's systematic
+//! error ([`evalmod_model`]), which depends on the input's scale label; every other error of the
+//! bootstrap is noise and not simulated.
 
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 
@@ -22,6 +24,9 @@ trait Slot:
     fn scale(self, k: f64) -> Self;
     fn conj(self) -> Self;
     fn re(self) -> f64;
+    fn to_c64(self) -> C64;
+    /// max(|re|, |im|).
+    fn max_abs_part(self) -> f64;
 }
 
 impl Slot for C64 {
@@ -40,6 +45,12 @@ impl Slot for C64 {
     fn re(self) -> f64 {
         self.re
     }
+    fn to_c64(self) -> C64 {
+        self
+    }
+    fn max_abs_part(self) -> f64 {
+        self.re.abs().max(self.im.abs())
+    }
 }
 
 impl Slot for f64 {
@@ -57,6 +68,12 @@ impl Slot for f64 {
     }
     fn re(self) -> f64 {
         self
+    }
+    fn to_c64(self) -> C64 {
+        C64::real(self)
+    }
+    fn max_abs_part(self) -> f64 {
+        self.abs()
     }
 }
 
@@ -80,8 +97,142 @@ pub struct SimOutput {
     pub blocks: Vec<(String, Vec<f64>)>,
     /// Approximation inputs found outside their fitted domain.
     pub domain_violations: Vec<DomainViolation>,
-    /// Number of bootstraps executed (each the identity here).
+    /// Number of bootstraps executed.
     pub bootstraps: usize,
+    /// Per bootstrap, in plan order: the largest |slot| of its input (every slot, gaps included: the
+    /// bootstrap refreshes them all).
+    pub bootstrap_input_max_abs: Vec<f64>,
+    /// Per bootstrap: the largest |change| EvalMod's modelled error made to a slot.
+    pub bootstrap_evalmod_error: Vec<f64>,
+}
+
+/// (3/40) (2 pi)^4: EvalMod's arcsine-corrected sine, arcsin3(sin y) = y + y^3/6 composed with
+/// sin y, is y - (3/40) y^5 + O(y^7); with y = 2 pi t / q_0 a coefficient t = Delta a of the
+/// message polynomial comes back as a (1 - (3/40) (2 pi t / q_0)^4). The runtime's presets all use
+/// this correction (`BootstrapParams::arcsine`); the Chebyshev fit of the sine and the double angles
+/// are exact far below it (docs/bootstrapping.md) and count as noise.
+pub const EVALMOD_QUINTIC: f64 = 0.075 * 1558.545_456_544_039_4;
+
+/// EvalMod's systematic error on one refreshed slot vector `z` (n slots, the message of a ring of
+/// degree 2n, the subring of a sparse packing) labelled at 2^`log_scale`, with a first prime of
+/// `log_q0` bits. EvalMod acts on the polynomial's coefficients, not on the slots: the coefficients
+/// a_j of z (inverse canonical embedding, slot k at the root zeta^(5^k)) each lose
+/// `EVALMOD_QUINTIC (a_j 2^log_scale / q_0)^4` of themselves, and the slots are re-embedded. A message
+/// spread over many slots has coefficients far below its largest slot (the slot-wise bound
+/// overstates the error of the bundled models' refreshes by ~300x); a constant message has one
+/// coefficient equal to it. `real_slots`: the full-packing circuit refreshes the real parts, as
+/// x + conj(x) at twice the label, which doubles every coefficient t.
+pub fn evalmod_model(z: &[C64], log_scale: f64, log_q0: f64, real_slots: bool) -> Vec<C64> {
+    let n = z.len();
+    if n == 0 || !n.is_power_of_two() {
+        return z.to_vec();
+    }
+    let degree = 2 * n;
+    let two_degree = 2 * degree;
+    let input: Vec<C64> = if real_slots {
+        z.iter().map(|c| C64::real(c.re)).collect()
+    } else {
+        z.to_vec()
+    };
+    // Slot k sits at the odd exponent e_k = 5^k mod 2 degree, its conjugate at 2 degree - e_k; index
+    // r = (e - 1) / 2 over the degree odd exponents.
+    let mut exponent = Vec::with_capacity(n);
+    let mut e = 1usize;
+    for _ in 0..n {
+        exponent.push(e);
+        e = e * 5 % two_degree;
+    }
+    let mut w = vec![C64::ZERO; degree];
+    for (k, &e) in exponent.iter().enumerate() {
+        w[(e - 1) / 2] = input[k];
+        w[(two_degree - e - 1) / 2] = input[k].conj();
+    }
+    // a_j = (1 / degree) zeta^-j sum_r w_r omega^-jr, zeta = exp(i pi / degree), omega = zeta^2.
+    let tables = cached_twiddles(degree);
+    let (roots, zetas) = (&tables.0, &tables.1);
+    dft(&mut w, -1.0, roots);
+    let doubled = if real_slots { 1.0 } else { 0.0 };
+    let d4 = (log_scale + doubled - log_q0).exp2().powi(4);
+    let mut b: Vec<C64> = w
+        .iter()
+        .enumerate()
+        .map(|(j, &wj)| {
+            let zeta_j = zetas[j];
+            let a = (wj * zeta_j.conj()).re / degree as f64;
+            let delta = -EVALMOD_QUINTIC * d4 * a.powi(5);
+            // The slot error is sum_j delta_j zeta^(j e_k) = sum_j (delta_j zeta^j) omega^(j r_k).
+            zeta_j.scale(delta)
+        })
+        .collect();
+    dft(&mut b, 1.0, roots);
+    exponent
+        .iter()
+        .enumerate()
+        .map(|(k, &e)| input[k] + b[(e - 1) / 2])
+        .collect()
+}
+
+thread_local! {
+    /// The last ring degree's twiddles: a simulation refreshes at one degree, many times.
+    static TWIDDLES: std::cell::RefCell<Option<(usize, std::rc::Rc<(Vec<C64>, Vec<C64>)>)>> =
+        const { std::cell::RefCell::new(None) };
+}
+
+/// ([`twiddles`]`(degree)`, [`twiddles`]`(2 degree)`), computed once per thread and degree.
+fn cached_twiddles(degree: usize) -> std::rc::Rc<(Vec<C64>, Vec<C64>)> {
+    TWIDDLES.with(|cell| {
+        let mut cached = cell.borrow_mut();
+        match &*cached {
+            Some((d, t)) if *d == degree => t.clone(),
+            _ => {
+                let t = std::rc::Rc::new((twiddles(degree), twiddles(2 * degree)));
+                *cached = Some((degree, t.clone()));
+                t
+            }
+        }
+    })
+}
+
+/// exp(2 pi i k / n) for k < n / 2 (the largest stage's twiddles; a smaller stage strides them).
+fn twiddles(n: usize) -> Vec<C64> {
+    (0..n / 2)
+        .map(|k| C64::cis(2.0 * std::f64::consts::PI * k as f64 / n as f64))
+        .collect()
+}
+
+/// In place: a[r] <- sum_j a[j] exp(sign 2 pi i j r / len), len a power of two (radix 2);
+/// `roots` = [`twiddles`]`(len)`.
+fn dft(a: &mut [C64], sign: f64, roots: &[C64]) {
+    let n = a.len();
+    let mut j = 0usize;
+    for i in 1..n {
+        let mut bit = n >> 1;
+        while j & bit != 0 {
+            j ^= bit;
+            bit >>= 1;
+        }
+        j |= bit;
+        if i < j {
+            a.swap(i, j);
+        }
+    }
+    let mut len = 2;
+    while len <= n {
+        let half = len / 2;
+        let stride = n / len;
+        for chunk in a.chunks_mut(len) {
+            let (lo, hi) = chunk.split_at_mut(half);
+            for (k, (u, v)) in lo.iter_mut().zip(hi.iter_mut()).enumerate() {
+                let t = roots[k * stride];
+                let t = if sign < 0.0 { t.conj() } else { t };
+                let x = *u;
+                let y = *v * t;
+                *u = x + y;
+                *v = x - y;
+            }
+        }
+        len <<= 1;
+    }
 }
 
 /// The slot vector an encryptor builds for `ct` from the flat tensor `values`.
@@ -209,6 +360,22 @@ fn run<T: Slot>(plan: &Plan, inputs: &[Vec<f64>]) -> Result<SimOutput, PlanError
     }
     let mut violations = Vec::new();
     let mut bootstraps = 0usize;
+    let mut bootstrap_input_max_abs = Vec::new();
+    let mut bootstrap_evalmod_error = Vec::new();
+    let log_q0 = plan.params.log_q.first().map_or(0.0, |&q| f64::from(q));
+    // Full packing (N/2 slots): the runtime's bootstrapping presets all refresh real slots there
+    // (`BootstrapParams::real_slots`), and project complex slots onto their real parts.
+    let full_packing = plan.params.log_n >= 1 && slots == 1usize << (plan.params.log_n - 1);
+    // The scale label of every value (a bootstrap's error depends on its input's).
+    let log_scale_of: HashMap<CtId, f64> =
+        plan.instrs.iter().map(|i| (i.out, i.log_scale)).collect();
+    // A plan before liveness frees nothing: free each value after its last use here, so that a
+    // 2^15-slot plan of thousands of values fits (outputs are kept to the end).
+    let computed_frees = plan
+        .instrs
+        .iter()
+        .all(|i| i.free_after.is_empty())
+        .then(|| last_uses(plan));
     let mut values: HashMap<CtId, Vec<T>> = HashMap::new();
     let mut pool: Vec<Vec<T>> = Vec::new();
     let mut scratch: Vec<C64> = Vec::new();
@@ -304,7 +471,21 @@ fn run<T: Slot>(plan: &Plan, inputs: &[Vec<f64>]) -> Result<SimOutput, PlanError
             }
             CtOp::Bootstrap { x } => {
                 bootstraps += 1;
-                out.extend_from_slice(get(x)?)
+                let v = get(x)?;
+                bootstrap_input_max_abs
+                    .push(v.iter().map(|c| c.max_abs_part()).fold(0.0, f64::max));
+                let log_scale = log_scale_of.get(&x).copied().unwrap_or(ins.log_scale);
+                scratch.clear();
+                scratch.extend(v.iter().map(|c| c.to_c64()));
+                let refreshed = evalmod_model(&scratch, log_scale, log_q0, full_packing);
+                bootstrap_evalmod_error.push(
+                    refreshed
+                        .iter()
+                        .zip(&scratch)
+                        .map(|(a, b)| (*a - *b).abs())
+                        .fold(0.0, f64::max),
+                );
+                out.extend(refreshed.into_iter().map(T::from_c64));
             }
         }
         let result = out;
@@ -341,7 +522,11 @@ fn run<T: Slot>(plan: &Plan, inputs: &[Vec<f64>]) -> Result<SimOutput, PlanError
         if block_values_used.contains(&ins.out) {
             pinned.insert(ins.out, values[&ins.out].clone());
         }
-        for v in &ins.free_after {
+        let frees = match &computed_frees {
+            Some(f) => f.get(index).map_or(&[][..], Vec::as_slice),
+            None => &ins.free_after,
+        };
+        for v in frees {
             if let Some(buf) = values.remove(v) {
                 pool.push(buf);
             }
@@ -362,5 +547,30 @@ fn run<T: Slot>(plan: &Plan, inputs: &[Vec<f64>]) -> Result<SimOutput, PlanError
         blocks,
         domain_violations: violations,
         bootstraps,
+        bootstrap_input_max_abs,
+        bootstrap_evalmod_error,
     })
+}
+
+/// Per instruction, the values whose last use it is (never an output's value).
+fn last_uses(plan: &Plan) -> Vec<Vec<CtId>> {
+    let kept: BTreeSet<CtId> = plan
+        .outputs
+        .iter()
+        .flat_map(|o| o.cts.iter().map(|c| c.value))
+        .collect();
+    let mut last: HashMap<CtId, usize> = HashMap::new();
+    for (k, ins) in plan.instrs.iter().enumerate() {
+        last.insert(ins.out, k);
+        for v in ins.op.operands() {
+            last.insert(v, k);
+        }
+    }
+    let mut frees = vec![Vec::new(); plan.instrs.len()];
+    for (v, k) in last {
+        if !kept.contains(&v) {
+            frees[k].push(v);
+        }
+    }
+    frees
 }
