@@ -270,10 +270,7 @@ impl Encoder {
         if rounded.iter().all(|c| c.abs() < SMALL) {
             let small: Vec<i64> = rounded.iter().map(|&c| c as i64).collect();
             ring.for_each_limb(&mut poly, |_, plan, limb| {
-                let m = plan.modulus();
-                limb.iter_mut()
-                    .zip(&small)
-                    .for_each(|(x, &c)| *x = m.reduce_i64(c));
+                crate::ring::limbs::reduce_signed(plan.modulus(), &small, limb);
                 plan.forward(limb);
             });
         } else if rounded.iter().all(|c| c.abs() < 2f64.powi(126)) {

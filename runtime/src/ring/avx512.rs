@@ -611,3 +611,32 @@ pub unsafe fn sub_mul_const_limb(a: &[u64], o: &mut [u64], w: u64, ws: u64, q: u
         _mm512_storeu_epi64(o.as_mut_ptr().add(c) as *mut i64, r);
     }
 }
+
+/// out[c] = src[c] mod q for signed 64-bit src, as `Modulus::reduce_i64` (one-word Barrett of |x| with
+/// `Modulus::reduce_const`, negated for negative x): the encoder's and `from_signed`'s reduction.
+///
+/// # Safety
+/// As `pointwise_raw`; `src` and `out` of one length, a multiple of 8; q < 2^62.
+#[target_feature(enable = "avx512f,avx512dq")]
+pub unsafe fn reduce_signed(src: &[i64], out: &mut [u64], q: u64, q_reduce: u64) {
+    assert!(src.len() == out.len() && out.len().is_multiple_of(8) && q < 1 << 62);
+    let (qv, rv) = (
+        _mm512_set1_epi64(q as i64),
+        _mm512_set1_epi64(q_reduce as i64),
+    );
+    let zero = _mm512_setzero_si512();
+    for c in (0..out.len()).step_by(8) {
+        let x = _mm512_loadu_epi64(src.as_ptr().add(c));
+        let negative = _mm512_cmplt_epi64_mask(x, zero);
+        // |x| as unsigned (i64::MIN maps to 2^63, as `unsigned_abs`).
+        let magnitude = _mm512_abs_epi64(x);
+        let quot = mul_hi(magnitude, rv);
+        let r = sub_if_ge(
+            _mm512_sub_epi64(magnitude, _mm512_mullo_epi64(quot, qv)),
+            qv,
+        );
+        let negated = sub_if_ge(_mm512_sub_epi64(qv, r), qv);
+        let r = _mm512_mask_mov_epi64(r, negative, negated);
+        _mm512_storeu_epi64(out.as_mut_ptr().add(c) as *mut i64, r);
+    }
+}

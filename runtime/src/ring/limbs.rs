@@ -249,6 +249,29 @@ fn tensor_scalar(m: &Modulus, x: [&[u64]; 4], o: [&mut [u64]; 3]) {
     }
 }
 
+/// out = src mod m for small signed integers (the same integers in every limb: encodings, `from_signed`).
+pub fn reduce_signed(m: &Modulus, src: &[i64], out: &mut [u64]) {
+    reduce_signed_with(m, src, out, true);
+}
+
+/// `reduce_signed`, on the scalar path unless `simd`.
+pub fn reduce_signed_with(m: &Modulus, src: &[i64], out: &mut [u64], simd: bool) {
+    assert_eq!(src.len(), out.len());
+    #[cfg(target_arch = "x86_64")]
+    if simd && avx512_serves(m, out.len()) {
+        // SAFETY: as in `pointwise_with`.
+        #[expect(unsafe_code, reason = "AVX-512 kernel after the run-time CPU check")]
+        unsafe {
+            crate::ring::avx512::reduce_signed(src, out, m.value(), m.reduce_const())
+        };
+        return;
+    }
+    let _ = simd;
+    for (o, &c) in out.iter_mut().zip(src) {
+        *o = m.reduce_i64(c);
+    }
+}
+
 /// o = (a - o) * w mod m, in place over `o` (every residue below m).
 pub fn sub_mul_const(m: &Modulus, a: &[u64], o: &mut [u64], w: ShoupConst) {
     sub_mul_const_with(m, a, o, w, true);
@@ -428,6 +451,22 @@ mod tests {
             for c in 0..len {
                 let centred = l.center(from_l[c]) as i128;
                 prop_assert_eq!(r_scalar[c] as i128, centred.rem_euclid(p as i128));
+            }
+            // Signed integers of every size, i64::MIN and MAX included.
+            let signed: Vec<i64> = a
+                .iter()
+                .enumerate()
+                .map(|(c, &x)| {
+                    let x = x.wrapping_mul(0x9E37_79B9_7F4A_7C15) as i64;
+                    match c % 5 { 0 => i64::MIN, 1 => i64::MAX, 2 => x >> 40, _ => x }
+                })
+                .collect();
+            let (mut i_simd, mut i_scalar) = (vec![0u64; len], vec![0u64; len]);
+            reduce_signed_with(&m, &signed, &mut i_simd, true);
+            reduce_signed_with(&m, &signed, &mut i_scalar, false);
+            prop_assert_eq!(&i_simd, &i_scalar);
+            for c in 0..len {
+                prop_assert_eq!(i_scalar[c] as i128, (signed[c] as i128).rem_euclid(p as i128));
             }
             let (mut n_simd, mut n_scalar) = (a.clone(), a.clone());
             neg_assign_with(&m, &mut n_simd, true);

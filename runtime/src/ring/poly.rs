@@ -413,10 +413,9 @@ impl RingContext {
     pub fn from_signed(&self, coeffs: &[i64], q_len: usize, p_len: usize) -> RnsPoly {
         let mut a = self.zero(q_len, p_len, Form::Coeff);
         self.for_each_limb(&mut a, |_, plan, limb| {
-            let m = plan.modulus();
-            limb.iter_mut()
-                .zip(coeffs)
-                .for_each(|(x, &c)| *x = m.reduce_i64(c));
+            // Coefficients beyond `coeffs` stay zero.
+            let k = coeffs.len().min(limb.len());
+            limbs::reduce_signed(plan.modulus(), &coeffs[..k], &mut limb[..k])
         });
         a
     }
