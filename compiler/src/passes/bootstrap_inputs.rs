@@ -30,7 +30,7 @@ use fhec_ir::plan::{simulate, CtId, CtOp, Instr, Plan};
 use crate::error::CompileError;
 
 /// Calibration frames simulated to bound the bootstrap inputs.
-pub const BOUND_FRAMES: usize = 4;
+pub const BOUND_FRAMES: usize = 2;
 
 /// A plaintext factor is not encoded below this scale (its rounding is then 2^-24 of a unit).
 const MIN_FACTOR_LOG_SCALE: f64 = 24.0;

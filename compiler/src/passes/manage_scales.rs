@@ -168,6 +168,9 @@ fn depths(instrs: &[Instr]) -> (HashMap<CtId, u32>, Vec<usize>) {
     (d, first_at)
 }
 
+/// One scheduling's emitter and each unmanaged value's managed counterpart.
+type Scheduled<'a> = (Emitter<'a>, HashMap<CtId, M>);
+
 /// The inputs of one scheduling of the unmanaged plan: the same for every placement tried.
 struct Schedule<'a> {
     instrs: &'a [Instr],
@@ -413,7 +416,7 @@ fn bootstraps_in(instrs: &[Instr]) -> usize {
 fn place_bootstraps<'a>(
     ctx: &Schedule<'a>,
     table: &CostTable,
-) -> Result<((Emitter<'a>, HashMap<CtId, M>), PlacementSummary), CompileError> {
+) -> Result<(Scheduled<'a>, PlacementSummary), CompileError> {
     let groups = hint_groups(ctx.instrs, ctx.hints);
     let mut forced: HashSet<CtId> = HashSet::new();
     let mut best = ctx.emit(&forced)?;

@@ -111,7 +111,7 @@ pub struct SimOutput {
 /// message polynomial comes back as a (1 - (3/40) (2 pi t / q_0)^4). The runtime's presets all use
 /// this correction (`BootstrapParams::arcsine`); the Chebyshev fit of the sine and the double angles
 /// are exact far below it (docs/bootstrapping.md) and count as noise.
-pub const EVALMOD_QUINTIC: f64 = 0.075 * 1558.545_456_544_039_4;
+pub const EVALMOD_QUINTIC: f64 = 0.075 * 1_558.545_456_544;
 
 /// EvalMod's systematic error on one refreshed slot vector `z` (n slots, the message of a ring of
 /// degree 2n, the subring of a sparse packing) labelled at 2^`log_scale`, with a first prime of
@@ -136,56 +136,55 @@ pub fn evalmod_model(z: &[C64], log_scale: f64, log_q0: f64, real_slots: bool) -
     };
     // Slot k sits at the odd exponent e_k = 5^k mod 2 degree, its conjugate at 2 degree - e_k; index
     // r = (e - 1) / 2 over the degree odd exponents.
-    let mut exponent = Vec::with_capacity(n);
-    let mut e = 1usize;
-    for _ in 0..n {
-        exponent.push(e);
-        e = e * 5 % two_degree;
-    }
+    let tables = cached_tables(degree);
+    let (roots, zetas, exponent) = (&tables.0, &tables.1, &tables.2);
     let mut w = vec![C64::ZERO; degree];
     for (k, &e) in exponent.iter().enumerate() {
         w[(e - 1) / 2] = input[k];
         w[(two_degree - e - 1) / 2] = input[k].conj();
     }
     // a_j = (1 / degree) zeta^-j sum_r w_r omega^-jr, zeta = exp(i pi / degree), omega = zeta^2.
-    let tables = cached_twiddles(degree);
-    let (roots, zetas) = (&tables.0, &tables.1);
     dft(&mut w, -1.0, roots);
     let doubled = if real_slots { 1.0 } else { 0.0 };
     let d4 = (log_scale + doubled - log_q0).exp2().powi(4);
-    let mut b: Vec<C64> = w
-        .iter()
-        .enumerate()
-        .map(|(j, &wj)| {
-            let zeta_j = zetas[j];
-            let a = (wj * zeta_j.conj()).re / degree as f64;
-            let delta = -EVALMOD_QUINTIC * d4 * a.powi(5);
-            // The slot error is sum_j delta_j zeta^(j e_k) = sum_j (delta_j zeta^j) omega^(j r_k).
-            zeta_j.scale(delta)
-        })
-        .collect();
-    dft(&mut b, 1.0, roots);
+    // In place, w_j becomes delta_j zeta^j: the slot error is sum_j delta_j zeta^(j e_k) =
+    // sum_j (delta_j zeta^j) omega^(j r_k).
+    for (j, wj) in w.iter_mut().enumerate() {
+        let zeta_j = zetas[j];
+        let a = (*wj * zeta_j.conj()).re / degree as f64;
+        *wj = zeta_j.scale(-EVALMOD_QUINTIC * d4 * a.powi(5));
+    }
+    dft(&mut w, 1.0, roots);
     exponent
         .iter()
         .enumerate()
-        .map(|(k, &e)| input[k] + b[(e - 1) / 2])
+        .map(|(k, &e)| input[k] + w[(e - 1) / 2])
         .collect()
 }
 
+/// Per ring degree: the DFT's twiddles, zeta^j (j < degree) and the slots' exponents 5^k.
+type Tables = std::rc::Rc<(Vec<C64>, Vec<C64>, Vec<usize>)>;
+
 thread_local! {
-    /// The last ring degree's twiddles: a simulation refreshes at one degree, many times.
-    static TWIDDLES: std::cell::RefCell<Option<(usize, std::rc::Rc<(Vec<C64>, Vec<C64>)>)>> =
+    /// The last ring degree's tables: a simulation refreshes at one degree, many times.
+    static TABLES: std::cell::RefCell<Option<(usize, Tables)>> =
         const { std::cell::RefCell::new(None) };
 }
 
-/// ([`twiddles`]`(degree)`, [`twiddles`]`(2 degree)`), computed once per thread and degree.
-fn cached_twiddles(degree: usize) -> std::rc::Rc<(Vec<C64>, Vec<C64>)> {
-    TWIDDLES.with(|cell| {
+/// The [`Tables`] of `degree`, computed once per thread and degree.
+fn cached_tables(degree: usize) -> Tables {
+    TABLES.with(|cell| {
         let mut cached = cell.borrow_mut();
         match &*cached {
             Some((d, t)) if *d == degree => t.clone(),
             _ => {
-                let t = std::rc::Rc::new((twiddles(degree), twiddles(2 * degree)));
+                let mut exponent = Vec::with_capacity(degree / 2);
+                let mut e = 1usize;
+                for _ in 0..degree / 2 {
+                    exponent.push(e);
+                    e = e * 5 % (2 * degree);
+                }
+                let t = std::rc::Rc::new((twiddles(degree), twiddles(2 * degree), exponent));
                 *cached = Some((degree, t.clone()));
                 t
             }
