@@ -13,7 +13,7 @@ use fhec_ir::ckks_params::AllowInsecure;
 use fhec_runtime::bench::{
     ckks_ours, level_ops, level_table, merge_openfhe, BenchConfig, BenchRow, LevelBenchConfig,
 };
-use fhec_runtime::bootstrap::bench::{bootstrap_ours, BootstrapRow};
+use fhec_runtime::bootstrap::bench::{bootstrap_ours, serve, BootstrapRow, ServerCommand};
 use fhec_runtime::bootstrap::params::BOOT_N16;
 use fhec_runtime::bootstrap::BootstrapPreset;
 
@@ -31,6 +31,23 @@ enum What {
     Ckks(CkksArgs),
     /// Bootstrapping: time, precision and peak memory.
     Bootstrap(BootstrapArgs),
+    /// The server side of `bench bootstrap`, started by it in a process of its own so that the peak
+    /// memory measured is a server's (evaluation keys and one ciphertext, no client state).
+    #[command(hide = true)]
+    BootstrapServe(ServeArgs),
+}
+
+#[derive(Debug, clap::Args)]
+struct ServeArgs {
+    /// The exchange folder the client side wrote (evaluation keys, the encrypted input).
+    #[arg(long)]
+    serve: PathBuf,
+    #[arg(long)]
+    preset: String,
+    #[arg(long, value_delimiter = ',')]
+    threads: Vec<usize>,
+    #[arg(long)]
+    reps: usize,
 }
 
 /// Options both benchmarks share.
@@ -86,6 +103,7 @@ pub fn run(args: Args) -> Result<(), CliError> {
     match args.what {
         What::Ckks(a) => run_ckks(a),
         What::Bootstrap(a) => run_bootstrap(a),
+        What::BootstrapServe(a) => run_bootstrap_server(a),
     }
 }
 
@@ -198,12 +216,18 @@ fn run_bootstrap(args: BootstrapArgs) -> Result<(), CliError> {
         }
         None => Vec::new(),
     };
+    // The server side runs in a second process of this executable (`bench bootstrap-serve`).
+    let server = std::env::current_exe().ok().map(|program| ServerCommand {
+        program,
+        args: vec!["bench".into(), "bootstrap-serve".into()],
+    });
     let mut rows = bootstrap_ours(
         &args.preset,
         &common.threads,
         common.reps.unwrap_or(3),
         allow,
         !common.json,
+        server,
     )
     .map_err(runtime_err)?;
     // Every one of our rows is compared with OpenFHE on one thread, as the issue asks.
@@ -222,7 +246,7 @@ fn run_bootstrap(args: BootstrapArgs) -> Result<(), CliError> {
         print_json(&rows)
     } else {
         println!(
-            "{:<10} {:>5} {:>6} {:>7} {:>12} {:>12} {:>8} {:>9} {:>10}",
+            "{:<10} {:>5} {:>6} {:>7} {:>12} {:>12} {:>8} {:>9} {:>10}  memory_scope",
             "op",
             "log_n",
             "levels",
@@ -235,7 +259,7 @@ fn run_bootstrap(args: BootstrapArgs) -> Result<(), CliError> {
         );
         for r in &rows {
             println!(
-                "{:<10} {:>5} {:>6} {:>7} {:>12} {:>12} {:>8} {:>9.2} {:>10.2}",
+                "{:<10} {:>5} {:>6} {:>7} {:>12} {:>12} {:>8} {:>9.2} {:>10.2}  {}",
                 r.op,
                 r.log_n,
                 r.levels,
@@ -244,11 +268,26 @@ fn run_bootstrap(args: BootstrapArgs) -> Result<(), CliError> {
                 opt(r.openfhe_ms, 1),
                 opt(r.ratio, 3),
                 r.precision_bits,
-                r.peak_rss_bytes as f64 / f64::from(1u32 << 30)
+                r.peak_rss_bytes as f64 / f64::from(1u32 << 30),
+                r.memory_scope
             );
         }
         Ok(())
     }
+}
+
+/// `bench bootstrap-serve`: bootstraps with the keys of the exchange folder and prints the server's
+/// report as JSON (the contract of `fhec_runtime::bootstrap::bench::bootstrap_split`). The client side
+/// already took `--allow-insecure`; a test-only preset is recognised by its name here.
+fn run_bootstrap_server(args: ServeArgs) -> Result<(), CliError> {
+    let allow = if args.preset.starts_with("TEST_INSECURE_") {
+        AllowInsecure::YesForTestsOnly
+    } else {
+        AllowInsecure::No
+    };
+    let report = serve(&args.serve, &args.preset, &args.threads, args.reps, allow)
+        .map_err(|e| CliError::Usage(format!("fhec bench bootstrap-serve: {e}")))?;
+    print_json(&report)
 }
 
 /// The Python of the OpenFHE virtual environment and the bench folder, or None with `--no-openfhe`.

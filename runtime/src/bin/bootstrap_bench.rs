@@ -146,7 +146,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let rows = if one_process {
         bootstrap_one_process(&preset, &threads, reps, allow, true)?
     } else {
-        bootstrap_ours(&preset, &threads, reps, allow, true)?
+        bootstrap_ours(&preset, &threads, reps, allow, true, None)?
     };
     println!("{}", serde_json::to_string(&rows)?);
     Ok(())

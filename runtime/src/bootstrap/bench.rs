@@ -225,18 +225,40 @@ pub fn bootstrap_profile(
     Ok((phases, entries, precision_bits(&got, &s.x), memory))
 }
 
+/// How to start the benchmark's server side: `program` then `args`, then `--serve DIR --preset NAME
+/// --threads LIST --reps R`; it runs `serve` and prints its `ServerReport` as JSON on stdout.
+#[derive(Clone, Debug)]
+pub struct ServerCommand {
+    pub program: PathBuf,
+    pub args: Vec<String>,
+}
+
+impl ServerCommand {
+    /// The `bootstrap_bench` executable beside the running one, if there is one.
+    pub fn sibling_bootstrap_bench() -> Option<Self> {
+        let exe = std::env::current_exe().ok()?;
+        let program = exe.parent()?.join("bootstrap_bench");
+        program.is_file().then_some(Self {
+            program,
+            args: Vec::new(),
+        })
+    }
+}
+
 /// Runs the benchmark for a preset (see `BootstrapPreset::named`). Key generation shows a progress bar
-/// when `progress`. The server side runs in its own process (`bootstrap_split`) when a
-/// `bootstrap_bench` executable is beside the running one (`cargo build --release -p fhec-runtime
-/// --bins` next to `fhec`), else in this process (`bootstrap_one_process`); see `memory_scope`.
+/// when `progress`. The server side runs in its own process (`bootstrap_split`) started by `server`
+/// (default: a `bootstrap_bench` executable beside the running one; `fhec bench bootstrap` passes
+/// itself), else, with no server command at all, in this process (`bootstrap_one_process`); see
+/// `memory_scope`.
 pub fn bootstrap_ours(
     preset_name: &str,
     threads: &[usize],
     reps: usize,
     allow: AllowInsecure,
     progress: bool,
+    server: Option<ServerCommand>,
 ) -> Result<Vec<BootstrapRow>, RuntimeError> {
-    let Some(server) = server_executable() else {
+    let Some(server) = server.or_else(ServerCommand::sibling_bootstrap_bench) else {
         if progress {
             eprintln!(
                 "no bootstrap_bench beside this executable: client and server share one process \
@@ -255,13 +277,6 @@ pub fn bootstrap_ours(
             }
         }
     })
-}
-
-/// The `bootstrap_bench` executable beside the running one, if there is one.
-fn server_executable() -> Option<PathBuf> {
-    let exe = std::env::current_exe().ok()?;
-    let server = exe.parent()?.join("bootstrap_bench");
-    server.is_file().then_some(server)
 }
 
 /// The benchmark with key generation, client and server in this process (`memory_scope` "one process").
@@ -630,22 +645,22 @@ impl Drop for ExchangeDir {
     }
 }
 
-/// The benchmark with the server side in its own process: `server` is an executable that runs
-/// `serve` for `--serve DIR --preset NAME --threads LIST --reps R` and prints its `ServerReport` as
-/// JSON (`bootstrap_bench`). `peak_rss_bytes` of the rows is that process's peak.
+/// The benchmark with the server side in its own process, started by `server` (see `ServerCommand`).
+/// `peak_rss_bytes` of the rows is that process's peak.
 pub fn bootstrap_split(
     preset_name: &str,
     threads: &[usize],
     reps: usize,
     allow: AllowInsecure,
     progress: bool,
-    server: &Path,
+    server: &ServerCommand,
 ) -> Result<Vec<BootstrapRow>, ExecError> {
     let dir = ExchangeDir::new()?;
     let client = write_server_inputs(preset_name, allow, progress, &dir.0)?;
     let client_peak = peak_rss_bytes();
     let list: Vec<String> = threads.iter().map(usize::to_string).collect();
-    let output = std::process::Command::new(server)
+    let output = std::process::Command::new(&server.program)
+        .args(&server.args)
         .arg("--serve")
         .arg(&dir.0)
         .args([
@@ -658,8 +673,8 @@ pub fn bootstrap_split(
         .arg(reps.to_string())
         .stderr(std::process::Stdio::inherit())
         .output()
-        .map_err(io_err(server))?;
-    let server_name = server.display().to_string();
+        .map_err(io_err(&server.program))?;
+    let server_name = server.program.display().to_string();
     if !output.status.success() {
         return Err(ExecError::BadFile {
             file: server_name,
