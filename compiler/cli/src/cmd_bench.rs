@@ -48,6 +48,9 @@ struct ServeArgs {
     threads: Vec<usize>,
     #[arg(long)]
     reps: usize,
+    /// Accept a TEST_INSECURE_* preset (`bench bootstrap` passes it on when it was given it).
+    #[arg(long)]
+    allow_insecure: bool,
 }
 
 /// Options both benchmarks share.
@@ -217,9 +220,12 @@ fn run_bootstrap(args: BootstrapArgs) -> Result<(), CliError> {
         None => Vec::new(),
     };
     // The server side runs in a second process of this executable (`bench bootstrap-serve`).
-    let server = std::env::current_exe().ok().map(|program| ServerCommand {
-        program,
-        args: vec!["bench".into(), "bootstrap-serve".into()],
+    let server = std::env::current_exe().ok().map(|program| {
+        let mut args = vec!["bench".to_string(), "bootstrap-serve".to_string()];
+        if matches!(allow, AllowInsecure::YesForTestsOnly) {
+            args.push("--allow-insecure".into());
+        }
+        ServerCommand { program, args }
     });
     let mut rows = bootstrap_ours(
         &args.preset,
@@ -277,10 +283,9 @@ fn run_bootstrap(args: BootstrapArgs) -> Result<(), CliError> {
 }
 
 /// `bench bootstrap-serve`: bootstraps with the keys of the exchange folder and prints the server's
-/// report as JSON (the contract of `fhec_runtime::bootstrap::bench::bootstrap_split`). The client side
-/// already took `--allow-insecure`; a test-only preset is recognised by its name here.
+/// report as JSON (the contract of `fhec_runtime::bootstrap::bench::bootstrap_split`).
 fn run_bootstrap_server(args: ServeArgs) -> Result<(), CliError> {
-    let allow = if args.preset.starts_with("TEST_INSECURE_") {
+    let allow = if args.allow_insecure {
         AllowInsecure::YesForTestsOnly
     } else {
         AllowInsecure::No
