@@ -232,6 +232,24 @@ impl Bootstrapper {
         &self.eval
     }
 
+    /// `plan` applied to `x`, plus its conjugate, rescaled once to `target`: the conjugation runs before
+    /// the rescale, at the products' scale, where its key-switch noise is negligible (see the callers).
+    fn apply_plus_conjugate(
+        &self,
+        plan: &BsgsPlan,
+        x: &Ciphertext,
+        target: f64,
+    ) -> Result<Ciphertext, RuntimeError> {
+        let mut sum = plan.apply_before_rescale(&self.eval, &self.encoder, x, target)?;
+        let conj = profile::timed("conjugation (key switch)", sum.level, 1, || {
+            self.eval.conjugate(&sum)
+        })?;
+        self.eval.add_assign(&mut sum, &conj)?;
+        self.eval.rescale_assign(&mut sum)?;
+        self.eval.set_scale(&mut sum, target)?;
+        Ok(sum)
+    }
+
     /// Refreshes `ct` (any level; its slot count must be the circuit's; values |m| <= 1 for the stated
     /// precision) into a ciphertext at `output_level()` with the default scale. With `real_slots` (all
     /// presets) and full packing the output holds the real parts of the slots only.
@@ -313,14 +331,7 @@ impl Bootstrapper {
                 // x + conj x before the last rescale, at the products' scale (~2^120): the
                 // conjugation's noise is then nothing, while after the rescale (at 2^60) it reached m
                 // as ~2^-20.7, the largest error of the bootstrap.
-                let mut sum = plan.apply_before_rescale(&self.eval, &self.encoder, &x, target)?;
-                let conj = profile::timed("conjugation (key switch)", sum.level, 1, || {
-                    self.eval.conjugate(&sum)
-                })?;
-                self.eval.add_assign(&mut sum, &conj)?;
-                self.eval.rescale_assign(&mut sum)?;
-                self.eval.set_scale(&mut sum, target)?;
-                c2s_out = Some(sum);
+                c2s_out = Some(self.apply_plus_conjugate(plan, &x, target)?);
             } else {
                 x = plan.apply(&self.eval, &self.encoder, &x, target)?;
             }
@@ -385,14 +396,7 @@ impl Bootstrapper {
                 // y + conj y before the last rescale, at the products' scale (~2^79), where the
                 // conjugation's key-switch noise vanishes, and with one rescale rounding for the sum
                 // (after the rescale both cost 2^-24 each at the output scale 2^40).
-                let mut sum = plan.apply_before_rescale(&self.eval, &self.encoder, &z, target)?;
-                let conj = profile::timed("conjugation (key switch)", sum.level, 1, || {
-                    self.eval.conjugate(&sum)
-                })?;
-                self.eval.add_assign(&mut sum, &conj)?;
-                self.eval.rescale_assign(&mut sum)?;
-                self.eval.set_scale(&mut sum, target)?;
-                z = sum;
+                z = self.apply_plus_conjugate(plan, &z, target)?;
             } else {
                 z = plan.apply(&self.eval, &self.encoder, &z, target)?;
             }
