@@ -603,18 +603,7 @@ impl Evaluator {
 
     /// Divides by the top prime q_level (rounding) and drops it; scale /= q_level.
     pub fn rescale_assign(&self, a: &mut Ciphertext) -> Result<(), RuntimeError> {
-        self.check_ct("rescale", a)?;
-        if a.level == 0 {
-            return Err(RuntimeError::LevelTooLow {
-                op: "rescale",
-                level: 0,
-                needed: 1,
-            });
-        }
-        let level = a.level;
-        a.polys = rescale_polys(&self.params, &a.polys);
-        a.level = level - 1;
-        a.scale /= self.params.q()[level] as f64;
+        *a = self.rescale(a)?;
         Ok(())
     }
 

@@ -59,6 +59,24 @@ pub(crate) unsafe fn mul_hi(a: __m512i, b: __m512i) -> __m512i {
     mul_wide(a, b).0
 }
 
+/// [±magnitude]_q, lane-wise: one-word Barrett of `magnitude` by q (`rv` = `Modulus::reduce_const`),
+/// negated in the lanes of `negative`. q - r is q only for r = 0, which stays 0.
+#[inline(always)]
+unsafe fn reduce_with_sign(
+    magnitude: __m512i,
+    negative: __mmask8,
+    qv: __m512i,
+    rv: __m512i,
+) -> __m512i {
+    let quot = mul_hi(magnitude, rv);
+    let r = sub_if_ge(
+        _mm512_sub_epi64(magnitude, _mm512_mullo_epi64(quot, qv)),
+        qv,
+    );
+    let negated = sub_if_ge(_mm512_sub_epi64(qv, r), qv);
+    _mm512_mask_mov_epi64(r, negative, negated)
+}
+
 /// The constants of `Modulus::mul`'s Barrett reduction, broadcast.
 #[derive(Clone, Copy)]
 pub(crate) struct BarrettVec {
@@ -271,14 +289,7 @@ pub unsafe fn reduce_centred(src: &[u64], out: &mut [u64], l: u64, q: u64, q_red
         // Above l/2 the centred value is -(l - x): reduce l - x and negate.
         let negative = _mm512_cmpgt_epu64_mask(x, half);
         let magnitude = _mm512_mask_sub_epi64(x, negative, lv, x);
-        let quot = mul_hi(magnitude, rv);
-        let r = sub_if_ge(
-            _mm512_sub_epi64(magnitude, _mm512_mullo_epi64(quot, qv)),
-            qv,
-        );
-        // q - r is q only for r = 0, which stays 0.
-        let negated = sub_if_ge(_mm512_sub_epi64(qv, r), qv);
-        let r = _mm512_mask_mov_epi64(r, negative, negated);
+        let r = reduce_with_sign(magnitude, negative, qv, rv);
         _mm512_storeu_epi64(out.as_mut_ptr().add(c) as *mut i64, r);
     }
 }
@@ -630,13 +641,7 @@ pub unsafe fn reduce_signed(src: &[i64], out: &mut [u64], q: u64, q_reduce: u64)
         let negative = _mm512_cmplt_epi64_mask(x, zero);
         // |x| as unsigned (i64::MIN maps to 2^63, as `unsigned_abs`).
         let magnitude = _mm512_abs_epi64(x);
-        let quot = mul_hi(magnitude, rv);
-        let r = sub_if_ge(
-            _mm512_sub_epi64(magnitude, _mm512_mullo_epi64(quot, qv)),
-            qv,
-        );
-        let negated = sub_if_ge(_mm512_sub_epi64(qv, r), qv);
-        let r = _mm512_mask_mov_epi64(r, negative, negated);
+        let r = reduce_with_sign(magnitude, negative, qv, rv);
         _mm512_storeu_epi64(out.as_mut_ptr().add(c) as *mut i64, r);
     }
 }
