@@ -13,6 +13,7 @@ pub mod binary;
 pub mod complex;
 pub mod error;
 pub mod format;
+pub mod period;
 pub mod print;
 pub mod simulate;
 pub mod verify;

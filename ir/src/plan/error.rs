@@ -117,6 +117,20 @@ pub enum PlanError {
     },
     #[error("instruction {index} bootstraps but the plan's parameters declare no bootstrapping")]
     NoBootstrapping { index: usize },
+    #[error("instruction {index} bootstraps {value} over {slots} slots, but a bootstrap's slot count must be a power of two of at most the plan's {plan_slots} slots; recompile the model")]
+    BootstrapSlots {
+        index: usize,
+        value: CtId,
+        slots: usize,
+        plan_slots: usize,
+    },
+    #[error("instruction {index} bootstraps {value} over {slots} slots, but the value is only proven to repeat every {period} slots (the period must divide the slot count, else the trace mixes distinct slots); recompile the model")]
+    SparseBootstrapPeriod {
+        index: usize,
+        value: CtId,
+        slots: usize,
+        period: usize,
+    },
     #[error("instruction {index} ({op}) refers to node {node}, but the plan has only {count} node names")]
     UnknownNode {
         index: usize,

@@ -447,6 +447,21 @@ impl CtOp {
         }
     }
 
+    /// A bootstrap of `x` over the plan's full slot count (what every plan did before sparse-slot
+    /// bootstraps). Construct bootstraps through this rather than the variant's fields, which grow.
+    pub fn bootstrap(x: CtId) -> Self {
+        CtOp::Bootstrap { x }
+    }
+
+    /// The slot count a bootstrap refreshes when it names one (a sparse-slot bootstrap); `None` for a
+    /// bootstrap over the plan's full slot count and for every other op.
+    pub fn bootstrap_slots(&self) -> Option<usize> {
+        match self {
+            CtOp::Bootstrap { .. } => None,
+            _ => None,
+        }
+    }
+
     /// The plaintext constant used, if any.
     pub fn constant(&self) -> Option<PtId> {
         match *self {

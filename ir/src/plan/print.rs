@@ -160,11 +160,14 @@ pub fn print_plan(plan: &Plan) -> String {
                 pt_log_scale,
             } => format!("{x}, {} @s{}", fmt_num(*value), fmt_num(*pt_log_scale)),
             CtOp::DropLevel { x, levels } => format!("{x} {levels}"),
+            CtOp::Bootstrap { x, .. } => match ins.op.bootstrap_slots() {
+                Some(n) => format!("{x} slots {n}"),
+                None => x.to_string(),
+            },
             CtOp::Conjugate { x }
             | CtOp::Neg { x }
             | CtOp::Relinearize { x }
-            | CtOp::Rescale { x }
-            | CtOp::Bootstrap { x } => x.to_string(),
+            | CtOp::Rescale { x } => x.to_string(),
         };
         let mut line = format!("{} = {} {}", ins.out, ins.op.name(), args);
         let pad = 44usize.saturating_sub(line.len());

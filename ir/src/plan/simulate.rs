@@ -162,22 +162,44 @@ pub fn evalmod_model(z: &[C64], log_scale: f64, log_q0: f64, real_slots: bool) -
         .collect()
 }
 
+/// A sparse-slot bootstrap of `z` (full slot vector) over `k` slots: the runtime's trace averages the
+/// copies of every k-slot block (the identity on a k-periodic vector, which the verifier demands),
+/// EvalMod then sees the coefficients of the subring polynomial of degree 2k that encodes that block
+/// (the full ring's coefficients at stride N/2k are exactly those), and the result is the refreshed
+/// block, replicated. The sparse circuit has no real-slot projection: the coefficients are not doubled.
+fn sparse_refresh(z: &[C64], k: usize, log_scale: f64, log_q0: f64) -> Vec<C64> {
+    if k == 0 || !z.len().is_multiple_of(k) {
+        return z.to_vec();
+    }
+    let copies = z.len() / k;
+    let mut block = vec![C64::ZERO; k];
+    for chunk in z.chunks(k) {
+        for (b, &c) in block.iter_mut().zip(chunk) {
+            *b = *b + c;
+        }
+    }
+    let block: Vec<C64> = block.iter().map(|b| b.scale(1.0 / copies as f64)).collect();
+    let refreshed = evalmod_model(&block, log_scale, log_q0, false);
+    refreshed.iter().copied().cycle().take(z.len()).collect()
+}
+
 /// Per ring degree: the DFT's twiddles, zeta^j (j < degree) and the slots' exponents 5^k.
 type Tables = std::rc::Rc<(Vec<C64>, Vec<C64>, Vec<usize>)>;
 
 thread_local! {
-    /// The last ring degree's tables: a simulation refreshes at one degree, many times.
-    static TABLES: std::cell::RefCell<Option<(usize, Tables)>> =
-        const { std::cell::RefCell::new(None) };
+    /// The tables of every ring degree used so far: a simulation refreshes at a few degrees (the
+    /// full ring's and the sparse bootstraps' subrings), many times.
+    static TABLES: std::cell::RefCell<Vec<(usize, Tables)>> =
+        const { std::cell::RefCell::new(Vec::new()) };
 }
 
 /// The [`Tables`] of `degree`, computed once per thread and degree.
 fn cached_tables(degree: usize) -> Tables {
     TABLES.with(|cell| {
         let mut cached = cell.borrow_mut();
-        match &*cached {
-            Some((d, t)) if *d == degree => t.clone(),
-            _ => {
+        match cached.iter().find(|(d, _)| *d == degree) {
+            Some((_, t)) => t.clone(),
+            None => {
                 let mut exponent = Vec::with_capacity(degree / 2);
                 let mut e = 1usize;
                 for _ in 0..degree / 2 {
@@ -185,7 +207,7 @@ fn cached_tables(degree: usize) -> Tables {
                     e = e * 5 % (2 * degree);
                 }
                 let t = std::rc::Rc::new((twiddles(degree), twiddles(2 * degree), exponent));
-                *cached = Some((degree, t.clone()));
+                cached.push((degree, t.clone()));
                 t
             }
         }
@@ -468,7 +490,7 @@ fn run<T: Slot>(plan: &Plan, inputs: &[Vec<f64>]) -> Result<SimOutput, PlanError
             CtOp::Relinearize { x } | CtOp::Rescale { x } | CtOp::DropLevel { x, .. } => {
                 out.extend_from_slice(get(x)?)
             }
-            CtOp::Bootstrap { x } => {
+            CtOp::Bootstrap { x, .. } => {
                 bootstraps += 1;
                 let v = get(x)?;
                 bootstrap_input_max_abs
@@ -476,7 +498,10 @@ fn run<T: Slot>(plan: &Plan, inputs: &[Vec<f64>]) -> Result<SimOutput, PlanError
                 let log_scale = log_scale_of.get(&x).copied().unwrap_or(ins.log_scale);
                 scratch.clear();
                 scratch.extend(v.iter().map(|c| c.to_c64()));
-                let refreshed = evalmod_model(&scratch, log_scale, log_q0, full_packing);
+                let refreshed = match ins.op.bootstrap_slots().filter(|&k| k < slots) {
+                    Some(k) => sparse_refresh(&scratch, k, log_scale, log_q0),
+                    None => evalmod_model(&scratch, log_scale, log_q0, full_packing),
+                };
                 bootstrap_evalmod_error.push(
                     refreshed
                         .iter()

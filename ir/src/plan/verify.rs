@@ -77,6 +77,12 @@ pub fn verify(plan: &Plan) -> Result<VerifySummary, PlanError> {
     let mut freed: BTreeSet<CtId> = BTreeSet::new();
     let mut used_rotations: BTreeSet<i64> = BTreeSet::new();
     let mut hoists: BTreeMap<u32, CtId> = BTreeMap::new();
+    // Periods are only needed to check sparse-slot bootstraps.
+    let periods = if plan.instrs.iter().any(|i| i.op.bootstrap_slots().is_some()) {
+        Some(super::period::value_periods(plan)?)
+    } else {
+        None
+    };
     let mut min_level = plan.max_level();
     let mut live = 0usize;
     let mut peak_live = 0usize;
@@ -287,13 +293,35 @@ pub fn verify(plan: &Plan) -> Result<VerifySummary, PlanError> {
                     ..f
                 }
             }
-            CtOp::Bootstrap { x } => {
+            CtOp::Bootstrap { x, .. } => {
                 let f = get(x)?;
                 need_linear(x, f)?;
                 let spec = plan
                     .bootstrap
                     .as_ref()
                     .ok_or(PlanError::NoBootstrapping { index })?;
+                if let Some(n) = ins.op.bootstrap_slots() {
+                    if !n.is_power_of_two() || n > slots {
+                        return Err(PlanError::BootstrapSlots {
+                            index,
+                            value: x,
+                            slots: n,
+                            plan_slots: slots,
+                        });
+                    }
+                    let period = periods
+                        .as_ref()
+                        .and_then(|p| p.get(&x).copied())
+                        .unwrap_or(slots);
+                    if !n.is_multiple_of(period) {
+                        return Err(PlanError::SparseBootstrapPeriod {
+                            index,
+                            value: x,
+                            slots: n,
+                            period,
+                        });
+                    }
+                }
                 if f.level < spec.min_input_level {
                     return Err(PlanError::DepthExhausted {
                         index,

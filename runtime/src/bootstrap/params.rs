@@ -60,6 +60,24 @@ pub const BOOT_N16: &str = "BOOT_N16_L10";
 pub const TEST_INSECURE_BOOT_N11: &str = "TEST_INSECURE_BOOT_N11";
 pub const TEST_INSECURE_BOOT_N11_SPARSE: &str = "TEST_INSECURE_BOOT_N11_SPARSE";
 
+/// Sparse-slot variants of `BOOT_N16_L10`: the same chain, secret, key shape and output level (10 levels
+/// left), with a bootstrapping circuit for 2^k message slots (k = 4..14, `BOOT_N16_L10_S<k>`). A plan
+/// value whose slots repeat with period n <= 2^k is exactly such a sparse packing (a polynomial in
+/// X^(N/2^(k+1))), so it can be refreshed by the smaller circuit (trace, then DFTs over 2^(k+1) slots).
+pub const BOOT_N16_SPARSE: [(&str, u32); 11] = [
+    ("BOOT_N16_L10_S4", 4),
+    ("BOOT_N16_L10_S5", 5),
+    ("BOOT_N16_L10_S6", 6),
+    ("BOOT_N16_L10_S7", 7),
+    ("BOOT_N16_L10_S8", 8),
+    ("BOOT_N16_L10_S9", 9),
+    ("BOOT_N16_L10_S10", 10),
+    ("BOOT_N16_L10_S11", 11),
+    ("BOOT_N16_L10_S12", 12),
+    ("BOOT_N16_L10_S13", 13),
+    ("BOOT_N16_L10_S14", 14),
+];
+
 const Q0_BITS: u32 = 50;
 const COMPUTE_BITS: u32 = 40;
 const S2C_BITS: u32 = 40;
@@ -147,6 +165,9 @@ impl BootstrapPreset {
                 compute_levels: compute,
             }
         };
+        if let Some(&(sparse_name, log_slots)) = BOOT_N16_SPARSE.iter().find(|(n, _)| *n == name) {
+            return make(BOOT_N16, 16, 15, 10, 5, 6).with_log_slots(sparse_name, log_slots);
+        }
         match name {
             BOOT_N16 => Ok(make(BOOT_N16, 16, 15, 10, 5, 6)),
             TEST_INSECURE_BOOT_N11 => Ok(make(TEST_INSECURE_BOOT_N11, 11, 10, 2, 3, 7)),
@@ -161,10 +182,34 @@ impl BootstrapPreset {
                         TEST_INSECURE_BOOT_N11,
                         TEST_INSECURE_BOOT_N11_SPARSE,
                     ]
+                    .into_iter()
+                    .chain(BOOT_N16_SPARSE.iter().map(|(n, _)| *n))
+                    .collect::<Vec<_>>()
                     .join(", "),
                 },
             )),
         }
+    }
+}
+
+impl BootstrapPreset {
+    /// This preset with a bootstrapping circuit for 2^`log_slots` message slots (sparse packing when
+    /// below N/2): the chain, the secret and the key shape are unchanged, so the security, the output
+    /// level and the keys' sizes are this preset's. Only the literal's default slot count and the
+    /// circuit's DFT size change (the circuit adds the trace; its depth does not depend on the slots).
+    pub fn with_log_slots(&self, name: &'static str, log_slots: u32) -> Result<Self, RuntimeError> {
+        let max = self.literal.log_n - 1;
+        if log_slots == 0 || log_slots > max {
+            return Err(RuntimeError::SlotCount {
+                slots: 1usize << log_slots.min(usize::BITS - 1),
+                max: 1usize << max,
+            });
+        }
+        let mut preset = self.clone();
+        preset.name = name;
+        preset.literal.log_slots = log_slots;
+        preset.boot.log_slots = log_slots;
+        Ok(preset)
     }
 }
 
@@ -177,4 +222,35 @@ pub fn log2_failure_probability(n: usize, hamming_weight: usize, k: f64) -> f64 
     // log erfc(z) ≈ -z^2 - ln(z sqrt(pi)) for large z (asymptotic, accurate for z > 3).
     let ln_tail = -z * z - (z * std::f64::consts::PI.sqrt()).ln();
     (n as f64).log2() + ln_tail / std::f64::consts::LN_2
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sparse_presets_keep_the_chain_security_and_output_level() {
+        let full = BootstrapPreset::named(BOOT_N16).unwrap();
+        for &(name, log_slots) in &BOOT_N16_SPARSE {
+            let sparse = BootstrapPreset::named(name).unwrap();
+            assert_eq!(sparse.name, name);
+            assert_eq!(sparse.boot.log_slots, log_slots);
+            assert_eq!(sparse.literal.log_slots, log_slots);
+            // Everything but the slot count is BOOT_N16_L10's: chain, P, dnum, secret.
+            let mut as_full = sparse.literal.clone();
+            as_full.log_slots = full.literal.log_slots;
+            assert_eq!(as_full, full.literal, "{name}");
+            assert_eq!(sparse.compute_levels, full.compute_levels);
+            assert_eq!(sparse.boot.depth(), full.boot.depth(), "{name}");
+            sparse
+                .literal
+                .check(fhec_ir::ckks_params::AllowInsecure::No)
+                .unwrap();
+        }
+        assert!(
+            full.with_log_slots("BAD", 16).is_err(),
+            "2^16 slots at N = 2^16"
+        );
+        assert!(full.with_log_slots("BAD", 0).is_err());
+    }
 }
