@@ -932,7 +932,7 @@ impl<'p> PlanExecutor<'p> {
                 })?;
                 self.eval().drop_level(xv, to).map_err(wrap)?
             }
-            CtOp::Bootstrap { x } => match &self.engine {
+            CtOp::Bootstrap { x, .. } => match &self.engine {
                 Engine::Bootstrapping(b) => {
                     // Out at the circuit's output level and the default scale, which is what the
                     // compiler states for a bootstrap (and what `exact_product_scales` assumes);

@@ -1094,7 +1094,7 @@ mod tests {
         let instrs = if bootstraps {
             vec![Instr {
                 out: CtId(1),
-                op: CtOp::Bootstrap { x: CtId(0) },
+                op: CtOp::bootstrap(CtId(0)),
                 level: 0,
                 log_scale: 0.0,
                 node: None,
