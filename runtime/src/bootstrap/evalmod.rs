@@ -169,16 +169,21 @@ impl EvalModPoly {
                 || product(eval, &y, &y),
             );
             let (sixth, sq) = (sixth?, sq?);
-            let mut cube = profile::timed("product + relinearisation", sixth.level, 1, || {
-                eval.mul(&sixth, &sq)
-            })?;
-            let low = eval.drop_level(&y, cube.level)?;
-            let low =
-                eval.mul_const_with_scale(&low, Complex64::new(1.0, 0.0), cube.scale / low.scale)?;
-            eval.set_scale(&mut cube, low.scale)?;
-            eval.add_assign(&mut cube, &low)?;
-            eval.rescale_assign(&mut cube)?;
-            y = cube;
+            // y at the product's scale joins the tensor before the fused ModDown + rescale.
+            let low = eval.drop_level(&y, sixth.level)?;
+            let product_scale = sixth.scale * sq.scale;
+            let mut low = eval.mul_const_with_scale(
+                &low,
+                Complex64::new(1.0, 0.0),
+                product_scale / low.scale,
+            )?;
+            eval.set_scale(&mut low, product_scale)?;
+            y = profile::timed(
+                "product + term + relinearisation + rescale (fused)",
+                sixth.level,
+                1,
+                || eval.mul_relin_rescale_add(&sixth, &sq, &low),
+            )?;
         }
         Ok(y)
     }
@@ -355,17 +360,20 @@ impl Powers {
             eval.add_const_assign(&mut prod, Complex64::new(-1.0, 0.0))?;
             return Ok(prod);
         }
-        let mut prod = profile::timed("product + relinearisation", ta.level, 1, || {
-            eval.mul(&ta, &tb)
-        })?;
-        eval.mul_integer_assign(&mut prod, 2)?;
-        // T_{2a+1} = 2 T_a T_{a+1} - T_1, with T_1 brought to the product's scale before the rescale (so
-        // this product keeps its separate rescale).
+        // T_{2a+1} = 2 (T_a T_{a+1} - T_1 / 2): -T_1 / 2 brought to the product's scale joins the tensor
+        // before the fused ModDown + rescale, and the doubling comes after it (exact, as for T_2a).
         let t1 = at_level(eval, t.get(&(b - a)).ok_or(missing)?, level)?;
-        let t1 =
-            eval.mul_const_with_scale(&t1, Complex64::new(-1.0, 0.0), prod.scale / t1.scale)?;
-        eval.add_assign(&mut prod, &t1)?;
-        eval.rescale_assign(&mut prod)?;
+        let product_scale = ta.scale * tb.scale;
+        let mut half_t1 =
+            eval.mul_const_with_scale(&t1, Complex64::new(-0.5, 0.0), product_scale / t1.scale)?;
+        eval.set_scale(&mut half_t1, product_scale)?;
+        let mut prod = profile::timed(
+            "product + term + relinearisation + rescale (fused)",
+            ta.level,
+            1,
+            || eval.mul_relin_rescale_add(&ta, &tb, &half_t1),
+        )?;
+        eval.mul_integer_assign(&mut prod, 2)?;
         Ok(prod)
     }
 
