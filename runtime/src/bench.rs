@@ -654,6 +654,62 @@ pub fn conversion_comparison(
     })
 }
 
+/// One timed key generation of `keygen_times`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct KeygenRow {
+    pub threads: usize,
+    /// Keys made (public, evaluation and encapsulation keys, as `key_counts(..).total()` counts them).
+    pub keys: u64,
+    pub wall_s: f64,
+    /// Process CPU time, all threads.
+    pub cpu_s: f64,
+}
+
+/// Times the key generation of `fhec keygen` for `plan` (`exec::generate_keys_with`, every key dropped
+/// as it is made: no serialisation, no file), `reps` times on each thread count, the thread counts
+/// alternating within each repetition.
+pub fn keygen_times(
+    plan: &fhec_ir::plan::Plan,
+    params: &Parameters,
+    threads: &[usize],
+    reps: usize,
+) -> Result<Vec<KeygenRow>, crate::exec::ExecError> {
+    let keys = crate::exec::key_counts(plan, params)?.total();
+    let pools = threads
+        .iter()
+        .map(|&t| {
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(t)
+                .build()
+                .map_err(|_| RuntimeError::Internal {
+                    what: "could not build the rayon pool",
+                })
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    let mut rows = Vec::new();
+    for _ in 0..reps.max(1) {
+        for (&t, pool) in threads.iter().zip(&pools) {
+            let start = Instant::now();
+            let start_cpu = cpu_time::ProcessTime::try_now().ok();
+            pool.install(|| {
+                crate::exec::generate_keys_with(plan, params, None, &mut |_| Ok(()), &mut |key| {
+                    drop(key);
+                    Ok(())
+                })
+            })?;
+            rows.push(KeygenRow {
+                threads: t,
+                keys,
+                wall_s: start.elapsed().as_secs_f64(),
+                cpu_s: start_cpu
+                    .and_then(|s| s.try_elapsed().ok())
+                    .map_or(f64::NAN, |d| d.as_secs_f64()),
+            });
+        }
+    }
+    Ok(rows)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -11,7 +11,8 @@ use std::process::Command;
 
 use fhec_ir::ckks_params::AllowInsecure;
 use fhec_runtime::bench::{
-    ckks_ours, level_ops, level_table, merge_openfhe, BenchConfig, BenchRow, LevelBenchConfig,
+    ckks_ours, keygen_times, level_ops, level_table, merge_openfhe, BenchConfig, BenchRow,
+    LevelBenchConfig,
 };
 use fhec_runtime::bootstrap::bench::{bootstrap_ours, serve, BootstrapRow, ServerCommand};
 use fhec_runtime::bootstrap::params::BOOT_N16;
@@ -31,6 +32,8 @@ enum What {
     Ckks(CkksArgs),
     /// Bootstrapping: time, precision and peak memory.
     Bootstrap(BootstrapArgs),
+    /// Key generation for a plan (what `fhec keygen` computes), without writing files.
+    Keygen(KeygenArgs),
     /// The server side of `bench bootstrap`, started by it in a process of its own so that the peak
     /// memory measured is a server's (evaluation keys and one ciphertext, no client state).
     #[command(hide = true)]
@@ -91,6 +94,21 @@ struct CkksArgs {
 }
 
 #[derive(Debug, clap::Args)]
+struct KeygenArgs {
+    /// The plan written by `fhec compile`.
+    plan: PathBuf,
+    /// Rayon thread counts, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "1,2")]
+    threads: Vec<usize>,
+    /// Timed key generations per thread count (no warm-up: one generation takes tens of seconds).
+    #[arg(long, default_value_t = 1)]
+    reps: usize,
+    /// Accept the plan's TEST_INSECURE_* parameters.
+    #[arg(long)]
+    allow_insecure: bool,
+}
+
+#[derive(Debug, clap::Args)]
 struct BootstrapArgs {
     /// Our bootstrapping preset (BOOT_N16_L10 is the secure one; TEST_INSECURE_* need --allow-insecure).
     #[arg(long, default_value = BOOT_N16)]
@@ -106,6 +124,7 @@ pub fn run(args: Args) -> Result<(), CliError> {
     match args.what {
         What::Ckks(a) => run_ckks(a),
         What::Bootstrap(a) => run_bootstrap(a),
+        What::Keygen(a) => run_keygen(a),
         What::BootstrapServe(a) => run_bootstrap_server(a),
     }
 }
@@ -280,6 +299,22 @@ fn run_bootstrap(args: BootstrapArgs) -> Result<(), CliError> {
         }
         Ok(())
     }
+}
+
+/// `bench keygen PLAN`: every key `fhec keygen` makes for the plan, generated and dropped (no file
+/// writes: the disk's speed is not the generator's), wall and process CPU time per thread count.
+fn run_keygen(args: KeygenArgs) -> Result<(), CliError> {
+    let bound = crate::encrypted_infer::BoundPlan::load(&args.plan, args.allow_insecure)?;
+    let rows = keygen_times(&bound.plan, &bound.params, &args.threads, args.reps)
+        .map_err(|e| CliError::Usage(format!("fhec bench keygen: {e}")))?;
+    println!("| threads | keys | wall s | CPU s |\n|---|---|---|---|");
+    for r in rows {
+        println!(
+            "| {} | {} | {:.2} | {:.2} |",
+            r.threads, r.keys, r.wall_s, r.cpu_s
+        );
+    }
+    Ok(())
 }
 
 /// `bench bootstrap-serve`: bootstraps with the keys of the exchange folder and prints the server's

@@ -6,7 +6,11 @@
 
 use std::collections::BTreeMap;
 
+use std::cell::RefCell;
+
 use rand_chacha::ChaCha20Rng;
+use rand_core::SeedableRng;
+use rayon::prelude::*;
 
 use crate::ckks::params::Parameters;
 use crate::ckks::sampling::{
@@ -16,8 +20,15 @@ use crate::error::RuntimeError;
 use crate::ring::automorphism::{
     galois_element_for_conjugation, galois_element_for_rotation, ntt_permutation, permute_ntt,
 };
-use crate::ring::{Form, RnsPoly};
+use crate::ring::limbs::{self, Pointwise};
+use crate::ring::{Form, RnsPoly, ShoupConst};
 use fhec_ir::ckks_params::SecretDistribution;
+
+thread_local! {
+    /// One limb of a_d s per thread for `switching_key` (reused: a fresh 512 KiB per limb cost page
+    /// faults).
+    static A_S: RefCell<Vec<u64>> = const { RefCell::new(Vec::new()) };
+}
 
 /// The secret key s: small coefficients, and s in NTT form over all q and p primes.
 pub struct SecretKey {
@@ -198,8 +209,13 @@ impl KeyGenerator {
     /// A switching key from `s_prime` to the secret key, for ciphertexts at levels <= `max_level` (clamped
     /// to the chain's top): q limbs 0..=max_level and P, `digits_at(max_level)` digits. `s_prime` is in NTT
     /// form over at least q_0..q_max_level (its p limbs, if any, are not used: P s' is 0 modulo P).
+    ///
+    /// Two parallel passes: per digit (side by side) its uniform a_d (stream d of the key's seed) and its
+    /// Gaussian error, drawn from a ChaCha20 generator of its own seeded from this generator (so the
+    /// digits need no shared state; the law is the same); then every limb of every digit in one loop:
+    /// the error reduced into the limb and transformed, minus a_d s, plus P s' on the digit's own limbs.
     pub(crate) fn switching_key(&mut self, s_prime: &RnsPoly, max_level: usize) -> SwitchingKey {
-        let params = self.params.clone();
+        let params = &self.params;
         let ring = params.ring();
         let max_level = max_level.min(params.max_level());
         let (q_len, p_len) = (max_level + 1, params.p().len());
@@ -207,27 +223,44 @@ impl KeyGenerator {
         let seed = fresh_seed(&mut self.rng);
         let alpha = params.alpha();
         let digits = params.digits_at(max_level);
-        let s = self.secret.s_qp.q_prefix_with_p(q_len);
-        let mut bs = Vec::with_capacity(digits);
-        let mut as_ = Vec::with_capacity(digits);
-        for d in 0..digits {
-            let a = uniform_poly_from_seed(ring, &seed, d as u64, q_len, p_len);
-            let mut b = self.error(q_len, p_len);
-            let mut a_s = a.clone();
-            ring.mul_assign(&mut a_s, &s);
-            ring.sub_assign(&mut b, &a_s);
-            for i in d * alpha..((d + 1) * alpha).min(q_len) {
-                let m = *ring.modulus(q_len, i);
-                let pq = params.p_mod_q()[i];
-                let w = m.shoup(pq);
-                let sp = &s_prime.data()[i * n..(i + 1) * n];
-                for (x, &s) in b.limb_mut(i).iter_mut().zip(sp) {
-                    *x = m.add(*x, m.mul_shoup(s, pq, w));
-                }
+        let error_seeds: Vec<[u8; 32]> = (0..digits).map(|_| fresh_seed(&mut self.rng)).collect();
+        let sigma = params.error_std_dev();
+        let (as_, errors): (Vec<RnsPoly>, Vec<Vec<i64>>) = error_seeds
+            .par_iter()
+            .enumerate()
+            .map(|(d, error_seed)| {
+                let a = uniform_poly_from_seed(ring, &seed, d as u64, q_len, p_len);
+                let e = gaussian(&mut ChaCha20Rng::from_seed(*error_seed), n, sigma);
+                (a, e)
+            })
+            .unzip();
+        let s = &self.secret.s_qp;
+        // s's limb for limb i of a key over q_0..q_max_level and P.
+        let s_limb = |i: usize| {
+            if i < q_len {
+                s.limb(i)
+            } else {
+                s.limb(s.q_len() + i - q_len)
             }
-            bs.push(b);
-            as_.push(a);
-        }
+        };
+        let p_mod_q = params.p_mod_q();
+        let bs = ring.map_limbs_of(
+            digits,
+            |_| (q_len, p_len, Form::Ntt),
+            |d, i, m, b| {
+                limbs::reduce_signed(m, &errors[d], b);
+                ring.plan(q_len, i).forward(b);
+                A_S.with_borrow_mut(|a_s| {
+                    a_s.resize(n, 0);
+                    limbs::pointwise(m, Pointwise::Mul, as_[d].limb(i), s_limb(i), a_s);
+                    limbs::pointwise_assign(m, Pointwise::Sub, b, a_s);
+                });
+                if (d * alpha..((d + 1) * alpha).min(q_len)).contains(&i) {
+                    let sp = &s_prime.data()[i * n..(i + 1) * n];
+                    limbs::mul_add_const(m, b, sp, ShoupConst::new(m, p_mod_q[i]));
+                }
+            },
+        );
         SwitchingKey {
             seed,
             b: bs,
@@ -259,10 +292,11 @@ impl KeyGenerator {
         let q_len = max_level.min(self.params.max_level()) + 1;
         let perm = ntt_permutation(self.params.eval_exponents(), g);
         let s = &self.secret.s_qp;
-        let mut sg = RnsPoly::zero(s.n(), q_len, 0, Form::Ntt);
-        for i in 0..q_len {
-            permute_ntt(s.limb(i), &perm, sg.limb_mut(i));
-        }
+        // Every limb is written by the permutation.
+        let mut sg = RnsPoly::pooled_uninit(s.n(), q_len, 0, Form::Ntt);
+        self.params
+            .ring()
+            .for_each_limb(&mut sg, |i, _, out| permute_ntt(s.limb(i), &perm, out));
         self.switching_key(&sg, max_level)
     }
 
@@ -297,6 +331,98 @@ impl KeyGenerator {
             fingerprint: self.params.fingerprint(),
             relin: Some(self.relin_key_up_to(max_level)),
             galois,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::ckks::sampling::uniform_poly_from_seed;
+    use fhec_ir::ckks_params::AllowInsecure;
+
+    /// b_d + a_d s - P [d] s' is each digit's error: the same small integers in every limb (so each limb
+    /// was reduced, transformed and combined under its own prime), within the Gaussian's 6 sigma cut,
+    /// with the Gaussian's variance, different per digit; a_d is stream d of the key's seed. At the top
+    /// level and truncated, on a chain with 60-bit primes too.
+    #[test]
+    fn switching_keys_satisfy_the_key_equation() {
+        let boot = crate::bootstrap::BootstrapPreset::named(
+            crate::bootstrap::params::TEST_INSECURE_BOOT_N11,
+        )
+        .unwrap();
+        let sets = [
+            Parameters::preset("TEST_INSECURE_N11_L6", AllowInsecure::YesForTestsOnly).unwrap(),
+            Parameters::new(&boot.literal, AllowInsecure::YesForTestsOnly).unwrap(),
+        ];
+        for params in sets {
+            let ring = params.ring();
+            let n = params.n();
+            let mut kg = KeyGenerator::new(&params).unwrap();
+            for max_level in [params.max_level(), 2] {
+                let g = crate::ring::automorphism::galois_element_for_rotation(3, n);
+                let key = kg.galois_key_up_to(g, max_level);
+                let perm = ntt_permutation(params.eval_exponents(), g);
+                let s = &kg.secret_key().s_qp;
+                let (q_len, p_len) = (max_level + 1, params.p().len());
+                let mut errors: Vec<Vec<i64>> = Vec::new();
+                for d in 0..key.digits() {
+                    assert_eq!(
+                        key.a[d],
+                        uniform_poly_from_seed(ring, &key.seed, d as u64, q_len, p_len)
+                    );
+                    let lo = d * params.alpha();
+                    let hi = ((d + 1) * params.alpha()).min(q_len);
+                    let mut e = key.b[d].clone();
+                    let mut digit_error: Option<Vec<i64>> = None;
+                    for i in 0..q_len + p_len {
+                        let m = *ring.modulus(q_len, i);
+                        let si = if i < q_len { i } else { s.q_len() + i - q_len };
+                        let limb = e.limb_mut(i);
+                        for (x, (&a, &sv)) in
+                            limb.iter_mut().zip(key.a[d].limb(i).iter().zip(s.limb(si)))
+                        {
+                            *x = m.add(*x, m.mul(a, sv));
+                        }
+                        // Minus P s(X^g) on the digit's own limbs.
+                        if (lo..hi).contains(&i) {
+                            let mut sg = vec![0u64; n];
+                            permute_ntt(s.limb(i), &perm, &mut sg);
+                            for (x, &v) in limb.iter_mut().zip(&sg) {
+                                *x = m.sub(*x, m.mul(params.p_mod_q()[i], v));
+                            }
+                        }
+                        ring.plan(q_len, i).inverse(limb);
+                        let centred: Vec<i64> = limb
+                            .iter()
+                            .map(|&x| {
+                                if x > m.value() / 2 {
+                                    x as i64 - m.value() as i64
+                                } else {
+                                    x as i64
+                                }
+                            })
+                            .collect();
+                        match &digit_error {
+                            None => digit_error = Some(centred),
+                            Some(first) => assert_eq!(first, &centred, "digit {d}, limb {i}"),
+                        }
+                    }
+                    let e = digit_error.unwrap();
+                    assert_eq!(params.error_std_dev(), 3.2);
+                    // 6 sigma = 19.2: the sampler rejects beyond it.
+                    assert!(e.iter().all(|x| x.abs() <= 19), "digit {d}");
+                    // Variance sigma^2 + 1/12 (rounding) = 10.32; at n = 2^11 the sample variance has a
+                    // relative standard error of ~3%, so 20% is > 6 standard errors.
+                    let var = e.iter().map(|&x| (x * x) as f64).sum::<f64>() / n as f64;
+                    assert!(
+                        (var - 10.32).abs() < 0.2 * 10.32,
+                        "digit {d}: variance {var}"
+                    );
+                    assert!(errors.iter().all(|other| other != &e), "digit {d} repeats");
+                    errors.push(e);
+                }
+            }
         }
     }
 }

@@ -35,7 +35,8 @@ fn uniform_below(rng: &mut ChaCha20Rng, q: u64) -> u64 {
 }
 
 /// A uniform polynomial, regenerated identically from `seed` (the compressed half of keys). Its values are
-/// taken as NTT evaluations directly (uniform either way).
+/// taken as NTT evaluations directly (uniform either way): limb after limb, each residue is the first
+/// draw of stream `stream` that `uniform_below` accepts.
 pub fn uniform_poly_from_seed(
     ring: &RingContext,
     seed: &[u8; 32],
@@ -45,15 +46,31 @@ pub fn uniform_poly_from_seed(
 ) -> RnsPoly {
     let mut rng = ChaCha20Rng::from_seed(*seed);
     rng.set_stream(stream);
-    let mut a = ring.zero(q_len, p_len, Form::Ntt);
     let n = ring.n();
-    for i in 0..q_len + p_len {
+    // Written in full below.
+    let mut a = RnsPoly::pooled_uninit(n, q_len, p_len, Form::Ntt);
+    for (i, limb) in a.data_mut().chunks_mut(n).enumerate() {
         let q = ring.modulus(q_len, i).value();
-        for x in a.data_mut()[i * n..(i + 1) * n].iter_mut() {
+        for x in limb.iter_mut() {
             *x = uniform_below(&mut rng, q);
         }
     }
     a
+}
+
+/// `uniform_poly_from_seed` of streams 0..count, side by side (a switching key's digits).
+pub fn uniform_polys_from_seed(
+    ring: &RingContext,
+    seed: &[u8; 32],
+    count: usize,
+    q_len: usize,
+    p_len: usize,
+) -> Vec<RnsPoly> {
+    use rayon::prelude::*;
+    (0..count as u64)
+        .into_par_iter()
+        .map(|d| uniform_poly_from_seed(ring, seed, d, q_len, p_len))
+        .collect()
 }
 
 /// A uniform polynomial from `rng`, NTT form.
@@ -151,5 +168,38 @@ mod tests {
         let a = uniform_poly_from_seed(&ring, &seed, 3, 2, 0);
         assert_eq!(a, uniform_poly_from_seed(&ring, &seed, 3, 2, 0));
         assert_ne!(a, uniform_poly_from_seed(&ring, &seed, 4, 2, 0));
+    }
+
+    /// The expansion is the per-draw one (`next_u64` with rejection, limb after limb, one stream), also
+    /// in pooled buffers and side by side: key files store only the seed, so the expansion must never
+    /// change. Primes of 30-61 bits (rejection rates from ~0 to ~1/2).
+    #[test]
+    fn expansion_is_the_per_draw_one() {
+        let n = 1 << 11;
+        let mut q = crate::ring::primes::ntt_primes(61, n, 1, &[]).unwrap();
+        q.extend(crate::ring::primes::ntt_primes(30, n, 2, &[]).unwrap());
+        // Just above 2^40: about half the draws are rejected.
+        let step = 2 * n as u64;
+        let above = ((1u64 << 40) / step + 1..)
+            .map(|k| k * step + 1)
+            .find(|&c| crate::ring::primes::is_prime(c))
+            .unwrap();
+        q.push(above);
+        q.extend(crate::ring::primes::ntt_primes(50, n, 2, &[]).unwrap());
+        let p = crate::ring::primes::ntt_primes(60, n, 2, &q).unwrap();
+        let ring = RingContext::new(n, &q, &p).unwrap();
+        for (seed, stream) in [([1u8; 32], 0), ([9u8; 32], 4)] {
+            let mut rng = ChaCha20Rng::from_seed(seed);
+            rng.set_stream(stream);
+            let mut want = Vec::new();
+            for i in 0..q.len() + p.len() {
+                let m = ring.modulus(q.len(), i).value();
+                want.extend((0..n).map(|_| uniform_below(&mut rng, m)));
+            }
+            let got = uniform_poly_from_seed(&ring, &seed, stream, q.len(), p.len());
+            assert_eq!(got.data(), want.as_slice(), "stream {stream}");
+            let all = uniform_polys_from_seed(&ring, &seed, 5, q.len(), p.len());
+            assert_eq!(all[stream as usize], got);
+        }
     }
 }
