@@ -4,6 +4,7 @@
 //! [`pass::pipeline`]`("default")`, with the graph and (once managed) the plan verified after each.
 //! See docs/compiler.md for the passes, the packing and the reasons behind them.
 
+pub mod bootstrap_cost;
 pub mod cost;
 pub mod error;
 pub mod lower;

@@ -86,6 +86,30 @@ pub struct CompileReport {
     pub placement: Option<crate::state::PlacementSummary>,
     /// The bootstrap inputs' scaling into the declared range (when bootstrapping is declared).
     pub bootstrap_inputs: Option<crate::passes::bootstrap_inputs::BootstrapInputs>,
+    /// The sparse-slot bootstraps by slot count, ascending (the rest run over all slots).
+    pub sparse_bootstraps: Vec<SparseBootstraps>,
+    /// Predicted seconds the sparse-slot bootstraps save against full ones (already taken off
+    /// `predicted_seconds`).
+    pub sparse_seconds_saved: f64,
+}
+
+/// How many bootstraps refresh values over `slots` slots (a sparse-slot circuit).
+#[derive(Clone, Debug, PartialEq, Eq, Serialize)]
+pub struct SparseBootstraps {
+    pub slots: usize,
+    pub count: usize,
+}
+
+/// The plan's sparse-slot bootstraps by slot count.
+fn sparse_bootstraps(plan: &Plan) -> Vec<SparseBootstraps> {
+    let mut by_slots: std::collections::BTreeMap<usize, usize> = Default::default();
+    for n in plan.instrs.iter().filter_map(|i| i.op.bootstrap_slots()) {
+        *by_slots.entry(n).or_insert(0) += 1;
+    }
+    by_slots
+        .into_iter()
+        .map(|(slots, count)| SparseBootstraps { slots, count })
+        .collect()
 }
 
 /// CKKS noise estimate added to the approximation error: a few times the fresh-encryption noise
@@ -226,6 +250,14 @@ pub fn build_report(state: &CompileState, plan: &Plan) -> Result<CompileReport, 
         .first()
         .and_then(|s| s.cts.first())
         .map_or(0, |c| c.level);
+    let sparse = sparse_bootstraps(plan);
+    // `plan_cost` prices every bootstrap at the full circuit; the sparse ones cost less.
+    let sparse_seconds_saved = crate::bootstrap_cost::sparse_savings(
+        &crate::cost::CostTable::new(&plan.params),
+        sparse
+            .iter()
+            .flat_map(|b| std::iter::repeat_n(b.slots, b.count)),
+    );
     Ok(CompileReport {
         model: plan.model_name.clone(),
         fingerprint: plan.model_fingerprint.clone(),
@@ -250,7 +282,7 @@ pub fn build_report(state: &CompileState, plan: &Plan) -> Result<CompileReport, 
         constants: plan.constants.len(),
         constant_values: plan.constants.iter().map(|c| c.data.len()).sum(),
         plan_bytes: constant_bytes(&plan.constants),
-        predicted_seconds: cost.seconds,
+        predicted_seconds: cost.seconds - sparse_seconds_saved,
         predicted_peak_bytes: cost.peak_bytes,
         predicted_output_max_abs_error: out_err + noise,
         blocks,
@@ -259,6 +291,8 @@ pub fn build_report(state: &CompileState, plan: &Plan) -> Result<CompileReport, 
         frames_used_for_prediction: frames.len(),
         placement: state.placement.clone(),
         bootstrap_inputs: state.bootstrap_inputs.clone(),
+        sparse_bootstraps: sparse,
+        sparse_seconds_saved,
     })
 }
 
@@ -345,6 +379,28 @@ impl CompileReport {
                 p.forced_groups,
                 p.groups,
                 p.tried
+            );
+        }
+        if self.bootstrapping_declared && self.bootstraps > 0 {
+            let sparse: usize = self.sparse_bootstraps.iter().map(|b| b.count).sum();
+            let by_slots: Vec<String> = self
+                .sparse_bootstraps
+                .iter()
+                .rev()
+                .map(|b| format!("{} x {} slots", b.count, b.slots))
+                .collect();
+            s += &format!(
+                "sparse-slot bootstraps: {sparse} of {}{}\n",
+                self.bootstraps,
+                if sparse > 0 {
+                    format!(
+                        " ({}; {:.2} s predicted below full-slot ones)",
+                        by_slots.join(", "),
+                        self.sparse_seconds_saved
+                    )
+                } else {
+                    String::new()
+                }
             );
         }
         if let Some(b) = &self.bootstrap_inputs {

@@ -111,7 +111,7 @@ fn scaled_bootstrap_inputs_remove_the_evalmod_error_the_simulator_predicts() {
     // The scaled plan's bootstrap inputs are labelled below the waterline.
     let waterline = f64::from(scaled.params.log_default_scale);
     let low_label = scaled.instrs.iter().any(|i| {
-        matches!(i.op, CtOp::Bootstrap { x } if scaled.instrs.iter().any(|d| d.out == x && d.log_scale < waterline - 0.5))
+        matches!(i.op, CtOp::Bootstrap { x, .. } if scaled.instrs.iter().any(|d| d.out == x && d.log_scale < waterline - 0.5))
     });
     assert!(low_label, "no bootstrap input labelled at Delta / B");
 

@@ -219,7 +219,7 @@ fn verifier_catches_each_kind_of_error() {
 
     // Bootstrapping needs parameters that declare it.
     let mut p = small_plan();
-    p.instrs[4] = ins(4, CtOp::Bootstrap { x: CtId(2) }, 4, 40.0);
+    p.instrs[4] = ins(4, CtOp::bootstrap(CtId(2)), 4, 40.0);
     assert!(matches!(
         verify(&p),
         Err(PlanError::NoBootstrapping { index: 4 })

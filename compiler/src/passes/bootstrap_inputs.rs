@@ -39,6 +39,19 @@ const MIN_FACTOR_LOG_SCALE: f64 = 24.0;
 /// (20.07-20.65 bits at 2^16, docs/bootstrapping.md; 27 bits at 2^11, where this overstates it).
 pub const BOOTSTRAP_NOISE: f64 = 9.5e-7;
 
+/// The sparse-slot circuits' noise, absolute at the input's label: 24.0-25.7 bits measured at 2^16
+/// (BOOT_N16_L10_S6..S10, docs/bootstrapping.md), so 2^-24 (fewer DFT stages amplify less).
+pub const SPARSE_BOOTSTRAP_NOISE: f64 = 6.0e-8;
+
+/// The noise of a bootstrap over `slots` (`None`: full packing).
+fn bootstrap_noise(slots: Option<usize>) -> f64 {
+    if slots.is_some() {
+        SPARSE_BOOTSTRAP_NOISE
+    } else {
+        BOOTSTRAP_NOISE
+    }
+}
+
 /// Below this factor a bootstrap input is left at its label.
 const MIN_FACTOR: f64 = 1.05;
 
@@ -180,14 +193,15 @@ pub fn scale_bootstrap_inputs(
         let e = margin.powi(5) * worst(j, true);
         summary.max_bound = summary.max_bound.max(b);
         summary.max_evalmod_error = summary.max_evalmod_error.max(e);
-        let factor = (4.0 * e / BOOTSTRAP_NOISE).powf(0.2).min(b / range);
+        let noise = bootstrap_noise(plan.instrs[bi].op.bootstrap_slots());
+        let factor = (4.0 * e / noise).powf(0.2).min(b / range);
         if factor < MIN_FACTOR {
             summary.max_scaled = summary.max_scaled.max(b / margin);
-            summary.max_predicted_error = summary.max_predicted_error.max(e + BOOTSTRAP_NOISE);
+            summary.max_predicted_error = summary.max_predicted_error.max(e + noise);
             continue;
         }
         let k = factor.log2();
-        let CtOp::Bootstrap { x } = plan.instrs[bi].op else {
+        let CtOp::Bootstrap { x, slots } = plan.instrs[bi].op else {
             continue;
         };
         let mut cone_of = Vec::new();
@@ -202,7 +216,7 @@ pub fn scale_bootstrap_inputs(
             if xs.level == 0 {
                 summary.unscaled += 1;
                 summary.max_scaled = summary.max_scaled.max(b / margin);
-                summary.max_predicted_error = summary.max_predicted_error.max(e + BOOTSTRAP_NOISE);
+                summary.max_predicted_error = summary.max_predicted_error.max(e + noise);
                 continue;
             }
             let q = f64::from(plan.params.log_q[xs.level as usize]);
@@ -228,7 +242,7 @@ pub fn scale_bootstrap_inputs(
                 free_after: Vec::new(),
             };
             next += 2;
-            plan.instrs[bi].op = CtOp::Bootstrap { x: rescale.out };
+            plan.instrs[bi].op = CtOp::bootstrap_over(rescale.out, slots);
             inserts.insert(bi, [product, rescale]);
             summary.inserted += 1;
         }
@@ -236,7 +250,7 @@ pub fn scale_bootstrap_inputs(
         summary.max_factor = summary.max_factor.max(factor);
         summary.max_predicted_error = summary
             .max_predicted_error
-            .max(e / factor.powi(4) + BOOTSTRAP_NOISE * factor);
+            .max(e / factor.powi(4) + noise * factor);
     }
     for (&i, &k) in &drops {
         let ins = &mut plan.instrs[i];

@@ -16,9 +16,11 @@
 
 use std::collections::{BTreeMap, HashMap, HashSet};
 
+use fhec_ir::plan::period::PeriodTracker;
 use fhec_ir::plan::{CtId, CtOp, Instr};
 
 use super::bootstrap_inputs::{scale_bootstrap_inputs, BOUND_FRAMES};
+use crate::bootstrap_cost::{choose_slots, sparse_savings, RUNTIME_RUNS_SPARSE};
 use crate::cost::{instrs_seconds, CostTable};
 use crate::state::PlacementSummary;
 
@@ -53,12 +55,23 @@ struct Emitter<'a> {
     node_name: String,
     needed: u32,
     available: u32,
+    /// The proven slot period of every emitted value (`fhec_ir::plan::period`).
+    periods: PeriodTracker,
+    /// The plan's slot count.
+    slots: usize,
+    /// The slot count chosen for each sparse-slot bootstrap (by its output value).
+    sparse_slots: BTreeMap<CtId, usize>,
 }
 
 impl Emitter<'_> {
     fn emit(&mut self, op: CtOp, level: u32, scale: f64) -> M {
         let id = CtId(self.next);
         self.next += 1;
+        // Every operand was emitted before (the emitter only refers to its own values), so this
+        // cannot fail; a value it could not place just gets the whole vector as its period.
+        if self.periods.record(self.out.len(), id, &op).is_err() {
+            debug_assert!(false, "{} of {id} refers to an unemitted value", op.name());
+        }
         self.out.push(Instr {
             out: id,
             op,
@@ -123,7 +136,18 @@ impl Emitter<'_> {
         if m.level < spec.min_input_level {
             return Err(self.depth_error());
         }
-        let b = self.emit(CtOp::Bootstrap { x: m.id }, spec.output_level, self.delta);
+        // A value repeating every p slots is refreshed by the circuit of the smallest offered slot
+        // count p divides (`bootstrap_cost`), when that is below the plan's.
+        let period = self.periods.get(m.id).unwrap_or(self.slots);
+        let slots = choose_slots(period, self.slots).filter(|_| RUNTIME_RUNS_SPARSE);
+        let b = self.emit(
+            CtOp::bootstrap_over(m.id, slots),
+            spec.output_level,
+            self.delta,
+        );
+        if let Some(n) = slots {
+            self.sparse_slots.insert(b.id, n);
+        }
         self.booted.insert(m.id, b);
         Ok(b)
     }
@@ -182,6 +206,9 @@ struct Schedule<'a> {
     input_level: u32,
     needed: u32,
     available: u32,
+    /// A tracker over the plan's inputs and constants, cloned (empty) for each scheduling.
+    periods: PeriodTracker,
+    slots: usize,
 }
 
 impl<'a> Schedule<'a> {
@@ -208,6 +235,9 @@ impl<'a> Schedule<'a> {
             node_name: String::new(),
             needed: self.needed,
             available: self.available,
+            periods: self.periods.clone(),
+            slots: self.slots,
+            sparse_slots: BTreeMap::new(),
         };
         let mut cur: HashMap<CtId, M> = HashMap::with_capacity(self.instrs.len());
         let mut hints = self.hints.clone();
@@ -398,6 +428,12 @@ fn hint_groups(instrs: &[Instr], hints: &BTreeMap<CtId, u32>) -> Vec<Vec<CtId>> 
     groups
 }
 
+/// The placement search's objective: the predicted seconds of the emitted instructions, each sparse-slot
+/// bootstrap at its circuit's price (`bootstrap_cost`) rather than the full one's.
+fn placement_seconds(table: &CostTable, em: &Emitter<'_>) -> f64 {
+    instrs_seconds(table, &em.out) - sparse_savings(table, em.sparse_slots.values().copied())
+}
+
 fn bootstraps_in(instrs: &[Instr]) -> usize {
     instrs
         .iter()
@@ -420,7 +456,7 @@ fn place_bootstraps<'a>(
     let groups = hint_groups(ctx.instrs, ctx.hints);
     let mut forced: HashSet<CtId> = HashSet::new();
     let mut best = ctx.emit(&forced)?;
-    let mut best_seconds = instrs_seconds(table, &best.0.out);
+    let mut best_seconds = placement_seconds(table, &best.0);
     let mut summary = PlacementSummary {
         greedy_seconds: best_seconds,
         greedy_bootstraps: bootstraps_in(&best.0.out),
@@ -443,7 +479,7 @@ fn place_bootstraps<'a>(
             let Ok(candidate) = ctx.emit(&trial) else {
                 continue;
             };
-            let seconds = instrs_seconds(table, &candidate.0.out);
+            let seconds = placement_seconds(table, &candidate.0);
             if seconds < best_seconds * (1.0 - 1e-9) {
                 best = candidate;
                 best_seconds = seconds;
@@ -521,6 +557,8 @@ impl Pass for ManageScales {
             input_level,
             needed,
             available,
+            periods: PeriodTracker::new(&plan.inputs, &plan.constants, plan.slots),
+            slots: plan.slots,
         };
         let (mut em, cur) = match &plan.bootstrap {
             Some(_) => {

@@ -381,7 +381,14 @@ pub enum CtOp {
     /// Drop `levels` primes without dividing (mod-switch): level - levels, scale unchanged.
     DropLevel { x: CtId, levels: u32 },
     /// Refresh to [`BootstrapSpec::output_level`] at the default scale; slot values unchanged.
-    Bootstrap { x: CtId },
+    /// `slots`: a sparse-slot bootstrap over that many slots (a power of two the value's slot period
+    /// divides, `plan::period`), which the runtime refreshes with the smaller circuit; `None` (and
+    /// every plan written before the field): over the plan's slots.
+    Bootstrap {
+        x: CtId,
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        slots: Option<usize>,
+    },
 }
 
 impl CtOp {
@@ -421,7 +428,7 @@ impl CtOp {
             | CtOp::Relinearize { x }
             | CtOp::Rescale { x }
             | CtOp::DropLevel { x, .. }
-            | CtOp::Bootstrap { x } => vec![x],
+            | CtOp::Bootstrap { x, .. } => vec![x],
         }
     }
 
@@ -443,21 +450,26 @@ impl CtOp {
             | CtOp::Relinearize { x }
             | CtOp::Rescale { x }
             | CtOp::DropLevel { x, .. }
-            | CtOp::Bootstrap { x } => *x = f(*x),
+            | CtOp::Bootstrap { x, .. } => *x = f(*x),
         }
     }
 
     /// A bootstrap of `x` over the plan's full slot count (what every plan did before sparse-slot
     /// bootstraps). Construct bootstraps through this rather than the variant's fields, which grow.
     pub fn bootstrap(x: CtId) -> Self {
-        CtOp::Bootstrap { x }
+        CtOp::Bootstrap { x, slots: None }
+    }
+
+    /// A bootstrap of `x` over `slots` slots (`None`: the plan's full slot count).
+    pub fn bootstrap_over(x: CtId, slots: Option<usize>) -> Self {
+        CtOp::Bootstrap { x, slots }
     }
 
     /// The slot count a bootstrap refreshes when it names one (a sparse-slot bootstrap); `None` for a
     /// bootstrap over the plan's full slot count and for every other op.
     pub fn bootstrap_slots(&self) -> Option<usize> {
         match self {
-            CtOp::Bootstrap { .. } => None,
+            CtOp::Bootstrap { slots, .. } => *slots,
             _ => None,
         }
     }

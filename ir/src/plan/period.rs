@@ -23,34 +23,84 @@
 use std::collections::HashMap;
 
 use super::error::PlanError;
-use super::format::{CtId, CtOp, Plan};
+use super::format::{Constant, CtId, CtOp, Instr, Plan, TensorSignature};
 
 /// The proven period of every value of `plan`, in definition order. A value used before its definition
 /// is `PlanError::Undefined` (as the verifier reports it).
 pub fn value_periods(plan: &Plan) -> Result<HashMap<CtId, usize>, PlanError> {
-    let slots = plan.slots.max(1);
-    let mut period: HashMap<CtId, usize> = HashMap::with_capacity(plan.instrs.len());
-    // Each rotation's input and step, to recognise folds.
-    let mut rotation: HashMap<CtId, (CtId, i64)> = HashMap::new();
-    for (index, ins) in plan.instrs.iter().enumerate() {
+    periods_of(&plan.instrs, &plan.inputs, &plan.constants, plan.slots)
+}
+
+/// [`value_periods`] of an instruction list over a plan's inputs, constants and slot count (for a
+/// compiler pass that holds the instructions apart from the plan).
+pub fn periods_of(
+    instrs: &[Instr],
+    inputs: &[TensorSignature],
+    constants: &[Constant],
+    slots: usize,
+) -> Result<HashMap<CtId, usize>, PlanError> {
+    let mut tracker = PeriodTracker::new(inputs, constants, slots);
+    for (index, ins) in instrs.iter().enumerate() {
+        tracker.record(index, ins.out, &ins.op)?;
+    }
+    Ok(tracker.period)
+}
+
+/// The periods of values as they are defined, one instruction at a time (what [`periods_of`] runs,
+/// and what a pass that emits instructions keeps beside them). Holds the input periods and constant
+/// lengths it needs, not the plan.
+#[derive(Clone, Debug)]
+pub struct PeriodTracker {
+    /// `input_periods[i][c]`: the period of ciphertext c of input i.
+    input_periods: Vec<Vec<usize>>,
+    constant_lens: Vec<usize>,
+    slots: usize,
+    period: HashMap<CtId, usize>,
+    /// Each rotation's input and step, to recognise folds.
+    rotation: HashMap<CtId, (CtId, i64)>,
+}
+
+impl PeriodTracker {
+    pub fn new(inputs: &[TensorSignature], constants: &[Constant], slots: usize) -> Self {
+        Self {
+            input_periods: inputs
+                .iter()
+                .map(|s| s.cts.iter().map(|c| c.period).collect())
+                .collect(),
+            constant_lens: constants.iter().map(|c| c.data.len()).collect(),
+            slots: slots.max(1),
+            period: HashMap::new(),
+            rotation: HashMap::new(),
+        }
+    }
+
+    /// The proven period of a recorded value.
+    pub fn get(&self, v: CtId) -> Option<usize> {
+        self.period.get(&v).copied()
+    }
+
+    /// Records `out = op` (instruction `index`, for the error) and returns the period of `out`.
+    pub fn record(&mut self, index: usize, out: CtId, op: &CtOp) -> Result<usize, PlanError> {
+        let slots = self.slots;
         let get = |v: CtId| {
-            period.get(&v).copied().ok_or(PlanError::Undefined {
+            self.period.get(&v).copied().ok_or(PlanError::Undefined {
                 index,
-                op: ins.op.name(),
+                op: op.name(),
                 value: v,
             })
         };
-        let p = match ins.op {
-            CtOp::Input { input, ct } => plan
-                .inputs
+        let p = match *op {
+            CtOp::Input { input, ct } => self
+                .input_periods
                 .get(input as usize)
-                .and_then(|sig| sig.cts.get(ct as usize))
-                .map_or(slots, |c| c.period),
+                .and_then(|cts| cts.get(ct as usize))
+                .copied()
+                .unwrap_or(slots),
             CtOp::Add { a, b } => {
                 let (pa, pb) = (get(a)?, get(b)?);
                 let folds = |x: CtId, px: usize, r: CtId| {
                     px >= 2
-                        && rotation.get(&r).is_some_and(|&(input, steps)| {
+                        && self.rotation.get(&r).is_some_and(|&(input, steps)| {
                             input == x && steps.rem_euclid(px as i64) == (px / 2) as i64
                         })
                 };
@@ -62,10 +112,11 @@ pub fn value_periods(plan: &Plan) -> Result<HashMap<CtId, usize>, PlanError> {
             }
             CtOp::Sub { a, b } | CtOp::MulCt { a, b } => get(a)?.max(get(b)?),
             CtOp::AddPlain { x, c } | CtOp::MulPlain { x, c, .. } => {
-                let len = plan
-                    .constants
+                let len = self
+                    .constant_lens
                     .get(c.0 as usize)
-                    .map_or(slots, |k| k.data.len());
+                    .copied()
+                    .unwrap_or(slots);
                 get(x)?.max(len)
             }
             CtOp::Rotate { x, .. }
@@ -85,12 +136,12 @@ pub fn value_periods(plan: &Plan) -> Result<HashMap<CtId, usize>, PlanError> {
         } else {
             p
         };
-        if let CtOp::Rotate { x, steps, .. } = ins.op {
-            rotation.insert(ins.out, (x, steps));
+        if let CtOp::Rotate { x, steps, .. } = *op {
+            self.rotation.insert(out, (x, steps));
         }
-        period.insert(ins.out, p);
+        self.period.insert(out, p);
+        Ok(p)
     }
-    Ok(period)
 }
 
 /// The smallest of `offered` slot counts that is a multiple of `period` (periods and slot counts are

@@ -162,12 +162,13 @@ pub fn evalmod_model(z: &[C64], log_scale: f64, log_q0: f64, real_slots: bool) -
         .collect()
 }
 
-/// A sparse-slot bootstrap of `z` (full slot vector) over `k` slots: the runtime's trace averages the
+/// EvalMod's systematic error on a sparse-slot bootstrap of `z` (the full slot vector) over `k` slots
+/// ([`evalmod_model`] on the subring): the runtime's trace averages the
 /// copies of every k-slot block (the identity on a k-periodic vector, which the verifier demands),
 /// EvalMod then sees the coefficients of the subring polynomial of degree 2k that encodes that block
 /// (the full ring's coefficients at stride N/2k are exactly those), and the result is the refreshed
 /// block, replicated. The sparse circuit has no real-slot projection: the coefficients are not doubled.
-fn sparse_refresh(z: &[C64], k: usize, log_scale: f64, log_q0: f64) -> Vec<C64> {
+pub fn sparse_evalmod_model(z: &[C64], k: usize, log_scale: f64, log_q0: f64) -> Vec<C64> {
     if k == 0 || !z.len().is_multiple_of(k) {
         return z.to_vec();
     }
@@ -499,7 +500,7 @@ fn run<T: Slot>(plan: &Plan, inputs: &[Vec<f64>]) -> Result<SimOutput, PlanError
                 scratch.clear();
                 scratch.extend(v.iter().map(|c| c.to_c64()));
                 let refreshed = match ins.op.bootstrap_slots().filter(|&k| k < slots) {
-                    Some(k) => sparse_refresh(&scratch, k, log_scale, log_q0),
+                    Some(k) => sparse_evalmod_model(&scratch, k, log_scale, log_q0),
                     None => evalmod_model(&scratch, log_scale, log_q0, full_packing),
                 };
                 bootstrap_evalmod_error.push(

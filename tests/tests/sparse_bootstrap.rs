@@ -1,0 +1,200 @@
+//! Sparse-slot bootstraps: a value whose slots repeat every p slots refreshed by the circuit of n >= p
+//! slots (docs/compiler.md, "Sparse-slot bootstraps"), at the N = 2^11 test presets.
+//! - the simulator's sparse EvalMod model (`simulate::sparse_evalmod_model`) against the runtime's
+//!   sparse bootstrap, on messages large enough for the systematic error to stand above the noise;
+//! - the verifier refuses a sparse bootstrap of a value whose proven period does not divide its slots;
+//! - the compiler names sparse slot counts for short values, and the plan runs encrypted with them.
+//!
+//! Release mode only: bootstrapping keys and bootstraps take seconds there and minutes in debug.
+#![cfg(not(debug_assertions))]
+#![allow(clippy::unwrap_used, clippy::panic, reason = "tests fail by panicking")]
+
+use fhec_compiler::compile;
+use fhec_compiler::testutil::{dense, frames, options};
+use fhec_ir::ckks_params::AllowInsecure;
+use fhec_ir::plan::{simulate, verify, CtOp, Plan, PlanError, C64};
+use fhec_ir::{interpret, Graph};
+use fhec_runtime::bootstrap::params::{TEST_INSECURE_BOOT_N11, TEST_INSECURE_BOOT_N11_SPARSE};
+use fhec_runtime::bootstrap::{
+    generate_keys as boot_keys, BootstrapCircuit, BootstrapPreset, Bootstrapper,
+};
+use fhec_runtime::ckks::{Decryptor, Encoder, Encryptor, KeyGenerator, Parameters};
+
+/// The sparse model against the runtime's sparse circuit (TEST_INSECURE_BOOT_N11_SPARSE: 32 slots of
+/// N = 2^11, the same polynomial as a 1024-slot vector of period 32). A constant message puts all of
+/// itself into one coefficient, so EvalMod's quintic error 117 (t / q_0)^4 t dominates from |m| ~ 8
+/// on; the model must hold to 2x where it exceeds the bootstrap's noise by 10x.
+#[test]
+fn the_sparse_evalmod_model_matches_the_runtime_bootstrap() {
+    let preset = BootstrapPreset::named(TEST_INSECURE_BOOT_N11_SPARSE).unwrap();
+    let params = Parameters::new(&preset.literal, AllowInsecure::YesForTestsOnly).unwrap();
+    let circuit = BootstrapCircuit::new(&params, &preset.boot).unwrap();
+    let mut keygen = KeyGenerator::new(&params).unwrap();
+    let pk = keygen.public_key();
+    let keys = boot_keys(&circuit, &mut keygen, &[], false).unwrap();
+    let boot = Bootstrapper::new(circuit, keys).unwrap();
+    let encoder = Encoder::new(&params);
+    let mut enc = Encryptor::new(&params, pk).unwrap();
+    let dec = Decryptor::new(keygen.into_secret_key()).unwrap();
+    let slots = 1usize << preset.boot.log_slots;
+    let full = params.n() / 2;
+    let log_scale = params.default_scale().log2();
+    let log_q0 = f64::from(preset.literal.log_q[0]);
+    let mut checked = 0;
+    for m in [4.0, 8.0, 16.0, 32.0] {
+        let x: Vec<f64> = (0..slots).map(|i| m * (1.0 + 0.01 * i as f64)).collect();
+        let pt = encoder
+            .encode_real(&x, slots, 0, params.default_scale())
+            .unwrap();
+        let out = boot.bootstrap(&enc.encrypt(&pt).unwrap()).unwrap();
+        let got = encoder.decode_real(&dec.decrypt(&out).unwrap()).unwrap();
+        let measured = got.iter().zip(&x).map(|(g, w)| (g - w).abs()).sum::<f64>() / slots as f64;
+        // The plan's view: the block replicated over the full slot count.
+        let z: Vec<C64> = (0..full).map(|s| C64::real(x[s % slots])).collect();
+        let model = simulate::sparse_evalmod_model(&z, slots, log_scale, log_q0);
+        let predicted = model
+            .iter()
+            .zip(&z)
+            .map(|(p, w)| (p.re - w.re).abs())
+            .sum::<f64>()
+            / full as f64;
+        // Replicated: every block of the model's output is the first.
+        for s in 0..full {
+            assert!((model[s].re - model[s % slots].re).abs() < 1e-12 * m);
+        }
+        eprintln!("m {m}: measured {measured:.3e}, predicted {predicted:.3e}");
+        // The sparse circuit's noise is ~2^-25 relative at |m| <= 1 (docs/bootstrapping.md), so
+        // ~3e-8 m here: compare only where the model is 10x above it.
+        if predicted > 3e-7 * m {
+            assert!(
+                measured > predicted / 2.0 && measured < predicted * 2.0,
+                "m {m}: measured {measured:e} vs predicted {predicted:e}"
+            );
+            checked += 1;
+        }
+    }
+    assert!(
+        checked >= 2,
+        "the systematic error never stood above the noise"
+    );
+}
+
+/// x[1,8] -> 6 x dense 8 -> dense 4: seven products where TEST_INSECURE_BOOT_N11 has 2 levels between
+/// bootstraps, so dense outputs (flat, period 8 of the 1024 slots) are refreshed.
+fn linear_graph() -> Graph {
+    let mut g = Graph::new();
+    let mut v = g.add_input("x", vec![1, 8]);
+    for layer in 0..6u64 {
+        v = dense(&mut g, &format!("fc{layer}"), v, 8, 8, 3 + 2 * layer).unwrap();
+    }
+    let y = dense(&mut g, "head", v, 8, 4, 31).unwrap();
+    g.add_output("y", y).unwrap();
+    g
+}
+
+/// The graph compiled for TEST_INSECURE_BOOT_N11, as `fhec compile --bootstrap-preset` does.
+fn compile_linear() -> (Graph, Plan) {
+    let graph = linear_graph();
+    let (literal, spec) =
+        fhec_runtime::exec::bootstrap_declaration(TEST_INSECURE_BOOT_N11).unwrap();
+    let mut opts = options("TEST_INSECURE_N12_L8", 10).unwrap();
+    opts.params_name = TEST_INSECURE_BOOT_N11.into();
+    opts.params = literal;
+    opts.bootstrap = Some(spec);
+    let cal = frames(&[1, 8], 16, 21, 1.0).unwrap();
+    let out = compile(graph.clone(), opts, cal, None, false).unwrap();
+    (graph, out.plan)
+}
+
+fn sparse_bootstraps(plan: &Plan) -> Vec<usize> {
+    plan.instrs
+        .iter()
+        .filter(|i| matches!(i.op, CtOp::Bootstrap { .. }))
+        .filter_map(|i| i.op.bootstrap_slots())
+        .collect()
+}
+
+#[test]
+fn the_compiler_names_the_smallest_slot_count_and_the_verifier_checks_it() {
+    let (_, compiled) = compile_linear();
+    let named = sparse_bootstraps(&compiled);
+    let boots = compiled
+        .instrs
+        .iter()
+        .filter(|i| matches!(i.op, CtOp::Bootstrap { .. }))
+        .count();
+    assert!(boots > 0, "the plan does not bootstrap");
+    if fhec_compiler::bootstrap_cost::RUNTIME_RUNS_SPARSE {
+        // Every refreshed value is a dense layer's output, period 8: the smallest circuit, 2^4.
+        assert_eq!(
+            named,
+            vec![16; boots],
+            "every bootstrap sparse over 16 slots"
+        );
+    } else {
+        assert!(
+            named.is_empty(),
+            "slot counts named before the runtime runs them: {named:?}"
+        );
+    }
+    // The verifier and the formats on a plan whose bootstraps name 16 slots (what the compiler emits
+    // once the runtime runs them).
+    let mut plan = compiled.clone();
+    for ins in &mut plan.instrs {
+        if let CtOp::Bootstrap { x, .. } = ins.op {
+            ins.op = CtOp::bootstrap_over(x, Some(16));
+        }
+    }
+    let sparse = sparse_bootstraps(&plan);
+    assert_eq!(sparse.len(), boots);
+    verify(&plan).unwrap();
+    // The same plan through the binary container and JSON keeps the slot counts.
+    let bytes = fhec_ir::plan::binary::to_bytes(&plan).unwrap();
+    let back = fhec_ir::plan::binary::from_bytes(&bytes).unwrap();
+    assert_eq!(sparse_bootstraps(&back), sparse);
+    let json = plan.to_json().unwrap();
+    assert_eq!(sparse_bootstraps(&Plan::from_json(&json).unwrap()), sparse);
+    // A plan without the field (as written before it existed) reads as full-slot bootstraps.
+    let old = json.replace("\"slots\": 16", "\"slots_dropped\": 16");
+    let old = Plan::from_json(&old).unwrap();
+    assert!(sparse_bootstraps(&old).is_empty());
+    verify(&old).unwrap();
+
+    let boot_at = plan
+        .instrs
+        .iter()
+        .position(|i| i.op.bootstrap_slots().is_some())
+        .unwrap();
+    let CtOp::Bootstrap { x, .. } = plan.instrs[boot_at].op else {
+        unreachable!()
+    };
+    // 8 slots would do for a period-8 value too; 4 would mix distinct slots in the trace.
+    let mut fewer = plan.clone();
+    fewer.instrs[boot_at].op = CtOp::bootstrap_over(x, Some(8));
+    verify(&fewer).unwrap();
+    let mut wrong = plan.clone();
+    wrong.instrs[boot_at].op = CtOp::bootstrap_over(x, Some(4));
+    match verify(&wrong) {
+        Err(PlanError::SparseBootstrapPeriod { slots, period, .. }) => {
+            assert_eq!((slots, period), (4, 8));
+        }
+        other => panic!("expected SparseBootstrapPeriod, got {other:?}"),
+    }
+    let mut odd = plan.clone();
+    odd.instrs[boot_at].op = CtOp::bootstrap_over(x, Some(24));
+    assert!(matches!(
+        verify(&odd),
+        Err(PlanError::BootstrapSlots { slots: 24, .. })
+    ));
+    // The simulator applies the sparse model to that bootstrap: outputs agree with the reference.
+    let x0 = frames(&[1, 8], 1, 5, 1.0).unwrap();
+    let sim = simulate(&plan, &[x0[0][0].data.clone()]).unwrap();
+    let want = interpret(&linear_graph(), &x0[0]).unwrap();
+    let err = sim.outputs[0]
+        .iter()
+        .zip(&want[0].data)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0, f64::max);
+    // Dense layers only: the simulated error is EvalMod's systematic one, ~1e-9 at |m| <= 1.
+    assert!(err < 1e-6, "simulated vs reference {err:e}");
+}
