@@ -159,10 +159,13 @@ pub fn ckks_ours(config: &BenchConfig) -> Result<Vec<BenchRow>, RuntimeError> {
 
 /// The operations of the per-level benchmark (`level_ops`): the evaluator ops a bootstrap runs, each
 /// through its allocating form (what callers pay, copies included). `ntt` is an INTT and an NTT of one
-/// polynomial at the level, `drop_level` drops one prime.
-pub const LEVEL_OPS: [&str; 11] = [
+/// polynomial at the level, `drop_level` drops one prime. `rotate_hoisted4` is four hoisted rotations
+/// with their key switches side by side, `rotate_hoisted4_seq` the same one after the other.
+pub const LEVEL_OPS: [&str; 13] = [
     "mul_relin_rescale",
     "rotate",
+    "rotate_hoisted4",
+    "rotate_hoisted4_seq",
     "conjugate",
     "tensor",
     "rescale",
@@ -238,7 +241,15 @@ pub fn level_ops(config: &LevelBenchConfig) -> Result<Vec<LevelRow>, RuntimeErro
     let params = bench_parameters(&config.preset)?;
     let mut kg = KeyGenerator::new(&params)?;
     let pk = kg.public_key();
-    let keys = kg.evaluation_keys(&[1], wanted("conjugate"));
+    let hoisted: Vec<i64> = vec![1, 2, 3, 4];
+    let keys = kg.evaluation_keys(
+        if wanted("rotate_hoisted4") || wanted("rotate_hoisted4_seq") {
+            &hoisted
+        } else {
+            &hoisted[..1]
+        },
+        wanted("conjugate"),
+    );
     let encoder = Encoder::new(&params);
     let mut encryptor = Encryptor::new(&params, pk)?;
     let eval = Evaluator::new(&params, keys)?;
@@ -284,6 +295,10 @@ pub fn level_ops(config: &LevelBenchConfig) -> Result<Vec<LevelRow>, RuntimeErro
                 match *op {
                     "mul_relin_rescale" => eval.mul_relin_rescale(&ct, &ct).map(drop),
                     "rotate" => eval.rotate(&ct, 1).map(drop),
+                    "rotate_hoisted4" => eval.rotate_hoisted(&ct, &hoisted).map(drop),
+                    "rotate_hoisted4_seq" => {
+                        eval.rotate_hoisted_sequential(&ct, &hoisted).map(drop)
+                    }
                     "conjugate" => eval.conjugate(&ct).map(drop),
                     "tensor" => eval.mul_no_relin(&ct, &ct).map(drop),
                     "rescale" => eval.rescale(&ct).map(drop),

@@ -81,8 +81,9 @@ struct CkksArgs {
     /// Ring degrees as log2 N, comma-separated: 14 (5 levels), 15 (14 levels), 16 (30 levels, dnum 3).
     #[arg(long, value_delimiter = ',', default_value = "14,15,16")]
     log_n: Vec<u32>,
-    /// Instead: time every evaluator op (mul_relin_rescale, rotate, conjugate, tensor, rescale,
-    /// mul_plain, mul_const, add, sub, drop_level, ntt) at the levels of `--at` of this preset (a CKKS or
+    /// Instead: time every evaluator op (mul_relin_rescale, rotate, rotate_hoisted4 and its sequential
+    /// form rotate_hoisted4_seq, conjugate, tensor, rescale, mul_plain, mul_const, add, sub,
+    /// drop_level, ntt) at the levels of `--at` of this preset (a CKKS or
     /// a bootstrapping one, e.g. BOOT_N16_L10), the thread counts interleaved per repetition; no OpenFHE.
     #[arg(long)]
     per_level: Option<String>,

@@ -164,8 +164,8 @@ impl Evaluator {
             a.polys.push(ring.zero(a.level + 1, 0, Form::Ntt));
         }
         let count = b.polys.len();
-        ring.for_each_limb_of(&mut a.polys[..count], |k, i, m, x| {
-            limbs::pointwise_assign(m, op, x, b.polys[k].limb(i))
+        ring.for_each_chunk_of(&mut a.polys[..count], |k, i, w, m, x| {
+            limbs::pointwise_assign(m, op, x, &b.polys[k].limb(i)[w])
         });
     }
 
@@ -178,10 +178,13 @@ impl Evaluator {
             return r;
         }
         let q_len = a.level + 1;
-        let polys = self.params.ring().map_limbs_of(
+        let polys = self.params.ring().map_chunks_of(
             a.polys.len(),
             |_| (q_len, 0, Form::Ntt),
-            |k, i, m, out| limbs::pointwise(m, op, a.polys[k].limb(i), b.polys[k].limb(i), out),
+            |k, i, w, m, out| {
+                let (x, y) = (&a.polys[k].limb(i)[w.clone()], &b.polys[k].limb(i)[w]);
+                limbs::pointwise(m, op, x, y, out)
+            },
         );
         Ciphertext {
             polys,
@@ -224,7 +227,7 @@ impl Evaluator {
         self.check_ct("neg", a)?;
         self.params
             .ring()
-            .for_each_limb_of(&mut a.polys, |_, _, m, x| limbs::neg_assign(m, x));
+            .for_each_chunk_of(&mut a.polys, |_, _, _, m, x| limbs::neg_assign(m, x));
         Ok(())
     }
 
@@ -257,8 +260,8 @@ impl Evaluator {
         self.check_mul_plain(a, pt)?;
         self.params
             .ring()
-            .for_each_limb_of(&mut a.polys, |_, i, m, x| {
-                limbs::pointwise_assign(m, Pointwise::Mul, x, pt.poly.limb(i))
+            .for_each_chunk_of(&mut a.polys, |_, i, w, m, x| {
+                limbs::pointwise_assign(m, Pointwise::Mul, x, &pt.poly.limb(i)[w])
             });
         a.scale *= pt.scale;
         Ok(())
@@ -267,11 +270,12 @@ impl Evaluator {
     pub fn mul_plain(&self, a: &Ciphertext, pt: &Plaintext) -> Result<Ciphertext, RuntimeError> {
         self.check_mul_plain(a, pt)?;
         let q_len = a.level + 1;
-        let polys = self.params.ring().map_limbs_of(
+        let polys = self.params.ring().map_chunks_of(
             a.polys.len(),
             |_| (q_len, 0, Form::Ntt),
-            |k, i, m, out| {
-                limbs::pointwise(m, Pointwise::Mul, a.polys[k].limb(i), pt.poly.limb(i), out)
+            |k, i, w, m, out| {
+                let (x, y) = (&a.polys[k].limb(i)[w.clone()], &pt.poly.limb(i)[w]);
+                limbs::pointwise(m, Pointwise::Mul, x, y, out)
             },
         );
         Ok(Ciphertext {
@@ -314,7 +318,7 @@ impl Evaluator {
                 ShoupConst::new(m, m.reduce_i64(k))
             })
             .collect();
-        ring.for_each_limb_of(&mut a.polys, |_, i, m, x| {
+        ring.for_each_chunk_of(&mut a.polys, |_, i, _, m, x| {
             limbs::mul_const_assign(m, x, residues[i])
         });
         Ok(())
@@ -362,10 +366,10 @@ impl Evaluator {
             .map(|(i, r)| ShoupConst::new(ring.modulus(q_len, i), r))
             .collect();
         let mut out = Ciphertext {
-            polys: ring.map_limbs_of(
+            polys: ring.map_chunks_of(
                 a.polys.len(),
                 |_| (q_len, 0, Form::Ntt),
-                |k, i, m, o| limbs::mul_const(m, a.polys[k].limb(i), re[i], o),
+                |k, i, w, m, o| limbs::mul_const(m, &a.polys[k].limb(i)[w], re[i], o),
             ),
             level: a.level,
             scale: a.scale,
@@ -452,14 +456,22 @@ impl Evaluator {
         };
         let (mut d0, mut d1, mut d2) = (pooled(), pooled(), pooled());
         let (a0, a1, b0, b1) = (&a.polys[0], &a.polys[1], &b.polys[0], &b.polys[1]);
+        // In the chunks of the element-wise loops: one task per piece of a limb of all three outputs.
+        let chunk = n / ring.pieces_per_limb(3 * q_len);
         d0.data_mut()
-            .par_chunks_mut(n)
-            .zip(d1.data_mut().par_chunks_mut(n))
-            .zip(d2.data_mut().par_chunks_mut(n))
+            .par_chunks_mut(chunk)
+            .zip(d1.data_mut().par_chunks_mut(chunk))
+            .zip(d2.data_mut().par_chunks_mut(chunk))
             .enumerate()
-            .for_each(|(i, ((o0, o1), o2))| {
+            .for_each(|(j, ((o0, o1), o2))| {
+                let (i, w) = (j * chunk / n, j * chunk % n..j * chunk % n + o0.len());
                 let m = ring.modulus(q_len, i);
-                let x = [a0.limb(i), a1.limb(i), b0.limb(i), b1.limb(i)];
+                let x = [
+                    &a0.limb(i)[w.clone()],
+                    &a1.limb(i)[w.clone()],
+                    &b0.limb(i)[w.clone()],
+                    &b1.limb(i)[w],
+                ];
                 limbs::tensor(m, x, [o0, o1, o2]);
             });
         Ok(Ciphertext {
@@ -556,8 +568,8 @@ impl Evaluator {
         if let Some(addend) = addend {
             self.params
                 .ring()
-                .for_each_limb_of(&mut t.polys[..2], |k, i, m, x| {
-                    limbs::pointwise_assign(m, Pointwise::Add, x, addend.polys[k].limb(i))
+                .for_each_chunk_of(&mut t.polys[..2], |k, i, w, m, x| {
+                    limbs::pointwise_assign(m, Pointwise::Add, x, &addend.polys[k].limb(i)[w])
                 });
         }
         if t.level == 0 {
@@ -713,16 +725,12 @@ impl Evaluator {
     /// (d_0 + automorphism of c_0, d_1): the image of `a` after its c_1 was key-switched into (d_0, d_1).
     fn galois_result(&self, a: &Ciphertext, d0: RnsPoly, d1: RnsPoly, perm: &[u32]) -> Ciphertext {
         let ring = self.params.ring();
-        let n = self.params.n();
         let mut c0 = d0;
         let src = &a.polys[0];
-        c0.data_mut()
-            .par_chunks_mut(n)
-            .zip(src.data().par_chunks(n))
-            .enumerate()
-            .for_each(|(i, (out, s))| {
-                limbs::permute_add(ring.modulus(a.level + 1, i), s, perm, out)
-            });
+        ring.for_each_chunk_of(std::slice::from_mut(&mut c0), |_, i, w, m, out| {
+            // The image's words w gather from all of the source limb.
+            limbs::permute_add(m, src.limb(i), &perm[w], out)
+        });
         Ciphertext {
             polys: vec![c0, d1],
             level: a.level,
@@ -746,6 +754,18 @@ impl Evaluator {
         self.rotate_hoisted_with(a, ks, |g| self.galois_key(g))
     }
 
+    /// `rotate_hoisted` with the key switches one after the other (each one limb-parallel inside), for
+    /// callers that already run several operations side by side (the bootstrap circuit's
+    /// `rayon::join`s): there, key switches side by side only add temporaries in flight (each holds
+    /// its digits' inner product and ModDown buffers) without adding threads. Same results.
+    pub fn rotate_hoisted_sequential(
+        &self,
+        a: &Ciphertext,
+        ks: &[i64],
+    ) -> Result<Vec<Ciphertext>, RuntimeError> {
+        self.rotate_hoisted_in(a, ks, |g| self.galois_key(g), false)
+    }
+
     /// `rotate_hoisted` with the keys looked up by Galois element in `key_of`, for callers that hold
     /// keys the evaluator does not own (the executor's key window loads and drops plan keys).
     pub(crate) fn rotate_hoisted_with<'k>(
@@ -753,6 +773,17 @@ impl Evaluator {
         a: &Ciphertext,
         ks: &[i64],
         key_of: impl Fn(u64) -> Option<(&'k SwitchingKey, &'k [u32])>,
+    ) -> Result<Vec<Ciphertext>, RuntimeError> {
+        self.rotate_hoisted_in(a, ks, key_of, true)
+    }
+
+    /// The hoisted rotations, the key switches side by side if `parallel`.
+    fn rotate_hoisted_in<'k>(
+        &self,
+        a: &Ciphertext,
+        ks: &[i64],
+        key_of: impl Fn(u64) -> Option<(&'k SwitchingKey, &'k [u32])>,
+        parallel: bool,
     ) -> Result<Vec<Ciphertext>, RuntimeError> {
         self.check_ct("rotate", a)?;
         self.check_degree("rotate", a)?;
@@ -776,15 +807,17 @@ impl Evaluator {
             return Ok(vec![self.apply_galois_single(a, key, perm)]);
         }
         let dec = decompose(&self.params, &a.polys[1]);
+        let one = |key: Option<(&SwitchingKey, &[u32])>| match key {
+            None => a.clone(),
+            Some((key, perm)) => self.apply_galois(a, &dec, key, perm),
+        };
         // The rotations side by side: each key switch is limb-parallel too, but at low levels its loops
         // are too short to keep both threads busy.
-        Ok(keys
-            .into_par_iter()
-            .map(|key| match key {
-                None => a.clone(),
-                Some((key, perm)) => self.apply_galois(a, &dec, key, perm),
-            })
-            .collect())
+        Ok(if parallel {
+            keys.into_par_iter().map(one).collect()
+        } else {
+            keys.into_iter().map(one).collect()
+        })
     }
 
     /// Complex conjugation of every slot.

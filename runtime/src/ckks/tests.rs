@@ -590,3 +590,87 @@ fn fused_rescale_matches_unfused_at_60_bit_primes() {
     // The maximum over 1024 slots sits ~3.7 standard deviations out: ~19 bits measured; ask for 17.
     assert!(fused > 17.0, "fused {fused:.2} bits");
 }
+
+/// The element-wise ops, cut into chunks of limbs at low levels, give the limb-wise residues (u128
+/// arithmetic as the reference), on one and two threads; the sequential hoisted rotations equal the
+/// side-by-side ones. TEST_INSECURE_N12_L8 at level 1: 2-6 limbs, so the loops split every limb.
+#[test]
+fn chunked_ops_match_limb_wise_arithmetic() {
+    let mut k = kit("TEST_INSECURE_N12_L8", &[1, 2, 5]);
+    let a = k.encrypt(&values(k.params.slots(), 1));
+    let b = k.encrypt(&values(k.params.slots(), 2));
+    let (a, b) = (
+        k.eval.drop_level(&a, 1).unwrap(),
+        k.eval.drop_level(&b, 1).unwrap(),
+    );
+    let pt = k
+        .encoder
+        .encode_complex(&values(k.params.slots(), 3), k.params.slots(), 1, 1024.0)
+        .unwrap();
+    let ring = k.params.ring();
+    let limb_wise =
+        |x: &crate::ring::RnsPoly, f: &dyn Fn(u128, usize, usize) -> u128| -> Vec<u64> {
+            (0..x.limbs())
+                .flat_map(|i| {
+                    let q = ring.modulus(x.q_len(), i).value() as u128;
+                    (0..x.n()).map(move |j| (f(q, i, j) % q) as u64)
+                })
+                .collect()
+        };
+    let at = |p: &crate::ring::RnsPoly, i: usize, j: usize| p.limb(i)[j] as u128;
+    for threads in [1, 2] {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        pool.install(|| {
+            let (a0, a1, b0, b1) = (&a.polys[0], &a.polys[1], &b.polys[0], &b.polys[1]);
+            let sum = k.eval.add(&a, &b).unwrap();
+            assert_eq!(
+                sum.polys[1].data(),
+                limb_wise(a1, &|_, i, j| at(a1, i, j) + at(b1, i, j))
+            );
+            let diff = k.eval.sub(&a, &b).unwrap();
+            assert_eq!(
+                diff.polys[0].data(),
+                limb_wise(a0, &|q, i, j| at(a0, i, j) + q - at(b0, i, j))
+            );
+            let neg = k.eval.neg(&a).unwrap();
+            assert_eq!(
+                neg.polys[0].data(),
+                limb_wise(a0, &|q, i, j| q - at(a0, i, j))
+            );
+            let prod = k.eval.mul_plain(&a, &pt).unwrap();
+            assert_eq!(
+                prod.polys[1].data(),
+                limb_wise(a1, &|_, i, j| at(a1, i, j) * at(&pt.poly, i, j))
+            );
+            let t = k.eval.mul_no_relin(&a, &b).unwrap();
+            assert_eq!(
+                t.polys[1].data(),
+                limb_wise(a0, &|q, i, j| {
+                    at(a0, i, j) * at(b1, i, j) % q + at(a1, i, j) * at(b0, i, j) % q
+                })
+            );
+            assert_eq!(
+                t.polys[2].data(),
+                limb_wise(a1, &|_, i, j| at(a1, i, j) * at(b1, i, j))
+            );
+            let mut acc = a.clone();
+            k.eval.add_assign(&mut acc, &b).unwrap();
+            assert_eq!(acc.polys, sum.polys);
+            let hoisted = k.eval.rotate_hoisted(&a, &[1, 2, 5]).unwrap();
+            let sequential = k.eval.rotate_hoisted_sequential(&a, &[1, 2, 5]).unwrap();
+            for (h, s) in hoisted.iter().zip(&sequential) {
+                assert_eq!(h.polys, s.polys);
+            }
+        });
+    }
+    // And the rotation is right: slot j of the result holds slot j + 2 of the input.
+    let want = values(k.params.slots(), 1);
+    let got = k.decrypt(&k.eval.rotate(&a, 2).unwrap());
+    let shifted: Vec<Complex64> = (0..want.len())
+        .map(|j| want[(j + 2) % want.len()])
+        .collect();
+    assert!(bits(&got, &shifted) > 18.0);
+}

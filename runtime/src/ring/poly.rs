@@ -34,6 +34,14 @@ pub struct RnsPoly {
 /// Buffers of at least this many words are pooled (smaller ones are cheap for the allocator).
 const POOLED_WORDS: usize = 1 << 16;
 
+/// Fewest words per task of the element-wise loops (`for_each_chunk_of`): an add of 2^10 words takes
+/// ~0.3 us, about a rayon task's overhead, so pieces stay at least this long.
+const MIN_CHUNK_WORDS: usize = 1 << 10;
+
+/// Tasks per thread the element-wise loops aim for: enough that the last few tasks, which one thread
+/// may finish while the other has nothing left, are a small part of the loop.
+const TASKS_PER_THREAD: usize = 8;
+
 impl Clone for RnsPoly {
     fn clone(&self) -> Self {
         let data = if self.data.len() >= POOLED_WORDS {
@@ -280,7 +288,8 @@ impl RingContext {
             .for_each(|(i, limb)| f(i, self.plan(q_len, i), limb));
     }
 
-    /// Applies `f(plan, a_limb, b_limb)` to the limbs of `a` and `b` pairwise (same limb layout).
+    /// Applies the element-wise `f(modulus, a_words, b_words)` to the limbs of `a` and `b` pairwise (same
+    /// limb layout), in the chunks of `for_each_chunk_of`.
     pub fn zip_limbs(
         &self,
         a: &mut RnsPoly,
@@ -288,12 +297,10 @@ impl RingContext {
         f: impl Fn(&Modulus, &mut [u64], &[u64]) + Sync + Send,
     ) {
         debug_assert_eq!((a.q_len, a.p_len), (b.q_len, b.p_len));
-        let q_len = a.q_len;
-        a.data
-            .par_chunks_mut(self.n)
-            .zip(b.data.par_chunks(self.n))
-            .enumerate()
-            .for_each(|(i, (x, y))| f(self.modulus(q_len, i), x, y));
+        let n = self.n;
+        self.for_each_chunk_of(std::slice::from_mut(a), |_, i, words, m, x| {
+            f(m, x, &b.data[i * n + words.start..i * n + words.end])
+        });
     }
 
     /// Applies `f(poly, limb_index, modulus, limb)` to every limb of every polynomial of `polys`, in one
@@ -319,6 +326,64 @@ impl RingContext {
         tasks
             .into_par_iter()
             .for_each(|(k, i, q_len, limb)| f(k, i, self.modulus(q_len, i), limb));
+    }
+
+    /// Into how many pieces the element-wise loops split each limb, for `limbs` limbs in all on the
+    /// current rayon pool: whole limbs when they alone give `TASKS_PER_THREAD` tasks per thread (a
+    /// ciphertext above ~8 limbs on two threads), else a power of two of pieces, each at least
+    /// `MIN_CHUNK_WORDS` long.
+    pub fn pieces_per_limb(&self, limbs: usize) -> usize {
+        let want = TASKS_PER_THREAD * rayon::current_num_threads();
+        let most = (self.n / MIN_CHUNK_WORDS).max(1);
+        want.div_ceil(limbs.max(1)).next_power_of_two().min(most)
+    }
+
+    /// Applies `f(poly, limb_index, words, modulus, chunk)` to every limb of every polynomial of `polys`
+    /// in one parallel loop, each limb cut into `pieces_per_limb` chunks (`chunk` holds the words
+    /// `words` of limb `limb_index`). For element-wise work only (every word on its own: no NTT): at
+    /// low levels a ciphertext has too few limbs to keep two threads busy (6 limbs at level 5 of
+    /// BOOT_N16_L10, 12 tasks of 20-70 us).
+    pub fn for_each_chunk_of(
+        &self,
+        polys: &mut [RnsPoly],
+        f: impl Fn(usize, usize, std::ops::Range<usize>, &Modulus, &mut [u64]) + Sync + Send,
+    ) {
+        let n = self.n;
+        let limbs: usize = polys.iter().map(RnsPoly::limbs).sum();
+        let pieces = self.pieces_per_limb(limbs);
+        let chunk = n / pieces;
+        let tasks: Vec<(usize, usize, usize, usize, &mut [u64])> = polys
+            .iter_mut()
+            .enumerate()
+            .flat_map(|(k, p)| {
+                let q_len = p.q_len;
+                p.data
+                    .chunks_mut(chunk)
+                    .enumerate()
+                    .map(move |(j, c)| (k, j / pieces, (j % pieces) * chunk, q_len, c))
+            })
+            .collect();
+        tasks.into_par_iter().for_each(|(k, i, start, q_len, c)| {
+            let len = c.len();
+            f(k, i, start..start + len, self.modulus(q_len, i), c)
+        });
+    }
+
+    /// `map_limbs_of` for element-wise work, in the chunks of `for_each_chunk_of`.
+    pub fn map_chunks_of(
+        &self,
+        count: usize,
+        shape: impl Fn(usize) -> (usize, usize, Form),
+        f: impl Fn(usize, usize, std::ops::Range<usize>, &Modulus, &mut [u64]) + Sync + Send,
+    ) -> Vec<RnsPoly> {
+        let mut out: Vec<RnsPoly> = (0..count)
+            .map(|k| {
+                let (q_len, p_len, form) = shape(k);
+                RnsPoly::pooled_uninit(self.n, q_len, p_len, form)
+            })
+            .collect();
+        self.for_each_chunk_of(&mut out, f);
+        out
     }
 
     /// New polynomials out_k with `shape(k)` = (q_len, p_len, form), every limb written by
@@ -366,7 +431,9 @@ impl RingContext {
     }
 
     pub fn neg_assign(&self, a: &mut RnsPoly) {
-        self.for_each_limb(a, |_, plan, limb| limbs::neg_assign(plan.modulus(), limb));
+        self.for_each_chunk_of(std::slice::from_mut(a), |_, _, _, m, x| {
+            limbs::neg_assign(m, x)
+        });
     }
 
     /// Pointwise product (both in NTT form).
@@ -379,33 +446,27 @@ impl RingContext {
 
     /// a += b * c pointwise (all in NTT form).
     pub fn mul_add_assign(&self, a: &mut RnsPoly, b: &RnsPoly, c: &RnsPoly) {
-        let q_len = a.q_len;
-        a.data
-            .par_chunks_mut(self.n)
-            .zip(b.data.par_chunks(self.n).zip(c.data.par_chunks(self.n)))
-            .enumerate()
-            .for_each(|(i, (x, (y, z)))| {
-                let m = self.modulus(q_len, i);
-                for ((x, &y), &z) in x.iter_mut().zip(y).zip(z) {
-                    *x = m.reduce_u128(*x as u128 + y as u128 * z as u128);
-                }
-            });
+        let n = self.n;
+        self.for_each_chunk_of(std::slice::from_mut(a), |_, i, words, m, x| {
+            let at = i * n + words.start..i * n + words.end;
+            for ((x, &y), &z) in x.iter_mut().zip(&b.data[at.clone()]).zip(&c.data[at]) {
+                *x = m.reduce_u128(*x as u128 + y as u128 * z as u128);
+            }
+        });
     }
 
     /// Multiplies limb i by the constant c[i] (one residue per limb).
     pub fn mul_rns_scalar_assign(&self, a: &mut RnsPoly, c: &[u64]) {
-        self.for_each_limb(a, |i, plan, limb| {
-            let m = plan.modulus();
-            limbs::mul_const_assign(m, limb, ShoupConst::new(m, c[i]));
+        self.for_each_chunk_of(std::slice::from_mut(a), |_, i, _, m, x| {
+            limbs::mul_const_assign(m, x, ShoupConst::new(m, c[i]));
         });
     }
 
     /// Adds the constant c[i] to every evaluation of limb i (NTT form: adds the constant polynomial c).
     pub fn add_rns_scalar_assign(&self, a: &mut RnsPoly, c: &[u64]) {
         debug_assert_eq!(a.form, Form::Ntt);
-        self.for_each_limb(a, |i, plan, limb| {
-            let m = plan.modulus();
-            limb.iter_mut().for_each(|x| *x = m.add(*x, c[i]));
+        self.for_each_chunk_of(std::slice::from_mut(a), |_, i, _, m, x| {
+            x.iter_mut().for_each(|x| *x = m.add(*x, c[i]));
         });
     }
 

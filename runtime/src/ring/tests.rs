@@ -129,3 +129,48 @@ fn rotation_elements_are_powers_of_five() {
     let g = galois_element_for_rotation(-1, n);
     assert_eq!(g * 5 % (2 * n as u64), 1);
 }
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(16))]
+
+    /// The element-wise loops visit every word of every limb of every polynomial exactly once, in
+    /// chunks that say which polynomial, limb and words they hold, under the limb's own modulus; on one
+    /// and two threads, for shapes that split limbs (few limbs) and shapes that do not.
+    #[test]
+    fn chunked_loops_cover_every_word_once(
+        shapes in prop::collection::vec((1usize..5, 0usize..3), 1..4),
+        threads in 1usize..3,
+    ) {
+        use super::poly::{Form, RingContext, RnsPoly};
+        let n = 1 << 12;
+        let q = ntt_primes(40, n, 4, &[]).unwrap();
+        let p = ntt_primes(50, n, 2, &[]).unwrap();
+        let ring = RingContext::new(n, &q, &p).unwrap();
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+        let mut polys: Vec<RnsPoly> = shapes
+            .iter()
+            .map(|&(q_len, p_len)| RnsPoly::zero(n, q_len, p_len, Form::Ntt))
+            .collect();
+        // Each word gets 1 + its own (poly, limb, index) code plus the modulus it was handed.
+        pool.install(|| {
+            ring.for_each_chunk_of(&mut polys, |k, i, words, m, chunk| {
+                assert_eq!(chunk.len(), words.len());
+                for (x, j) in chunk.iter_mut().zip(words) {
+                    *x += 1 + ((k * 16 + i) * n + j) as u64 + m.value();
+                }
+            });
+        });
+        for (k, poly) in polys.iter().enumerate() {
+            for i in 0..poly.limbs() {
+                let m = ring.modulus(poly.q_len(), i).value();
+                for (j, &x) in poly.limb(i).iter().enumerate() {
+                    prop_assert_eq!(x, 1 + ((k * 16 + i) * n + j) as u64 + m);
+                }
+            }
+        }
+        let limbs: usize = shapes.iter().map(|&(a, b)| a + b).sum();
+        let pieces = pool.install(|| ring.pieces_per_limb(limbs));
+        prop_assert!(pieces.is_power_of_two() && n / pieces >= 1 << 10);
+        prop_assert!(limbs * pieces >= (8 * threads).min(limbs * 4));
+    }
+}
