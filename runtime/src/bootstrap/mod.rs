@@ -257,10 +257,40 @@ impl Bootstrapper {
         Ok(self.bootstrap_timed(ct)?.0)
     }
 
+    /// `bootstrap` with another circuit over the same parameters (a sparse-slot one, whose rotations
+    /// these keys hold), so that one key set serves every circuit a plan uses. `ct`'s slot count must
+    /// be `circuit`'s.
+    pub fn bootstrap_with(
+        &self,
+        circuit: &BootstrapCircuit,
+        ct: &Ciphertext,
+    ) -> Result<Ciphertext, RuntimeError> {
+        let (ours, theirs) = (
+            self.circuit.params.fingerprint(),
+            circuit.params.fingerprint(),
+        );
+        if ours != theirs {
+            return Err(RuntimeError::ForeignOperand {
+                expected: ours,
+                found: theirs,
+            });
+        }
+        Ok(self.bootstrap_timed_with(circuit, ct)?.0)
+    }
+
     /// `bootstrap`, also returning the wall time in seconds of each phase (ModRaise, CoeffsToSlots,
     /// EvalMod, SlotsToCoeffs) for profiling.
     pub fn bootstrap_timed(
         &self,
+        ct: &Ciphertext,
+    ) -> Result<(Ciphertext, PhaseTimes), RuntimeError> {
+        self.bootstrap_timed_with(&self.circuit, ct)
+    }
+
+    /// `bootstrap_timed` with `circuit` (of this bootstrapper's parameters).
+    fn bootstrap_timed_with(
+        &self,
+        circuit: &BootstrapCircuit,
         ct: &Ciphertext,
     ) -> Result<(Ciphertext, PhaseTimes), RuntimeError> {
         let mut phases = Vec::with_capacity(5);
@@ -272,8 +302,8 @@ impl Bootstrapper {
             profile::set_phase(next);
         };
         profile::set_phase("mod_raise");
-        let params = &self.circuit.params;
-        let layout = self.circuit.layout;
+        let params = &circuit.params;
+        let layout = circuit.layout;
         if ct.slots != layout.slots {
             return Err(RuntimeError::SlotMismatch {
                 op: "bootstrap",
@@ -288,7 +318,7 @@ impl Bootstrapper {
             });
         }
         let mut low = self.eval.drop_level(ct, 0)?;
-        if layout.is_full() && self.circuit.boot.real_slots {
+        if layout.is_full() && circuit.boot.real_slots {
             // The real-slot circuit rebuilds the coefficients from their first half, which is exact for
             // antisymmetric (real-slot) polynomials only: project onto the real parts first, at level 0 where
             // the conjugation is cheapest. x + conj(x) at twice the scale decodes to Re(x).
@@ -301,12 +331,12 @@ impl Bootstrapper {
         }
         let input_scale = low.scale;
         // Decoded values become t / (q_0 K) (times gap after the trace) by relabelling the scale.
-        let gap = self.circuit.gap();
-        let label = params.q()[0] as f64 * self.circuit.boot.k_range * gap as f64;
-        let boost = self.circuit.scale_boost(label);
+        let gap = circuit.gap();
+        let label = params.q()[0] as f64 * circuit.boot.k_range * gap as f64;
+        let boost = circuit.scale_boost(label);
         let mut x = self.mod_raise(&low, boost)?;
         self.eval.set_scale(&mut x, label * boost as f64)?;
-        for k in self.circuit.trace_rotations() {
+        for k in circuit.trace_rotations() {
             let r = profile::timed("trace rotation (key switch)", x.level, 1, || {
                 self.eval.rotate(&x, k)
             })?;
@@ -314,11 +344,11 @@ impl Bootstrapper {
         }
         x.slots = layout.view();
         lap("mod_raise", "coeffs_to_slots", &mut phases);
-        let c2s_stages = self.circuit.c2s.len();
+        let c2s_stages = circuit.c2s.len();
         // EvalMod runs on x + conj x unless both halves of a complex full packing need it.
-        let real_half = !layout.is_full() || self.circuit.boot.real_slots;
+        let real_half = !layout.is_full() || circuit.boot.real_slots;
         let mut c2s_out: Option<Ciphertext> = None;
-        for (i, plan) in self.circuit.c2s.iter().enumerate() {
+        for (i, plan) in circuit.c2s.iter().enumerate() {
             let last = i + 1 == c2s_stages;
             // The intermediate outputs 2^C2S_HEADROOM_BITS above q_{l-1}: the next stage's baby
             // rotations add absolute key-switch noise (~2^18 per slot), which reaches m amplified by
@@ -338,7 +368,7 @@ impl Bootstrapper {
         }
         // Full packing of complex slots needs EvalMod on both halves of the coefficients; real slots need
         // the real half only (`dft::halve_constant_coefficient`), sparse packing holds both in one.
-        let both_halves = layout.is_full() && !self.circuit.boot.real_slots;
+        let both_halves = layout.is_full() && !circuit.boot.real_slots;
         let evalmod_phase = if both_halves {
             "eval_mod_real"
         } else {
@@ -346,7 +376,7 @@ impl Bootstrapper {
         };
         lap("coeffs_to_slots", evalmod_phase, &mut phases);
         let y = if let Some(sum) = c2s_out {
-            self.circuit.evalmod.eval(&self.eval, &sum)?
+            circuit.evalmod.eval(&self.eval, &sum)?
         } else if both_halves {
             let conj = profile::timed("conjugation (key switch)", x.level, 1, || {
                 self.eval.conjugate(&x)
@@ -354,9 +384,9 @@ impl Bootstrapper {
             let re = self.eval.add(&x, &conj)?;
             let mut im = self.eval.sub(&x, &conj)?;
             self.mul_by_i(&mut im, true)?;
-            let re = self.circuit.evalmod.eval(&self.eval, &re)?;
+            let re = circuit.evalmod.eval(&self.eval, &re)?;
             lap("eval_mod_real", "eval_mod_imag", &mut phases);
-            let mut im = self.circuit.evalmod.eval(&self.eval, &im)?;
+            let mut im = circuit.evalmod.eval(&self.eval, &im)?;
             self.mul_by_i(&mut im, false)?;
             self.eval.add(&re, &im)?
         } else {
@@ -364,7 +394,7 @@ impl Bootstrapper {
                 self.eval.conjugate(&x)
             })?;
             let y = self.eval.add(&x, &conj)?;
-            self.circuit.evalmod.eval(&self.eval, &y)?
+            circuit.evalmod.eval(&self.eval, &y)?
         };
         let name = if both_halves {
             "eval_mod_imag"
@@ -373,11 +403,11 @@ impl Bootstrapper {
         };
         lap(name, "slots_to_coeffs", &mut phases);
         let mut z = y;
-        let stages = self.circuit.s2c.len();
+        let stages = circuit.s2c.len();
         let reference = params.default_scale();
         // The S2C factor assumed the reference scale; this final scale makes the label come out right.
         let output_scale = reference * reference / input_scale;
-        for (i, plan) in self.circuit.s2c.iter().enumerate() {
+        for (i, plan) in circuit.s2c.iter().enumerate() {
             // The diagonals' scales multiply to output_scale * (the primes rescaled away) / the input scale;
             // giving every remaining stage the same share keeps each diagonal's rounding (relative
             // 1 / scale) equally small. With q_l as the targets instead, the first stage's diagonals ran at
@@ -392,7 +422,7 @@ impl Bootstrapper {
             } else {
                 (log_share + z.scale.log2() - (params.q()[z.level] as f64).log2()).exp2()
             };
-            if remaining == 1 && layout.is_full() && self.circuit.boot.real_slots {
+            if remaining == 1 && layout.is_full() && circuit.boot.real_slots {
                 // y + conj y before the last rescale, at the products' scale (~2^79), where the
                 // conjugation's key-switch noise vanishes, and with one rescale rounding for the sum
                 // (after the rescale both cost 2^-24 each at the output scale 2^40).
