@@ -408,8 +408,8 @@ impl BsgsPlan {
 
     /// Evaluates the transform on `ct` (whose slot count must be this plan's), consuming one level. The
     /// diagonals are encoded at the scale that makes the output scale exactly `target_scale` after the
-    /// rescale. Diagonals are encoded when used (one giant group at a time), not stored, to keep the
-    /// working set small.
+    /// rescale. Diagonals are encoded when used, limb by limb inside each giant group's products
+    /// (`group_product_by_limb`), so no plaintext is stored or held whole.
     pub fn apply(
         &self,
         eval: &Evaluator,
@@ -432,6 +432,20 @@ impl BsgsPlan {
         encoder: &Encoder,
         ct: &Ciphertext,
         target_scale: f64,
+    ) -> Result<Ciphertext, RuntimeError> {
+        self.apply_before_rescale_with(eval, encoder, ct, target_scale, true)
+    }
+
+    /// `apply_before_rescale`, with each giant group's products computed limb by limb (`by_limb`, see
+    /// `group_product_by_limb`) or from whole encoded plaintexts (the path for coefficients beyond i64,
+    /// and the reference in tests: both give the same ciphertext bit for bit).
+    pub(crate) fn apply_before_rescale_with(
+        &self,
+        eval: &Evaluator,
+        encoder: &Encoder,
+        ct: &Ciphertext,
+        target_scale: f64,
+        by_limb: bool,
     ) -> Result<Ciphertext, RuntimeError> {
         if ct.slots != self.slots {
             return Err(RuntimeError::SlotMismatch {
@@ -457,7 +471,7 @@ impl BsgsPlan {
             "baby rotations (hoisted key switches)",
             level,
             babies.len(),
-            || eval.rotate_hoisted(ct, &shifts),
+            || rotate_hoisted_sequential(eval, ct, &shifts),
         )?;
         let baby_of: BTreeMap<usize, &Ciphertext> = shifts
             .iter()
@@ -473,12 +487,32 @@ impl BsgsPlan {
                 .map(|mut v| v.pop().unwrap_or_default())
                 .unwrap_or_default()
         };
-        // inner_j = sum_i rot_{-jg}(diag) ⊙ rot_i(x), one giant group at a time, its diagonals encoded
-        // side by side.
+        // inner_j = sum_i rot_{-jg}(diag) ⊙ rot_i(x), one giant group at a time: limb by limb, or (the
+        // fallback for coefficients beyond i64) its diagonals encoded whole, side by side.
         let inner = |j: i64| -> Result<Option<Ciphertext>, RuntimeError> {
             let Some(group) = self.groups.get(&j) else {
                 return Ok(None);
             };
+            if by_limb {
+                let terms = group
+                    .iter()
+                    .map(|(i, diag)| {
+                        let x = *baby_of.get(i).ok_or(RuntimeError::Internal {
+                            what: "BSGS baby rotation missing from the hoisted set",
+                        })?;
+                        Ok((x, diag.as_slice()))
+                    })
+                    .collect::<Result<Vec<_>, RuntimeError>>()?;
+                let sum = profile::timed(
+                    "diagonal encoding + multiply-add (by limb)",
+                    level,
+                    terms.len(),
+                    || self.group_product_by_limb(eval, encoder, &terms, level, pt_scale),
+                )?;
+                if sum.is_some() {
+                    return Ok(sum);
+                }
+            }
             let terms = group
                 .par_iter()
                 .map(|(i, diag)| {
@@ -597,6 +631,39 @@ fn multiply_accumulate(
     multiply_accumulate_with(eval, terms, true)
 }
 
+/// Checks that the terms of one giant group agree in level, slots, scale and parameters (with `first`),
+/// and returns the output ciphertext's shape: zero polynomials at that level, scale x.scale * pt_scale.
+fn group_output(
+    eval: &Evaluator,
+    xs: &[&Ciphertext],
+    level: usize,
+    pt_scale: f64,
+) -> Result<Ciphertext, RuntimeError> {
+    let first = xs.first().ok_or(RuntimeError::Internal {
+        what: "BSGS giant group without diagonals",
+    })?;
+    let same = xs.iter().all(|x| {
+        x.level == level
+            && x.slots == first.slots
+            && x.fingerprint == first.fingerprint
+            && x.polys.len() == first.polys.len()
+            && x.scale == first.scale
+    });
+    if !same {
+        return Err(RuntimeError::Internal {
+            what: "BSGS terms of one giant group differ in level, slots, scale or parameters",
+        });
+    }
+    let ring = eval.params().ring();
+    Ok(Ciphertext {
+        polys: vec![ring.zero(level + 1, 0, crate::ring::Form::Ntt); first.polys.len()],
+        level,
+        scale: first.scale * pt_scale,
+        slots: first.slots,
+        fingerprint: first.fingerprint,
+    })
+}
+
 /// `multiply_accumulate`, on the scalar path only unless `simd` (for the paired test).
 pub(crate) fn multiply_accumulate_with(
     eval: &Evaluator,
@@ -609,120 +676,292 @@ pub(crate) fn multiply_accumulate_with(
     if terms.len() == 1 {
         return eval.mul_plain(first, first_pt);
     }
+    if terms
+        .iter()
+        .any(|(_, pt)| pt.level != first.level || pt.scale != first_pt.scale)
+    {
+        return Err(RuntimeError::Internal {
+            what: "BSGS plaintexts of one giant group differ in level or scale",
+        });
+    }
+    let xs: Vec<&Ciphertext> = terms.iter().map(|(x, _)| *x).collect();
+    let mut out = group_output(eval, &xs, first.level, first_pt.scale)?;
     let ring = eval.params().ring();
     let n = eval.params().n();
     let q_len = first.level + 1;
-    for (x, pt) in terms {
-        let same = x.level == first.level
-            && x.slots == first.slots
-            && x.fingerprint == first.fingerprint
-            && x.polys.len() == first.polys.len()
-            && pt.level == first.level
-            && pt.scale == first_pt.scale
-            && x.scale == first.scale;
-        if !same {
-            return Err(RuntimeError::Internal {
-                what: "BSGS terms of one giant group differ in level, slots, scale or parameters",
-            });
-        }
-    }
-    let mut out = Ciphertext {
-        polys: vec![ring.zero(q_len, 0, crate::ring::Form::Ntt); first.polys.len()],
-        level: first.level,
-        scale: first.scale * first_pt.scale,
-        slots: first.slots,
-        fingerprint: first.fingerprint,
-    };
-    let done = if simd {
-        ifma_multiply_accumulate(ring, terms, &mut out, q_len, n)
-    } else {
-        vec![false; q_len]
-    };
-    // Residues are below q < 2^61, so each product is below 2^122: 32 of them plus a reduced carry fit in
-    // a u128.
-    const CHUNK: usize = 32;
-    for (p, out_poly) in out.polys.iter_mut().enumerate() {
-        out_poly
+    if out.polys.len() == 2 {
+        let (head, tail) = out.polys.split_at_mut(1);
+        head[0]
             .data_mut()
             .par_chunks_mut(n)
+            .zip(tail[0].data_mut().par_chunks_mut(n))
             .enumerate()
-            .filter(|(limb, _)| !done[*limb])
-            .for_each(|(limb, o)| {
-                let m = ring.modulus(q_len, limb);
-                let mut acc = vec![0u128; n];
-                for chunk in terms.chunks(CHUNK) {
-                    for (x, pt) in chunk {
-                        let xs = x.polys[p].limb(limb);
-                        let ps = pt.poly.limb(limb);
-                        for ((a, &xv), &pv) in acc.iter_mut().zip(xs).zip(ps) {
-                            *a += xv as u128 * pv as u128;
-                        }
-                    }
-                    for a in acc.iter_mut() {
-                        *a = m.reduce_u128(*a) as u128;
-                    }
-                }
-                for (o, &a) in o.iter_mut().zip(&acc) {
-                    *o = a as u64;
-                }
+            .for_each(|(limb, (o0, o1))| {
+                let pts: Vec<&[u64]> = terms.iter().map(|(_, pt)| pt.poly.limb(limb)).collect();
+                let c0: Vec<&[u64]> = xs.iter().map(|x| x.polys[0].limb(limb)).collect();
+                let c1: Vec<&[u64]> = xs.iter().map(|x| x.polys[1].limb(limb)).collect();
+                accumulate_limb(ring.modulus(q_len, limb), &pts, &c0, &c1, o0, o1, simd);
             });
+    } else {
+        for (p, out_poly) in out.polys.iter_mut().enumerate() {
+            out_poly
+                .data_mut()
+                .par_chunks_mut(n)
+                .enumerate()
+                .for_each(|(limb, o)| {
+                    let pts: Vec<&[u64]> = terms.iter().map(|(_, pt)| pt.poly.limb(limb)).collect();
+                    let xs: Vec<&[u64]> = xs.iter().map(|x| x.polys[p].limb(limb)).collect();
+                    accumulate_limb_u128(ring.modulus(q_len, limb), &pts, &xs, o);
+                });
+        }
     }
     Ok(out)
 }
 
-/// The limbs of a degree-1 `multiply_accumulate` whose prime allows the IFMA inner-product kernel (both
-/// output polynomials at once: o0 = sum pt_t x_t0, o1 = sum pt_t x_t1); returns which limbs it wrote.
+/// One limb of a degree-1 multiply-accumulate: o0 = sum_t pts_t c0_t, o1 = sum_t pts_t c1_t mod m, on the
+/// IFMA kernel when `simd`, the CPU has it and the prime allows it, else in u128.
+fn accumulate_limb(
+    m: &crate::ring::Modulus,
+    pts: &[&[u64]],
+    c0: &[&[u64]],
+    c1: &[&[u64]],
+    o0: &mut [u64],
+    o1: &mut [u64],
+    simd: bool,
+) {
+    if simd && ifma_accumulate_limb(m.value(), pts, c0, c1, o0, o1) {
+        return;
+    }
+    accumulate_limb_u128(m, pts, c0, o0);
+    accumulate_limb_u128(m, pts, c1, o1);
+}
+
+/// o = sum_t pts_t xs_t mod m in u128, one reduction per `CHUNK` products.
+fn accumulate_limb_u128(m: &crate::ring::Modulus, pts: &[&[u64]], xs: &[&[u64]], o: &mut [u64]) {
+    // Residues are below q < 2^61, so each product is below 2^122: 32 of them plus a reduced carry fit in
+    // a u128.
+    const CHUNK: usize = 32;
+    let mut acc = vec![0u128; o.len()];
+    for (pc, xc) in pts.chunks(CHUNK).zip(xs.chunks(CHUNK)) {
+        for (ps, xs) in pc.iter().zip(xc) {
+            for ((a, &xv), &pv) in acc.iter_mut().zip(*xs).zip(*ps) {
+                *a += xv as u128 * pv as u128;
+            }
+        }
+        for a in acc.iter_mut() {
+            *a = m.reduce_u128(*a) as u128;
+        }
+    }
+    for (o, &a) in o.iter_mut().zip(&acc) {
+        *o = a as u64;
+    }
+}
+
+/// `accumulate_limb` on the IFMA inner-product kernel; false (nothing written) when the CPU lacks IFMA,
+/// the prime or the term count does not fit it, or the length is not a multiple of 8.
 #[cfg(target_arch = "x86_64")]
 #[expect(
     unsafe_code,
     reason = "calls the IFMA kernel after checking the CPU, the prime and the lengths"
 )]
-fn ifma_multiply_accumulate(
-    ring: &crate::ring::RingContext,
-    terms: &[(&Ciphertext, Plaintext)],
-    out: &mut Ciphertext,
-    q_len: usize,
-    n: usize,
-) -> Vec<bool> {
+fn ifma_accumulate_limb(
+    p: u64,
+    pts: &[&[u64]],
+    c0: &[&[u64]],
+    c1: &[&[u64]],
+    o0: &mut [u64],
+    o1: &mut [u64],
+) -> bool {
     use crate::ring::ifma;
-    let usable: Vec<bool> = (0..q_len)
-        .map(|limb| {
-            out.polys.len() == 2
-                && n.is_multiple_of(8)
-                && ifma::inner_product_fits(terms.len(), ring.modulus(q_len, limb).value())
-        })
-        .collect();
-    if !usable.iter().any(|&u| u) || !ifma::available() {
-        return vec![false; q_len];
+    let n = o0.len();
+    let lengths_agree = o1.len() == n
+        && [pts, c0, c1]
+            .iter()
+            .all(|v| v.len() == pts.len() && v.iter().all(|l| l.len() == n));
+    if !n.is_multiple_of(8)
+        || !lengths_agree
+        || !ifma::inner_product_fits(pts.len(), p)
+        || !ifma::available()
+    {
+        return false;
     }
-    let (first, second) = out.polys.split_at_mut(1);
-    first[0]
-        .data_mut()
-        .par_chunks_mut(n)
-        .zip(second[0].data_mut().par_chunks_mut(n))
-        .enumerate()
-        .filter(|(limb, _)| usable[*limb])
-        .for_each(|(limb, (o0, o1))| {
-            let p = ring.modulus(q_len, limb).value();
-            let pts: Vec<&[u64]> = terms.iter().map(|(_, pt)| pt.poly.limb(limb)).collect();
-            let c0: Vec<&[u64]> = terms.iter().map(|(x, _)| x.polys[0].limb(limb)).collect();
-            let c1: Vec<&[u64]> = terms.iter().map(|(x, _)| x.polys[1].limb(limb)).collect();
-            // SAFETY: the CPU has IFMA and the sum fits (checked above); all limbs have n residues below
-            // p (reduced NTT-form polynomials at one level); the kernel asserts the lengths again.
-            unsafe {
-                ifma::inner_product_limb(&pts, &c0, &c1, None, &ifma::FoldConsts::new(p), o0, o1)
-            };
-        });
-    usable
+    // SAFETY: the CPU has IFMA and the sum fits (checked above); all limbs have n residues below p
+    // (reduced NTT-form polynomials at one level); the kernel asserts the lengths again.
+    unsafe { ifma::inner_product_limb(pts, c0, c1, None, &ifma::FoldConsts::new(p), o0, o1) };
+    true
 }
 
 #[cfg(not(target_arch = "x86_64"))]
-fn ifma_multiply_accumulate(
-    _: &crate::ring::RingContext,
-    _: &[(&Ciphertext, Plaintext)],
-    _: &mut Ciphertext,
-    q_len: usize,
-    _: usize,
-) -> Vec<bool> {
-    vec![false; q_len]
+fn ifma_accumulate_limb(
+    _: u64,
+    _: &[&[u64]],
+    _: &[&[u64]],
+    _: &[&[u64]],
+    _: &mut [u64],
+    _: &mut [u64],
+) -> bool {
+    false
+}
+
+/// A diagonal rounded at its plaintext scale, encoded one limb at a time by `encode_limb`.
+enum RoundedDiagonal {
+    /// A short-period diagonal's subring polynomial (`SubringNtt::rounded`).
+    Subring(Vec<i64>),
+    /// The N integer coefficients (`Encoder::round_slot_coefficients`).
+    Coefficients(Vec<i64>),
+}
+
+impl BsgsPlan {
+    /// `diag` (subring coefficients, as `with_slot_coefficients` stores them) rounded at `scale` for
+    /// `level`; None when a coefficient reaches 2^62 (the whole-plaintext encoding handles that).
+    fn round_diagonal(
+        &self,
+        encoder: &Encoder,
+        diag: &[Complex64],
+        level: usize,
+        scale: f64,
+    ) -> Result<Option<RoundedDiagonal>, RuntimeError> {
+        if let Some(g) = self
+            .subring
+            .as_ref()
+            .and_then(|sub| sub.rounded(diag, level, scale))
+        {
+            return Ok(Some(RoundedDiagonal::Subring(g)));
+        }
+        Ok(encoder
+            .round_slot_coefficients(diag, level, scale)?
+            .map(RoundedDiagonal::Coefficients))
+    }
+
+    fn encode_limb(&self, encoder: &Encoder, d: &RoundedDiagonal, i: usize, limb: &mut [u64]) {
+        match (d, &self.subring) {
+            (RoundedDiagonal::Subring(g), Some(sub)) => sub.limb_into(g, i, limb),
+            (RoundedDiagonal::Coefficients(c), _) => encoder.encode_rounded_limb(c, i, limb),
+            // `round_diagonal` makes a subring diagonal only when the plan has the tables.
+            (RoundedDiagonal::Subring(_), None) => limb.fill(0),
+        }
+    }
+
+    /// One giant group's sum_t x_t ⊙ encode(diag_t) computed limb by limb: each limb's task encodes the
+    /// group's diagonals at that limb only, into a per-thread scratch of (terms x N) words, and
+    /// multiply-accumulates them at once, so that no whole plaintext (13-15 MB each at N = 2^16) is ever
+    /// held and each plaintext limb is consumed while it is in cache. Exactly the plaintexts and the sums
+    /// of the whole-plaintext path. None when the plan does not keep subring coefficients, a ciphertext
+    /// is not of degree 1, or a diagonal's rounding exceeds i64 (the caller takes that path then).
+    fn group_product_by_limb(
+        &self,
+        eval: &Evaluator,
+        encoder: &Encoder,
+        terms: &[(&Ciphertext, &[Complex64])],
+        level: usize,
+        pt_scale: f64,
+    ) -> Result<Option<Ciphertext>, RuntimeError> {
+        if !self.coefficients || terms.iter().any(|(x, _)| x.polys.len() != 2) {
+            return Ok(None);
+        }
+        let rounded = terms
+            .par_iter()
+            .map(|(_, d)| self.round_diagonal(encoder, d, level, pt_scale))
+            .collect::<Result<Option<Vec<_>>, RuntimeError>>()?;
+        let Some(rounded) = rounded else {
+            return Ok(None);
+        };
+        let xs: Vec<&Ciphertext> = terms.iter().map(|(x, _)| *x).collect();
+        let mut out = group_output(eval, &xs, level, pt_scale)?;
+        let n = eval.params().n();
+        let ring = eval.params().ring();
+        let (head, tail) = out.polys.split_at_mut(1);
+        head[0]
+            .data_mut()
+            .par_chunks_mut(n)
+            .zip(tail[0].data_mut().par_chunks_mut(n))
+            .enumerate()
+            .for_each(|(i, (o0, o1))| {
+                LIMB_SCRATCH.with(|scratch| {
+                    // Nothing below re-enters rayon, so the borrow is never taken twice on one thread.
+                    let mut buffer = scratch.borrow_mut();
+                    buffer.resize(rounded.len() * n, 0);
+                    for (d, limb) in rounded.iter().zip(buffer.chunks_mut(n)) {
+                        self.encode_limb(encoder, d, i, limb);
+                    }
+                    let pts: Vec<&[u64]> = buffer.chunks(n).collect();
+                    let c0: Vec<&[u64]> = xs.iter().map(|x| x.polys[0].limb(i)).collect();
+                    let c1: Vec<&[u64]> = xs.iter().map(|x| x.polys[1].limb(i)).collect();
+                    accumulate_limb(ring.modulus(level + 1, i), &pts, &c0, &c1, o0, o1, true);
+                })
+            });
+        Ok(Some(out))
+    }
+}
+
+#[cfg(test)]
+impl BsgsPlan {
+    /// Whether every diagonal takes the by-limb path at this level and plaintext scale (tests check that
+    /// the comparison with the whole-plaintext path is not vacuous).
+    pub(crate) fn by_limb_covers(
+        &self,
+        encoder: &Encoder,
+        level: usize,
+        pt_scale: f64,
+    ) -> Result<bool, RuntimeError> {
+        for (_, d) in self.groups.values().flatten() {
+            if self.round_diagonal(encoder, d, level, pt_scale)?.is_none() {
+                return Ok(false);
+            }
+        }
+        Ok(self.coefficients)
+    }
+}
+
+thread_local! {
+    /// One giant group's plaintext limbs (terms x N words: 4 MiB for 8 terms at N = 2^16), per thread.
+    static LIMB_SCRATCH: std::cell::RefCell<Vec<u64>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// `Evaluator::rotate_hoisted` with its keys applied one after the other, each key switch limb-parallel:
+/// inside the circuit's own `rayon::join`s (two Horner chains, the next group beside a rotation) the
+/// evaluator's `par_iter` over the keys measured 4-11% more wall and 7-13% more CPU for the baby
+/// rotations at N = 2^16 on 2 threads (two back-to-back profile pairs, docs/bootstrapping.md, session 5).
+/// The same ciphertexts bit for bit.
+fn rotate_hoisted_sequential(
+    eval: &Evaluator,
+    a: &Ciphertext,
+    ks: &[i64],
+) -> Result<Vec<Ciphertext>, RuntimeError> {
+    use crate::ckks::keyswitch::{check_key_level, decompose, switch_key};
+    use crate::ring::automorphism::galois_element_for_rotation;
+    let params = eval.params();
+    let n = params.n();
+    let ring = params.ring();
+    let dec = decompose(params, &a.polys[1]);
+    ks.iter()
+        .map(|&k| {
+            let g = galois_element_for_rotation(k, n);
+            if g == 1 {
+                return Ok(a.clone());
+            }
+            let (key, perm) = eval
+                .galois_key(g)
+                .ok_or_else(|| RuntimeError::MissingGaloisKey {
+                    op: "rotate",
+                    what: format!("rotation by {k}"),
+                })?;
+            check_key_level("rotate", key, a.level, || format!("rotation by {k}"))?;
+            let (mut c0, c1) = switch_key(params, &dec, key, Some(perm));
+            c0.data_mut()
+                .par_chunks_mut(n)
+                .zip(a.polys[0].data().par_chunks(n))
+                .enumerate()
+                .for_each(|(i, (out, s))| {
+                    crate::ring::limbs::permute_add(ring.modulus(a.level + 1, i), s, perm, out)
+                });
+            Ok(Ciphertext {
+                polys: vec![c0, c1],
+                level: a.level,
+                scale: a.scale,
+                slots: a.slots,
+                fingerprint: a.fingerprint,
+            })
+        })
+        .collect()
 }

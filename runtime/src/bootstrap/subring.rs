@@ -72,53 +72,59 @@ impl SubringNtt {
         scale: f64,
         buffer: &mut Vec<u64>,
     ) -> Result<Option<RnsPoly>, RuntimeError> {
-        let p = coeffs.len();
-        let t = 2 * p;
+        let Some(g) = self.rounded(coeffs, level, scale) else {
+            return Ok(None);
+        };
         let n = self.params.n();
-        if t > MAX_TERMS || t > n || !p.is_power_of_two() || level >= self.psi.len() {
-            return Ok(None);
-        }
-        // g_k: the real parts at X^(k gap), then the imaginary parts at X^(k gap + N/2) = X^((k + p) gap),
-        // rounded as the encoder rounds them.
-        let rounded: Vec<f64> = coeffs
-            .iter()
-            .map(|c| (c.re * scale).round())
-            .chain(coeffs.iter().map(|c| (c.im * scale).round()))
-            .collect();
-        const SMALL: f64 = (1u64 << 62) as f64;
-        // NaN and infinities fail `is_finite`; finite values must be below 2^62 for the i64 path.
-        if rounded.iter().any(|c| !c.is_finite() || c.abs() >= SMALL) {
-            return Ok(None);
-        }
-        let g: Vec<i64> = rounded.iter().map(|&c| c as i64).collect();
-        let gap = (n / t) as u64;
         let ring = self.params.ring();
         // Every word is written below.
         let mut data = std::mem::take(buffer);
         data.resize(n * (level + 1), 0);
         let mut poly = RnsPoly::from_limbs(n, level + 1, 0, Form::Ntt, data)?;
-        let exponents = &self.exponents;
-        let psi = &self.psi;
-        ring.for_each_limb(&mut poly, |i, plan, limb| {
-            let m = plan.modulus();
-            let gm: Vec<u64> = g.iter().map(|&c| m.reduce_i64(c)).collect();
-            let w = m.pow(psi[i], gap);
-            // values[i] = g(w^(2i + 1)): twist by w^k, then the cyclic transform with root w^2.
-            let mut values: Vec<u64> = Vec::with_capacity(t);
-            let mut wk = 1u64;
-            for &gk in &gm {
-                values.push(m.mul(gk, wk));
-                wk = m.mul(wk, w);
-            }
-            cyclic_ntt(m, &mut values, m.mul(w, w));
-            let mask = 2 * t - 1;
-            // NTT exponents are odd: e mod 2t = 2i + 1. 2t is a power of two, so a mask reduces it (a
-            // division per slot cost as much as the NTT this replaces).
-            for (out, &e) in limb.iter_mut().zip(exponents) {
-                *out = values[(e as usize & mask) >> 1];
-            }
-        });
+        ring.for_each_limb(&mut poly, |i, _, limb| self.limb_into(&g, i, limb));
         Ok(Some(poly))
+    }
+
+    /// The subring polynomial g of `coeffs` at `scale`, rounded as the encoder rounds: the real parts at
+    /// X^(k gap), then the imaginary parts at X^(k gap + N/2) = X^((k + p) gap), t = 2p terms. None when
+    /// the direct path does not apply at `level` (t > `MAX_TERMS`, p not a power of two, or a rounded
+    /// coefficient reaching 2^62).
+    pub fn rounded(&self, coeffs: &[Complex64], level: usize, scale: f64) -> Option<Vec<i64>> {
+        let p = coeffs.len();
+        let t = 2 * p;
+        if t > MAX_TERMS || t > self.params.n() || !p.is_power_of_two() || level >= self.psi.len() {
+            return None;
+        }
+        const SMALL: f64 = (1u64 << 62) as f64;
+        coeffs
+            .iter()
+            .map(|c| (c.re * scale).round())
+            .chain(coeffs.iter().map(|c| (c.im * scale).round()))
+            // NaN and infinities fail `is_finite`; finite values must be below 2^62 for the i64 path.
+            .map(|c| (c.is_finite() && c.abs() < SMALL).then_some(c as i64))
+            .collect()
+    }
+
+    /// Limb `i` (prime q_i) of the NTT form of the subring polynomial `g` (from `rounded`).
+    pub fn limb_into(&self, g: &[i64], i: usize, limb: &mut [u64]) {
+        let t = g.len();
+        let gap = (self.params.n() / t) as u64;
+        let m = self.params.ring().q_plans()[i].modulus();
+        let w = m.pow(self.psi[i], gap);
+        // values[i] = g(w^(2i + 1)): twist by w^k, then the cyclic transform with root w^2.
+        let mut values: Vec<u64> = Vec::with_capacity(t);
+        let mut wk = 1u64;
+        for &gk in g {
+            values.push(m.mul(m.reduce_i64(gk), wk));
+            wk = m.mul(wk, w);
+        }
+        cyclic_ntt(m, &mut values, m.mul(w, w));
+        let mask = 2 * t - 1;
+        // NTT exponents are odd: e mod 2t = 2i + 1. 2t is a power of two, so a mask reduces it (a
+        // division per slot cost as much as the NTT this replaces).
+        for (out, &e) in limb.iter_mut().zip(&self.exponents) {
+            *out = values[(e as usize & mask) >> 1];
+        }
     }
 }
 

@@ -302,3 +302,74 @@ fn bootstrap_is_bit_identical_on_one_two_and_three_threads() {
         assert!(bits >= 20.0, "{name}: {bits:.2} bits");
     }
 }
+
+/// Each giant group's products computed limb by limb (the plaintext limbs encoded into a per-thread
+/// scratch and consumed at once) equal the whole-plaintext path bit for bit, for every CoeffsToSlots and
+/// SlotsToCoeffs plan of full and sparse packing (subring and NTT-encoded diagonals, IFMA and u128 limbs),
+/// on 1 and 2 threads; and the by-limb path really runs for all their diagonals.
+#[test]
+fn by_limb_products_equal_whole_plaintexts() {
+    for name in [
+        TEST_INSECURE_BOOT_N11,
+        crate::bootstrap::params::TEST_INSECURE_BOOT_N11_SPARSE,
+    ] {
+        let preset = BootstrapPreset::named(name).unwrap();
+        let params = Parameters::new(&preset.literal, AllowInsecure::YesForTestsOnly).unwrap();
+        let circuit = BootstrapCircuit::new(&params, &preset.boot).unwrap();
+        let mut keygen = KeyGenerator::new(&params).unwrap();
+        let pk = keygen.public_key();
+        let keys = generate_keys(&circuit, &mut keygen, &[], false).unwrap();
+        let boot = Bootstrapper::new(circuit, keys).unwrap();
+        let encoder = Encoder::new(&params);
+        let mut enc = Encryptor::new(&params, pk).unwrap();
+        let view = boot.circuit().layout().view();
+        // S2C at a level of 40-bit primes (IFMA limbs) and C2S at the top (60-bit primes, u128 limbs).
+        let s2c_level = boot.circuit().output_level() + 1;
+        let plans = boot
+            .circuit()
+            .c2s
+            .iter()
+            .map(|p| (p, params.max_level()))
+            .chain(boot.circuit().s2c.iter().map(|p| (p, s2c_level)));
+        for (index, (plan, level)) in plans.enumerate() {
+            // The circuit's scales: input at about q_level, output at q_{level-1}, diagonals at ~q_{level-1}.
+            let scale = params.q()[level] as f64;
+            let pt = encoder
+                .encode_complex(&sweep(view, 0.2), view, level, scale)
+                .unwrap();
+            let mut ct = enc.encrypt(&pt).unwrap();
+            ct.slots = view;
+            let target = params.q()[level - 1] as f64;
+            let pt_scale = target * params.q()[level] as f64 / scale;
+            assert!(
+                plan.by_limb_covers(&encoder, level, pt_scale).unwrap(),
+                "{name}, plan {index}: the by-limb path must run"
+            );
+            let on = |threads: usize, by_limb: bool| {
+                rayon::ThreadPoolBuilder::new()
+                    .num_threads(threads)
+                    .build()
+                    .unwrap()
+                    .install(|| {
+                        plan.apply_before_rescale_with(
+                            boot.evaluator(),
+                            &encoder,
+                            &ct,
+                            target,
+                            by_limb,
+                        )
+                        .unwrap()
+                    })
+            };
+            let whole = on(1, false);
+            for threads in [1, 2] {
+                let by_limb = on(threads, true);
+                assert_eq!(by_limb.scale, whole.scale, "{name}, plan {index}");
+                assert!(
+                    by_limb.polys == whole.polys,
+                    "{name}, plan {index}, {threads} threads: by-limb products differ"
+                );
+            }
+        }
+    }
+}

@@ -408,3 +408,46 @@ pub fn reduce_f64_integer(m: &Modulus, c: f64) -> u64 {
         r
     }
 }
+
+// Limb-by-limb encoding of subring coefficients, for callers that consume each plaintext limb at once
+// (bootstrapping's linear transforms multiply-accumulate a giant group limb by limb and never hold a
+// whole plaintext).
+impl Encoder {
+    /// The integer coefficients `encode_slot_coefficients(coeffs, level, scale, _)` reduces, as i64 (N
+    /// entries), or None when one reaches 2^62 (that function's wider paths apply then).
+    pub fn round_slot_coefficients(
+        &self,
+        coeffs: &[Complex64],
+        level: usize,
+        scale: f64,
+    ) -> Result<Option<Vec<i64>>, RuntimeError> {
+        let slots = coeffs.len();
+        self.check_slots(slots)?;
+        self.check_level_and_scale(level, scale)?;
+        let n = self.params.n();
+        let gap = n / 2 / slots;
+        const SMALL: f64 = (1u64 << 62) as f64;
+        let mut rounded = vec![0i64; n];
+        for (i, v) in coeffs.iter().enumerate() {
+            for (at, c) in [(i * gap, v.re), (i * gap + n / 2, v.im)] {
+                let r = (c * scale).round();
+                if !r.is_finite() {
+                    return Err(RuntimeError::NonFiniteValue { index: at, value: r });
+                }
+                if r.abs() >= SMALL {
+                    return Ok(None);
+                }
+                rounded[at] = r as i64;
+            }
+        }
+        Ok(Some(rounded))
+    }
+
+    /// Limb `i` (prime q_i) of the NTT-form plaintext of `round_slot_coefficients`' output: equal to that
+    /// limb of `encode_slot_coefficients`.
+    pub fn encode_rounded_limb(&self, rounded: &[i64], i: usize, limb: &mut [u64]) {
+        let plan = &self.params.ring().q_plans()[i];
+        crate::ring::limbs::reduce_signed(plan.modulus(), rounded, limb);
+        plan.forward(limb);
+    }
+}
