@@ -18,7 +18,8 @@ use rayon::prelude::*;
 use crate::bootstrap::{BootstrapCircuit, Bootstrapper};
 use crate::ckks::{Ciphertext, Encoder, EvaluationKeys, Evaluator, Parameters, Plaintext};
 use crate::error::RuntimeError;
-use crate::exec::client::{bootstrap_preset_of, EncapsulationKeys};
+use crate::exec::bootstraps::PlanBootstraps;
+use crate::exec::client::EncapsulationKeys;
 use crate::exec::dataflow::Dataflow;
 use crate::exec::error::ExecError;
 use crate::exec::files::EvalKeyFile;
@@ -254,6 +255,8 @@ pub struct PlanExecutor<'p> {
     /// The keys read from the key file per run, when the executor was opened on one.
     lazy: Option<LazyKeys>,
     resident_key_bytes: u64,
+    /// The plan's bootstrapping circuits by slot count (all on the bootstrapper's keys).
+    bootstraps: Option<PlanBootstraps>,
 }
 
 /// What evaluates: an evaluator, or a bootstrapper (which holds the evaluator over the same keys).
@@ -292,8 +295,8 @@ impl<'p> PlanExecutor<'p> {
         bootstrap: Option<EncapsulationKeys>,
     ) -> Result<Self, ExecError> {
         check_params(plan, params)?;
-        let circuit = bootstrap_circuit(plan, params)?;
-        Self::build(plan, params, keys, bootstrap, circuit, None)
+        let set = PlanBootstraps::new(plan, params)?;
+        Self::build(plan, params, keys, bootstrap, set, None)
     }
 
     /// The server on an evaluation-keys file (`fhec keygen`'s eval.keys): the bootstrapping circuit's
@@ -305,16 +308,27 @@ impl<'p> PlanExecutor<'p> {
         file: EvalKeyFile,
     ) -> Result<Self, ExecError> {
         check_params(plan, params)?;
-        let circuit = bootstrap_circuit(plan, params)?;
-        let resident = crate::exec::keywindow::resident_elements(params, circuit.as_ref());
+        let set = PlanBootstraps::new(plan, params)?;
+        let mut resident = crate::exec::keywindow::resident_elements(
+            params,
+            set.as_ref().and_then(|s| s.primary()),
+        );
+        // Every circuit's keys are held, not only the primary one's.
+        if let Some(s) = &set {
+            resident.extend(
+                s.rotations()
+                    .into_iter()
+                    .map(|k| crate::ring::automorphism::galois_element_for_rotation(k, params.n())),
+            );
+        }
         let keys = file.load_set(resident.iter().copied())?;
-        let bootstrap = match circuit {
+        let bootstrap = match set {
             Some(_) => file.load_encapsulation()?,
             None => None,
         };
         let flow = Dataflow::new(plan);
         let lazy = LazyKeys::new(plan, params, &flow, &resident, file)?;
-        Self::build(plan, params, keys, bootstrap, circuit, Some(lazy))
+        Self::build(plan, params, keys, bootstrap, set, Some(lazy))
     }
 
     fn build(
@@ -322,10 +336,12 @@ impl<'p> PlanExecutor<'p> {
         params: &Parameters,
         keys: EvaluationKeys,
         bootstrap: Option<EncapsulationKeys>,
-        circuit: Option<BootstrapCircuit>,
+        bootstraps: Option<PlanBootstraps>,
         lazy: Option<LazyKeys>,
     ) -> Result<Self, ExecError> {
         let resident_key_bytes = crate::exec::client::held_key_bytes(&keys);
+        let circuit: Option<BootstrapCircuit> =
+            bootstraps.as_ref().and_then(|s| s.primary().cloned());
         let engine = match (circuit, bootstrap) {
             (None, _) => Engine::Plain(Evaluator::new(params, keys)?),
             (Some(_), None) => {
@@ -360,6 +376,7 @@ impl<'p> PlanExecutor<'p> {
             flow: Dataflow::new(plan),
             lazy,
             resident_key_bytes,
+            bootstraps,
         })
     }
 
@@ -932,16 +949,20 @@ impl<'p> PlanExecutor<'p> {
                 })?;
                 self.eval().drop_level(xv, to).map_err(wrap)?
             }
-            CtOp::Bootstrap { x, .. } => match &self.engine {
-                Engine::Bootstrapping(b) => {
+            CtOp::Bootstrap { x, slots } => match (&self.engine, &self.bootstraps) {
+                (Engine::Bootstrapping(b), Some(set)) => {
                     // Out at the circuit's output level and the default scale, which is what the
                     // compiler states for a bootstrap (and what `exact_product_scales` assumes);
-                    // the check below holds it to that.
-                    let refreshed = b.bootstrap(get(x)?).map_err(wrap)?;
+                    // the check below holds it to that. `slots`: the circuit of that many slots
+                    // (a sparse-slot bootstrap of a short-period value), else the full one.
+                    let refreshed = set.bootstrap(b, get(x)?, slots).map_err(|e| match e {
+                        ExecError::Runtime(r) => wrap(r),
+                        other => other,
+                    })?;
                     counts.bootstraps += 1;
                     refreshed
                 }
-                Engine::Plain(_) => {
+                _ => {
                     return Err(ExecError::BootstrapUnsupported {
                         index,
                         node: node_label(plan, ins),
@@ -1028,22 +1049,6 @@ fn first_bootstrap(plan: &Plan) -> Option<usize> {
     plan.instrs
         .iter()
         .position(|i| matches!(i.op, CtOp::Bootstrap { .. }))
-}
-
-/// The bootstrapping circuit of a plan that bootstraps: the preset whose literal is the plan's
-/// parameters.
-fn bootstrap_circuit(
-    plan: &Plan,
-    params: &Parameters,
-) -> Result<Option<BootstrapCircuit>, ExecError> {
-    let Some(index) = first_bootstrap(plan) else {
-        return Ok(None);
-    };
-    let preset = bootstrap_preset_of(&plan.params).ok_or(ExecError::BootstrapUnsupported {
-        index,
-        node: ": the plan's parameters are no bootstrapping preset".into(),
-    })?;
-    Ok(Some(BootstrapCircuit::new(params, &preset.boot)?))
 }
 
 /// The factor scale that puts a product exactly on the plan's stated scale.

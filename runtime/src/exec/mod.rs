@@ -9,6 +9,7 @@
 //! - `keywindow`: key liveness, the plan's rotation keys held between first and last use.
 //! - [`synthetic`]: a plan of independent ciphertext chains for tests and the schedule benchmark.
 
+pub mod bootstraps;
 pub mod client;
 mod dataflow;
 pub mod error;

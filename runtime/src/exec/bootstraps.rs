@@ -1,0 +1,276 @@
+//! The bootstrapping circuits a plan uses, one per slot count, and the keys they need together.
+//!
+//! A plan bootstraps most values over its full slot count, but a value whose slots repeat every n
+//! slots (the plan names n on the instruction: `CtOp::Bootstrap { slots: Some(n), .. }`) is, as a
+//! plaintext, a polynomial in X^(N/2n): a sparse packing of n slots. The sparse circuit (trace, then
+//! DFTs over 2n slots) refreshes it for less. Every circuit is built on the plan's own parameters
+//! (the sparse presets `BOOT_N16_L10_S<k>` share BOOT_N16_L10's chain), so one key set serves all:
+//! the union of their rotation keys, each key once, at the highest level any circuit uses it.
+//!
+//! [`PlanBootstraps::bootstrap`] takes the plan's full-slot ciphertext, views it as n slots (the
+//! ciphertext is unchanged: only its slot count label), bootstraps with the circuit of n slots and
+//! labels the result with the full slot count again. The refreshed polynomial lies in the same
+//! subring, so its full-slot decoding is the n refreshed slots replicated: the plan's layout.
+
+use std::collections::BTreeMap;
+
+use fhec_ir::plan::{CtOp, Plan};
+
+use crate::bootstrap::keys::KeyLevels;
+use crate::bootstrap::{BootstrapCircuit, BootstrapParams, Bootstrapper};
+use crate::ckks::{Ciphertext, Parameters};
+use crate::exec::client::bootstrap_preset_of;
+use crate::exec::error::ExecError;
+
+/// Every bootstrapping circuit one plan uses, by slot count.
+#[derive(Debug)]
+pub struct PlanBootstraps {
+    /// The plan's slot count (a bootstrap naming no slot count uses it).
+    full_slots: usize,
+    circuits: BTreeMap<usize, BootstrapCircuit>,
+}
+
+impl PlanBootstraps {
+    /// The circuits of `plan`'s bootstraps (`None` if it has none), built on `params` (the plan's
+    /// parameters) with the shape of the bootstrapping preset whose literal the plan names. Building a
+    /// circuit at N = 2^16 takes ~0.5 s (sparse) to ~5 s (full: the DFT matrices).
+    pub fn new(plan: &Plan, params: &Parameters) -> Result<Option<Self>, ExecError> {
+        let mut counts: BTreeMap<usize, usize> = BTreeMap::new();
+        for (index, ins) in plan.instrs.iter().enumerate() {
+            if matches!(ins.op, CtOp::Bootstrap { .. }) {
+                let n = ins.op.bootstrap_slots().unwrap_or(plan.slots);
+                counts.entry(n).or_insert(index);
+            }
+        }
+        let Some(&first) = counts.values().min() else {
+            return Ok(None);
+        };
+        let preset = bootstrap_preset_of(&plan.params).ok_or(ExecError::BootstrapUnsupported {
+            index: first,
+            node: ": the plan's parameters are no bootstrapping preset".into(),
+        })?;
+        let mut circuits = BTreeMap::new();
+        let mut output_level = None;
+        for (&n, &index) in &counts {
+            if !n.is_power_of_two() || n > plan.slots {
+                return Err(ExecError::Malformed {
+                    index,
+                    op: "bootstrap",
+                    what: format!(
+                        "a bootstrap over {n} slots in a plan of {} slots (a power of two of at most \
+                         the plan's slots is needed)",
+                        plan.slots
+                    ),
+                });
+            }
+            let boot = BootstrapParams {
+                log_slots: n.trailing_zeros(),
+                ..preset.boot.clone()
+            };
+            let circuit = BootstrapCircuit::new(params, &boot)?;
+            // Every circuit must return at the level the plan was scheduled for.
+            let level = circuit.output_level();
+            if *output_level.get_or_insert(level) != level
+                || plan
+                    .bootstrap
+                    .as_ref()
+                    .is_some_and(|s| s.output_level as usize != level)
+            {
+                return Err(ExecError::BootstrapUnsupported {
+                    index,
+                    node: format!(
+                        ": the circuit for {n} slots ends at level {level}, not at the plan's \
+                         bootstrap output level"
+                    ),
+                });
+            }
+            circuits.insert(n, circuit);
+        }
+        Ok(Some(Self {
+            full_slots: plan.slots,
+            circuits,
+        }))
+    }
+
+    /// The slot counts bootstrapped, ascending.
+    pub fn slot_counts(&self) -> Vec<usize> {
+        self.circuits.keys().copied().collect()
+    }
+
+    /// The circuit of `slots` slots (`None`: the plan's full count).
+    pub fn circuit(&self, slots: Option<usize>) -> Option<&BootstrapCircuit> {
+        self.circuits.get(&slots.unwrap_or(self.full_slots))
+    }
+
+    /// The circuit a `Bootstrapper` is built with: the full-slot one when the plan uses it, else the
+    /// largest (every other circuit runs through [`Bootstrapper::bootstrap_with`] on its keys).
+    pub fn primary(&self) -> Option<&BootstrapCircuit> {
+        self.circuits.values().next_back()
+    }
+
+    /// The left rotations whose keys the circuits need together, sorted, each once (conjugation
+    /// and relinearisation come on top, as for one circuit).
+    pub fn rotations(&self) -> Vec<i64> {
+        let mut v: Vec<i64> = self
+            .circuits
+            .values()
+            .flat_map(BootstrapCircuit::rotations)
+            .collect();
+        v.sort_unstable();
+        v.dedup();
+        v
+    }
+
+    /// The levels the circuits use their keys at, merged: each key at the highest level any circuit
+    /// uses it (so a key cut to that level serves them all).
+    pub fn key_levels(&self) -> KeyLevels {
+        let mut levels = KeyLevels::default();
+        for c in self.circuits.values() {
+            levels.merge(&c.key_levels());
+        }
+        levels
+    }
+
+    /// Refreshes `ct` (the plan's full-slot ciphertext) with the circuit of `slots` slots (`None`:
+    /// full), on `boot`'s keys. A sparse bootstrap views `ct` as `slots` slots (the value must repeat
+    /// with a period dividing it, which the plan verifier checks), and returns the result labelled
+    /// with the full slot count again: the refreshed slots replicated.
+    pub fn bootstrap(
+        &self,
+        boot: &Bootstrapper,
+        ct: &Ciphertext,
+        slots: Option<usize>,
+    ) -> Result<Ciphertext, ExecError> {
+        let n = slots.unwrap_or(self.full_slots);
+        let circuit = self.circuits.get(&n).ok_or(ExecError::Inputs {
+            what: format!(
+                "no bootstrapping circuit for {n} slots was built for this plan (built: {:?})",
+                self.slot_counts()
+            ),
+        })?;
+        if ct.slots == n {
+            return Ok(boot.bootstrap_with(circuit, ct)?);
+        }
+        let mut view = ct.clone();
+        view.slots = n;
+        let mut out = boot.bootstrap_with(circuit, &view)?;
+        out.slots = ct.slots;
+        Ok(out)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::bootstrap::params::TEST_INSECURE_BOOT_N11;
+    use crate::bootstrap::BootstrapPreset;
+    use crate::ckks::{Decryptor, Encoder, Encryptor, KeyGenerator};
+    use fhec_ir::ckks_params::AllowInsecure;
+    use fhec_ir::plan::{BootstrapSpec, CtId, Instr, PLAN_FORMAT_VERSION};
+
+    /// A plan of TEST_INSECURE_BOOT_N11 whose only ops are an input, a full-slot bootstrap and a
+    /// bootstrap over `sparse` slots (what `PlanBootstraps::new` reads of a plan).
+    fn plan_with(sparse: usize) -> Plan {
+        let preset = BootstrapPreset::named(TEST_INSECURE_BOOT_N11).unwrap();
+        let ins = |out: u32, op: CtOp| Instr {
+            out: CtId(out),
+            op,
+            level: 0,
+            log_scale: 40.0,
+            node: None,
+            free_after: Vec::new(),
+        };
+        Plan {
+            format_version: PLAN_FORMAT_VERSION,
+            model_name: "sparse bootstraps".into(),
+            model_fingerprint: "0".into(),
+            source_model: None,
+            slots: 1 << preset.literal.log_slots,
+            params: preset.literal,
+            bootstrap: Some(BootstrapSpec {
+                output_level: preset.compute_levels as u32,
+                min_input_level: 0,
+                max_abs_input: 1.0,
+            }),
+            inputs: Vec::new(),
+            outputs: Vec::new(),
+            constants: Vec::new(),
+            instrs: vec![
+                ins(0, CtOp::Input { input: 0, ct: 0 }),
+                ins(1, CtOp::bootstrap(CtId(0))),
+                ins(2, CtOp::bootstrap_over(CtId(0), Some(sparse))),
+            ],
+            rotations: Vec::new(),
+            needs_conjugation: false,
+            blocks: Vec::new(),
+            domains: Vec::new(),
+            nodes: Vec::new(),
+        }
+    }
+
+    #[test]
+    fn a_sparse_bootstrap_refreshes_a_full_slot_ciphertext_of_short_period() {
+        let plan = plan_with(16);
+        let params = Parameters::new(&plan.params, AllowInsecure::YesForTestsOnly).unwrap();
+        let set = PlanBootstraps::new(&plan, &params).unwrap().unwrap();
+        assert_eq!(set.slot_counts(), vec![16, 1024]);
+        let full = set.circuit(None).unwrap();
+        let sparse = set.circuit(Some(16)).unwrap();
+        // One key set for both circuits: the union of their rotations, each once.
+        let union = set.rotations();
+        for k in full.rotations().iter().chain(&sparse.rotations()) {
+            assert!(union.contains(k), "rotation {k} missing from the union");
+        }
+        assert!(union.windows(2).all(|w| w[0] < w[1]));
+        let levels = set.key_levels();
+        for (g, &l) in &sparse.key_levels().rotations {
+            assert!(levels.rotations[g] >= l);
+        }
+
+        let mut keygen = KeyGenerator::new(&params).unwrap();
+        let pk = keygen.public_key();
+        let primary = set.primary().unwrap().clone();
+        assert_eq!(primary.layout().slots, 1024);
+        let keys = crate::bootstrap::generate_keys(&primary, &mut keygen, &union, false).unwrap();
+        let boot = Bootstrapper::new(primary, keys).unwrap();
+        let encoder = Encoder::new(&params);
+        let mut enc = Encryptor::new(&params, pk).unwrap();
+        let dec = Decryptor::new(keygen.into_secret_key()).unwrap();
+        // A full-slot vector repeating every 8 slots (a dense layer's output), |m| <= 1.
+        let block = [0.9, -0.7, 0.31, 0.0, -0.05, 0.62, -1.0, 0.44];
+        let x: Vec<f64> = (0..1024).map(|s| block[s % 8]).collect();
+        let pt = encoder
+            .encode_real(&x, 1024, 0, params.default_scale())
+            .unwrap();
+        let ct = enc.encrypt(&pt).unwrap();
+        for slots in [Some(16), None] {
+            let out = set.bootstrap(&boot, &ct, slots).unwrap();
+            assert_eq!(out.slots, 1024, "the plan's full-slot view comes back");
+            assert_eq!(
+                out.level(),
+                plan.bootstrap.as_ref().unwrap().output_level as usize
+            );
+            let got = encoder.decode_real(&dec.decrypt(&out).unwrap()).unwrap();
+            let err = got
+                .iter()
+                .zip(&x)
+                .map(|(g, w)| (g - w).abs())
+                .fold(0.0, f64::max);
+            // The bootstraps reach ~26-27 bits mean at N = 2^11 (docs/bootstrapping.md); the
+            // largest of 1024 slot errors stays below 2^-20.
+            assert!(err < 2f64.powi(-20), "{slots:?}: max error {err:e}");
+        }
+        // A slot count the plan does not use has no circuit.
+        assert!(set.bootstrap(&boot, &ct, Some(32)).is_err());
+    }
+
+    #[test]
+    fn a_slot_count_that_is_no_power_of_two_is_refused() {
+        let plan = plan_with(24);
+        let params = Parameters::new(&plan.params, AllowInsecure::YesForTestsOnly).unwrap();
+        assert!(matches!(
+            PlanBootstraps::new(&plan, &params),
+            Err(ExecError::Malformed { index: 2, .. })
+        ));
+    }
+}
