@@ -105,12 +105,36 @@ pub fn switching_key_bytes_at(params: &CkksParamsLiteral, level: u32) -> u64 {
     q_len.div_ceil(alpha) * 2 * (q_len + params.log_p.len() as u64) * (1u64 << params.log_n) * 8
 }
 
-/// What the bootstrapping circuit adds to a plan's keys: the left rotations its Galois keys serve.
-/// The circuit (its DFT factorisation) belongs to the runtime, so whoever targets a bootstrapping
-/// preset supplies them (`fhec_runtime::bootstrap::BootstrapCircuit::rotations`).
+/// What the bootstrapping circuit adds to a plan's keys: the left rotations its Galois keys serve
+/// and, for each switching key, the highest level the circuit uses it at (a key cut to level l
+/// serves every level <= l). The circuit (its DFT factorisation) belongs to the runtime, so whoever
+/// targets a bootstrapping preset supplies them (`fhec_runtime::exec::bootstrap_key_levels`).
 #[derive(Clone, Debug, Default, PartialEq, Eq)]
 pub struct BootstrapKeys {
-    pub rotations: Vec<i64>,
+    /// Rotation steps with the level the circuit uses each at.
+    pub rotations: Vec<(i64, u32)>,
+    pub conjugation_level: u32,
+    pub relinearization_level: u32,
+}
+
+impl BootstrapKeys {
+    /// The circuit's keys all at level `top` (what a plan's keygen made before the circuit's keys
+    /// were cut to their levels).
+    pub fn at_level(rotations: &[i64], top: u32) -> Self {
+        Self {
+            rotations: rotations.iter().map(|&k| (k, top)).collect(),
+            conjugation_level: top,
+            relinearization_level: top,
+        }
+    }
+
+    /// Adds the keys of another circuit (a plan with bootstraps of several slot counts holds every
+    /// circuit's keys, each at the highest level any of them uses it).
+    pub fn merge(&mut self, other: &BootstrapKeys) {
+        self.rotations.extend_from_slice(&other.rotations);
+        self.conjugation_level = self.conjugation_level.max(other.conjugation_level);
+        self.relinearization_level = self.relinearization_level.max(other.relinearization_level);
+    }
 }
 
 /// The evaluation keys a plan's key generation makes and the memory they hold, counted as the
@@ -173,25 +197,44 @@ pub fn key_memory(plan: &Plan, bootstrap: Option<&BootstrapKeys>) -> KeyMemory {
             _ => {}
         }
     }
-    for &k in &plan.rotations {
-        rotation_level.entry(element(k)).or_insert(top);
-    }
-    if plan.needs_conjugation && conjugation.is_none() {
-        conjugation = Some(top);
-    }
+    let declared: std::collections::BTreeSet<i64> =
+        plan.rotations.iter().map(|&k| element(k)).collect();
     let bootstraps = plan
         .instrs
         .iter()
         .any(|i| matches!(i.op, CtOp::Bootstrap { .. }));
     let mut bootstrap_rotations = 0;
     if bootstraps {
-        for &k in bootstrap.map_or(&[][..], |b| &b.rotations) {
-            if element(k) != 0 && rotation_level.insert(element(k), top).is_none() {
-                bootstrap_rotations += 1;
+        // Counted as the runtime's keygen makes them: each of the circuit's keys at the higher of
+        // the circuit's and the plan's level; a rotation is the circuit's alone when no instruction
+        // uses it and the plan does not declare it.
+        if let Some(b) = bootstrap {
+            for &(k, level) in &b.rotations {
+                let (e, level) = (element(k), level.min(top));
+                if e == 0 {
+                    continue;
+                }
+                match rotation_level.get_mut(&e) {
+                    Some(l) => *l = (*l).max(level),
+                    None => {
+                        rotation_level.insert(e, level);
+                        bootstrap_rotations += usize::from(!declared.contains(&e));
+                    }
+                }
             }
+            raise(&mut conjugation, b.conjugation_level.min(top));
+            raise(&mut relin, b.relinearization_level.min(top));
+        } else {
+            conjugation = Some(top);
+            relin = Some(top);
         }
+    }
+    // Declared rotations nothing uses still get a full key, as the plan lists them.
+    for &e in &declared {
+        rotation_level.entry(e).or_insert(top);
+    }
+    if plan.needs_conjugation && conjugation.is_none() {
         conjugation = Some(top);
-        relin = Some(top);
     }
     rotation_level.remove(&0);
     let key = |l: u32| switching_key_bytes_at(params, l);

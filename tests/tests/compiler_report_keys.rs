@@ -13,7 +13,9 @@ use fhec_ir::{Graph, Op};
 use fhec_runtime::bootstrap::params::TEST_INSECURE_BOOT_N11;
 use fhec_runtime::bootstrap::{BootstrapCircuit, BootstrapPreset};
 use fhec_runtime::ckks::Parameters;
-use fhec_runtime::exec::{bootstrap_declaration, generate_keys, held_key_bytes, key_counts};
+use fhec_runtime::exec::{
+    bootstrap_declaration, circuit_key_levels, generate_keys, held_key_bytes, key_counts,
+};
 
 /// Dense and Tanh layers: rotations at several levels, ciphertext products (relinearisation).
 fn mlp(layers: u64) -> Graph {
@@ -41,13 +43,25 @@ fn compile_mlp(layers: u64, bootstrap: bool) -> fhec_compiler::CompileOutput {
     compile(mlp(layers), opts, cal, None, false).unwrap()
 }
 
+/// The circuit's keys with their levels, as the compiler's count takes them (what `fhec compile`
+/// passes to `count_bootstrap_keys`).
+fn circuit_keys(circuit: &BootstrapCircuit) -> BootstrapKeys {
+    let levels = circuit_key_levels(circuit);
+    BootstrapKeys {
+        rotations: levels
+            .rotations
+            .iter()
+            .map(|&(k, l)| (k, l as u32))
+            .collect(),
+        conjugation_level: levels.conjugation as u32,
+        relinearization_level: levels.relinearization as u32,
+    }
+}
+
 fn bootstrap_keys(plan: &Plan) -> BootstrapKeys {
     let preset = BootstrapPreset::named(TEST_INSECURE_BOOT_N11).unwrap();
     let params = Parameters::new(&plan.params, AllowInsecure::YesForTestsOnly).unwrap();
-    let circuit = BootstrapCircuit::new(&params, &preset.boot).unwrap();
-    BootstrapKeys {
-        rotations: circuit.rotations(),
-    }
+    circuit_keys(&BootstrapCircuit::new(&params, &preset.boot).unwrap())
 }
 
 #[test]
@@ -112,6 +126,27 @@ fn a_bootstrapping_plan_counts_the_circuit_keys_once_they_are_given() {
     let memory = key_memory(&plan, Some(&circuit));
     assert!(memory.conjugation && memory.relinearization);
     assert_eq!(memory.encapsulation, counts.encapsulation);
+    // The circuit's keys are cut to their levels: fewer bytes than the same keys at full level,
+    // with the same number of keys.
+    let rotations: Vec<i64> = circuit.rotations.iter().map(|&(k, _)| k).collect();
+    let full = key_memory(
+        &plan,
+        Some(&BootstrapKeys::at_level(&rotations, plan.max_level())),
+    );
+    assert_eq!(full.total(), memory.total());
+    assert!(
+        memory.bytes < full.bytes,
+        "{} bytes at the circuit's levels, {} at full level",
+        memory.bytes,
+        full.bytes
+    );
+    // And the keys keygen makes hold exactly the counted bytes.
+    let keys = generate_keys(&plan, &params, None).unwrap();
+    let bootstrap = keys.bootstrap.as_ref().unwrap();
+    assert_eq!(
+        held_key_bytes(&keys.eval) + bootstrap.switch_back_bytes(),
+        report.key_bytes
+    );
     assert!(report.to_text().contains(&format!(
         "{} of them for bootstrapping",
         counts.bootstrap_rotations
@@ -144,18 +179,22 @@ fn the_bundled_small_model_at_2_16_counts_what_keygen_would_make() {
     let full_level = out.report.keys as u64 * switching_key_bytes(&plan.params);
     let preset = BootstrapPreset::named(BOOT_N16).unwrap();
     let circuit = BootstrapCircuit::new(&params, &preset.boot).unwrap();
-    out.report.count_bootstrap_keys(
+    let full_circuit = key_memory(
         &plan,
-        &BootstrapKeys {
-            rotations: circuit.rotations(),
-        },
+        Some(&BootstrapKeys::at_level(
+            &circuit.rotations(),
+            plan.max_level(),
+        )),
     );
+    out.report
+        .count_bootstrap_keys(&plan, &circuit_keys(&circuit));
     let gib = |b: u64| b as f64 / f64::from(1u32 << 30);
     println!(
-        "small model: report {} keys, {:.2} GiB (full-level count would be {:.2} GiB); runtime {} \
-         keys, {:.2} GiB; predicted peak {:.2} GiB",
+        "small model: report {} keys, {:.2} GiB (the circuit's keys at full level {:.2} GiB, every \
+         key at full level {:.2} GiB); runtime {} keys, {:.2} GiB; predicted peak {:.2} GiB",
         out.report.keys,
         gib(out.report.key_bytes),
+        gib(full_circuit.bytes),
         gib(full_level),
         counts.total(),
         gib(counts.bytes),
@@ -163,6 +202,7 @@ fn the_bundled_small_model_at_2_16_counts_what_keygen_would_make() {
     );
     assert_eq!(out.report.keys as u64, counts.total());
     assert_eq!(out.report.key_bytes, counts.bytes);
+    assert!(out.report.key_bytes < full_circuit.bytes);
     assert_eq!(
         out.report.bootstrap_rotation_keys,
         Some(counts.bootstrap_rotations)

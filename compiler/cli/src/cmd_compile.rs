@@ -347,7 +347,7 @@ pub fn run(args: &CompileArgs) -> Result<(), CompileCmdError> {
     let boot_rotations = target
         .bootstrap_preset
         .clone()
-        .map(|name| std::thread::spawn(move || fhec_runtime::exec::bootstrap_rotations(&name)));
+        .map(|name| std::thread::spawn(move || fhec_runtime::exec::bootstrap_key_levels(&name)));
     let mut out = compile(
         graph.clone(),
         options_for(&target),
@@ -375,7 +375,7 @@ pub fn run(args: &CompileArgs) -> Result<(), CompileCmdError> {
         choice_note = Some(default_choice_note(depth, &target.params_name, levels));
     }
     if let (Some(handle), Some(_)) = (boot_rotations, &target.bootstrap_preset) {
-        let rotations = handle
+        let levels = handle
             .join()
             .map_err(|_| {
                 CompileCmdError::Params("building the bootstrapping circuit failed".into())
@@ -388,7 +388,7 @@ pub fn run(args: &CompileArgs) -> Result<(), CompileCmdError> {
             .any(|i| matches!(i.op, fhec_ir::plan::CtOp::Bootstrap { .. }));
         if bootstraps {
             out.report
-                .count_bootstrap_keys(&out.plan, &fhec_compiler::cost::BootstrapKeys { rotations });
+                .count_bootstrap_keys(&out.plan, &crate::encrypted_infer::cost_keys(&levels));
         }
     }
     for (name, text) in &out.printed {

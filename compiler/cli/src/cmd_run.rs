@@ -49,6 +49,8 @@ pub struct Args {
 }
 
 pub fn run(args: Args) -> Result<(), CliError> {
+    // Before anything large is allocated: resident memory then follows what the server uses.
+    fhec_runtime::exec::memory::disable_transparent_huge_pages();
     let bound = BoundPlan::load(&args.plan, args.allow_insecure)?;
     let (keyset, inputs) = bound.read(
         &args.input,

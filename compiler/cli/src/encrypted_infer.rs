@@ -238,6 +238,23 @@ impl Drop for ScratchDir {
     }
 }
 
+/// The bootstrapping circuit's keys as the compiler's key count takes them (the compiler cannot see
+/// the runtime's types; the CLI joins the two).
+pub fn cost_keys(
+    levels: &fhec_runtime::exec::CircuitKeyLevels,
+) -> fhec_compiler::cost::BootstrapKeys {
+    let level = |l: usize| u32::try_from(l).unwrap_or(u32::MAX);
+    fhec_compiler::cost::BootstrapKeys {
+        rotations: levels
+            .rotations
+            .iter()
+            .map(|&(k, l)| (k, level(l)))
+            .collect(),
+        conjugation_level: level(levels.conjugation),
+        relinearization_level: level(levels.relinearization),
+    }
+}
+
 /// MemAvailable from /proc/meminfo, in bytes.
 fn available_memory_bytes() -> Option<u64> {
     let info = std::fs::read_to_string("/proc/meminfo").ok()?;
@@ -561,6 +578,8 @@ fn compile_bundled() -> Result<(Plan, Graph), CliError> {
 /// `fhec infer` without `--plaintext`.
 pub fn run(target: InferTarget<'_>, settings: &InferSettings<'_>) -> Result<(), CliError> {
     let start = Instant::now();
+    // The server side runs in this process: see `fhec run`.
+    fhec_runtime::exec::memory::disable_transparent_huge_pages();
     let json = settings.json;
     let (plan, graph, shown) = match target {
         InferTarget::Model(model) => {

@@ -12,7 +12,7 @@
 
 use fhec_ir::ckks_params::AllowInsecure;
 use fhec_runtime::bootstrap::bench::{
-    bootstrap_one_process, bootstrap_ours, bootstrap_profile, serve,
+    bootstrap_one_process, bootstrap_ours, bootstrap_profile, peak_rss_bytes, rss_bytes, serve,
 };
 use fhec_runtime::bootstrap::profile::totals;
 use fhec_runtime::bootstrap::{BootstrapCircuit, BootstrapPreset};
@@ -60,8 +60,20 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     }
     if plan_only {
         let p = BootstrapPreset::named(&preset)?;
+        let start_rss = rss_bytes();
         let params = Parameters::new(&p.literal, allow)?;
+        let params_rss = rss_bytes();
         let circuit = BootstrapCircuit::new(&params, &p.boot)?;
+        let (circuit_rss, peak) = (rss_bytes(), peak_rss_bytes());
+        let mib = |b: u64| b as f64 / f64::from(1u32 << 20);
+        println!(
+            "resident MiB: process {:.0}, parameters +{:.0}, circuit +{:.0} (diagonals {:.0}); peak {:.0}",
+            mib(start_rss),
+            mib(params_rss.saturating_sub(start_rss)),
+            mib(circuit_rss.saturating_sub(params_rss)),
+            mib(circuit.diagonal_bytes() as u64),
+            mib(peak)
+        );
         let limbs = params.q().len() + params.p().len();
         let key_mb = (params.dnum() * 2 * limbs * params.n() * 8) as f64 / (1 << 20) as f64;
         let rotations = circuit.rotations();

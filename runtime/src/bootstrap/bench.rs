@@ -80,6 +80,13 @@ pub struct BootstrapRow {
     /// before the first bootstrap (0 in `"one process"` scope).
     #[serde(default)]
     pub server_loaded_rss_bytes: u64,
+    /// The server process's resident set size after each stage of its start and its runs (see
+    /// `ServerReport::stage_rss_bytes`; empty in `"one process"` scope).
+    #[serde(default)]
+    pub server_stage_rss_bytes: Vec<(String, u64)>,
+    /// Whether the server process ran with transparent huge pages off (`exec::memory`).
+    #[serde(default)]
+    pub server_transparent_huge_pages_off: bool,
 }
 
 /// `memory_scope` of a row measured in a separate server process.
@@ -344,6 +351,8 @@ pub fn bootstrap_one_process(
             memory_scope: ONE_PROCESS.into(),
             process_peak_rss_bytes: peak_rss_bytes(),
             server_loaded_rss_bytes: 0,
+            server_stage_rss_bytes: Vec::new(),
+            server_transparent_huge_pages_off: false,
         });
     }
     Ok(rows)
@@ -368,6 +377,16 @@ pub struct ServerReport {
     /// VmRSS with the keys loaded and the bootstrapper built, and VmHWM at the end.
     pub loaded_rss_bytes: u64,
     pub peak_rss_bytes: u64,
+    /// VmRSS after each stage of the server's start and after each thread count's runs, in order
+    /// (where the memory beyond the keys comes from).
+    #[serde(default)]
+    pub stage_rss_bytes: Vec<(String, u64)>,
+    /// Bytes of the keys the server holds (`BootstrappingKeys::size_bytes`).
+    #[serde(default)]
+    pub key_bytes: u64,
+    /// Whether the server ran with transparent huge pages off (`exec::memory`).
+    #[serde(default)]
+    pub transparent_huge_pages_off: bool,
 }
 
 const INPUT_FILE: &str = "input.ct";
@@ -496,9 +515,13 @@ pub fn serve(
     reps: usize,
     allow: AllowInsecure,
 ) -> Result<ServerReport, ExecError> {
+    // As `fhec run` does: resident memory then follows what the server uses (exec::memory).
+    let thp_off = crate::exec::memory::disable_transparent_huge_pages();
+    let mut stages = vec![("process start".to_string(), rss_bytes())];
     let preset = BootstrapPreset::named(preset_name)?;
     let params = Parameters::new(&preset.literal, allow)?;
     let circuit = BootstrapCircuit::new(&params, &preset.boot)?;
+    stages.push(("parameters and circuit".into(), rss_bytes()));
     let mut eval = crate::ckks::EvaluationKeys {
         fingerprint: params.fingerprint(),
         relin: None,
@@ -526,18 +549,26 @@ pub fn serve(
         &params,
         &read_file(&dir.join(ENCAPSULATION_FILE))?,
     )?;
-    let boot = Bootstrapper::new(
-        circuit,
-        crate::bootstrap::BootstrappingKeys {
-            eval,
-            to_sparse,
-            from_sparse,
-        },
-    )?;
+    let keys = crate::bootstrap::BootstrappingKeys {
+        eval,
+        to_sparse,
+        from_sparse,
+    };
+    let key_bytes = keys.size_bytes(&params) as u64;
+    stages.push(("keys read".into(), rss_bytes()));
+    stages.push(("keys read: file-backed".into(), status_bytes("RssFile:")));
+    let boot = Bootstrapper::new(circuit, keys)?;
+    stages.push(("bootstrapper built".into(), rss_bytes()));
     let ct = Ciphertext::from_bytes(&params, &read_file(&dir.join(INPUT_FILE))?)?;
     let loaded_rss_bytes = rss_bytes();
+    stages.push(("input read".into(), loaded_rss_bytes));
+    // The process's peak so far (the load), then each thread count's own peak (VmHWM reset before it,
+    // where Linux allows; else the process's peak up to then).
+    let mut peak = peak_rss_bytes();
+    stages.push(("peak while loading".into(), peak));
     let mut runs = Vec::new();
     for &t in threads {
+        reset_peak_rss();
         let mut run = ServerRun {
             threads: t,
             ms: Vec::new(),
@@ -570,11 +601,18 @@ pub fn serve(
             Ok(())
         })?;
         runs.push(run);
+        stages.push((format!("after the runs on {t} thread(s)"), rss_bytes()));
+        let run_peak = peak_rss_bytes();
+        stages.push((format!("peak during the runs on {t} thread(s)"), run_peak));
+        peak = peak.max(run_peak);
     }
     Ok(ServerReport {
         runs,
         loaded_rss_bytes,
-        peak_rss_bytes: peak_rss_bytes(),
+        peak_rss_bytes: peak,
+        stage_rss_bytes: stages,
+        key_bytes,
+        transparent_huge_pages_off: thp_off,
     })
 }
 
@@ -618,6 +656,8 @@ fn rows_from_report(
             memory_scope: SERVER_PROCESS.into(),
             process_peak_rss_bytes: client_peak,
             server_loaded_rss_bytes: report.loaded_rss_bytes,
+            server_stage_rss_bytes: report.stage_rss_bytes.clone(),
+            server_transparent_huge_pages_off: report.transparent_huge_pages_off,
         });
     }
     Ok(rows)

@@ -58,6 +58,12 @@ impl EncapsulationKeys {
         })
     }
 
+    /// Memory of the switch back from the sparse secret (a full switching key; the switch to it is
+    /// two limbs and not counted, as in `KeyCounts::bytes`).
+    pub fn switch_back_bytes(&self) -> u64 {
+        self.from_sparse.size_bytes() as u64
+    }
+
     /// Joins these with the evaluation keys into the keys a `Bootstrapper` takes.
     pub(crate) fn join(self, eval: EvaluationKeys) -> BootstrappingKeys {
         BootstrappingKeys {
@@ -99,15 +105,43 @@ pub fn bootstrap_declaration(name: &str) -> Result<(CkksParamsLiteral, Bootstrap
     Ok((preset.literal, spec))
 }
 
-/// The rotations the bootstrapping circuit of preset `name` needs keys for (for a compile report's
-/// key count). Builds the circuit's DFT matrices: about 1.5 s at N = 2^16.
-pub fn bootstrap_rotations(name: &str) -> Result<Vec<i64>, ExecError> {
+/// The switching keys the bootstrapping circuit of a preset uses, each with the highest ciphertext
+/// level the circuit uses it at (`BootstrapCircuit::key_levels`, by rotation step instead of Galois
+/// element): what a compile report needs to count the keys as a plan's keygen makes them.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct CircuitKeyLevels {
+    pub rotations: Vec<(i64, usize)>,
+    pub conjugation: usize,
+    pub relinearization: usize,
+}
+
+/// [`CircuitKeyLevels`] of preset `name`. Builds the circuit's DFT matrices: about 1.5 s at N = 2^16.
+pub fn bootstrap_key_levels(name: &str) -> Result<CircuitKeyLevels, ExecError> {
     let preset = BootstrapPreset::named(name)?;
     let params = Parameters::new(
         &preset.literal,
         fhec_ir::ckks_params::AllowInsecure::YesForTestsOnly,
     )?;
-    Ok(BootstrapCircuit::new(&params, &preset.boot)?.rotations())
+    let circuit = BootstrapCircuit::new(&params, &preset.boot)?;
+    Ok(circuit_key_levels(&circuit))
+}
+
+/// [`CircuitKeyLevels`] of a built circuit.
+pub fn circuit_key_levels(circuit: &BootstrapCircuit) -> CircuitKeyLevels {
+    let levels = circuit.key_levels();
+    let n = circuit.params().n();
+    CircuitKeyLevels {
+        rotations: circuit
+            .rotations()
+            .into_iter()
+            .filter_map(|k| {
+                let level = levels.rotations.get(&galois_element_for_rotation(k, n))?;
+                Some((k, *level))
+            })
+            .collect(),
+        conjugation: levels.conjugation,
+        relinearization: levels.relinearization,
+    }
 }
 
 /// Whether the plan multiplies ciphertexts (and so needs the relinearisation key).
@@ -144,8 +178,7 @@ impl KeyCounts {
 
 /// What one plan's key generation makes. Keys the plan uses are level-truncated to the highest level
 /// it uses them at (a rotation key at level l holds l + 1 of the q limbs and ceil((l + 1) / alpha)
-/// digits); the bootstrapping circuit's keys are full or at the circuit's levels (see
-/// `CIRCUIT_KEYS_AT_THEIR_LEVELS`). For a bootstrapping plan
+/// digits); the bootstrapping circuit's keys at the circuit's levels. For a bootstrapping plan
 /// `crate::bootstrap` makes conjugation, relinearisation and the encapsulation keys.
 struct KeyPlan {
     /// Rotation Galois elements (the plan's and the circuit's) with the level their key serves,
@@ -158,13 +191,6 @@ struct KeyPlan {
     relinearization: Option<usize>,
     bytes: u64,
 }
-
-/// Whether a plan's keygen cuts the bootstrapping circuit's keys to the levels the circuit uses them
-/// at (`BootstrapCircuit::key_levels`: 4.98 -> 4.82 GiB at BOOT_N16_L10, the bootstrap benchmark's
-/// keys). Off until the compiler's key count (`fhec_compiler::cost::key_memory`, which counts the
-/// circuit's keys at full level and is tested equal to `key_counts`) takes the same levels: request in
-/// /work/notes/s4-requests.md.
-const CIRCUIT_KEYS_AT_THEIR_LEVELS: bool = false;
 
 impl KeyPlan {
     fn new(plan: &Plan, params: &Parameters) -> Result<Self, ExecError> {
@@ -212,14 +238,10 @@ impl KeyPlan {
         };
         let mut bootstrap_rotations = 0;
         if let Some(c) = &circuit {
-            // The circuit's keys at the levels the circuit uses them (or the plan's, if higher), or
-            // full (see `CIRCUIT_KEYS_AT_THEIR_LEVELS`).
-            let mut circuit_levels = c.key_levels();
-            if !CIRCUIT_KEYS_AT_THEIR_LEVELS {
-                circuit_levels.rotations.values_mut().for_each(|l| *l = top);
-                circuit_levels.conjugation = top;
-                circuit_levels.relinearization = top;
-            }
+            // The circuit's keys at the levels the circuit uses them (or the plan's, if higher):
+            // 4.98 -> 4.82 GiB at BOOT_N16_L10 (`BootstrapCircuit::key_levels`); the compiler's
+            // count (`fhec_compiler::cost::key_memory`) takes the same levels.
+            let circuit_levels = c.key_levels();
             for (&g, &level) in &circuit_levels.rotations {
                 match rotation_level.get_mut(&g) {
                     Some(l) => *l = (*l).max(level),
@@ -708,7 +730,10 @@ mod tests {
             .unwrap();
             let circuit = BootstrapCircuit::new(&params, &preset.boot).unwrap();
             assert_eq!(spec.output_level as usize, circuit.output_level(), "{name}");
-            assert!(!bootstrap_rotations(name).unwrap().is_empty(), "{name}");
+            assert!(
+                !bootstrap_key_levels(name).unwrap().rotations.is_empty(),
+                "{name}"
+            );
         }
     }
 }

@@ -16,13 +16,15 @@ pub mod error;
 pub mod executor;
 pub mod files;
 mod keywindow;
+pub mod memory;
 pub mod progress;
 pub mod synthetic;
 
 pub use client::{
-    bootstrap_declaration, bootstrap_preset_of, bootstrap_rotations, encrypt_inputs, generate_keys,
-    generate_keys_with, held_key_bytes, key_counts, key_memory, key_window_loads, ClientKeys,
-    EncapsulationKeys, KeyCounts, KeyMemory, PlanDecryptor, PlanKeys, WindowLoads,
+    bootstrap_declaration, bootstrap_key_levels, bootstrap_preset_of, circuit_key_levels,
+    encrypt_inputs, generate_keys, generate_keys_with, held_key_bytes, key_counts, key_memory,
+    key_window_loads, CircuitKeyLevels, ClientKeys, EncapsulationKeys, KeyCounts, KeyMemory,
+    PlanDecryptor, PlanKeys, WindowLoads,
 };
 pub use error::ExecError;
 pub use executor::{ExecOptions, ExecOutput, ExecStats, PlanExecutor, Schedule};
