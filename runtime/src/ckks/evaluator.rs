@@ -456,8 +456,9 @@ impl Evaluator {
         };
         let (mut d0, mut d1, mut d2) = (pooled(), pooled(), pooled());
         let (a0, a1, b0, b1) = (&a.polys[0], &a.polys[1], &b.polys[0], &b.polys[1]);
-        // In the chunks of the element-wise loops: one task per piece of a limb of all three outputs.
-        let chunk = n / ring.pieces_per_limb(3 * q_len);
+        // In the chunks of the element-wise loops; one task writes a piece of a limb of all three
+        // outputs, so the loop has q_len limbs' worth of tasks.
+        let chunk = n / ring.pieces_per_limb(q_len);
         d0.data_mut()
             .par_chunks_mut(chunk)
             .zip(d1.data_mut().par_chunks_mut(chunk))
