@@ -19,6 +19,7 @@ use crate::ckks::{
     Ciphertext, Decryptor, Encoder, Encryptor, EvaluationKeys, KeyGenerator, Parameters, PublicKey,
     SecretKey, SwitchingKey,
 };
+use crate::exec::bootstraps::PlanBootstraps;
 use crate::exec::error::ExecError;
 use crate::exec::files::EvalKey;
 use crate::ring::automorphism::{galois_element_for_conjugation, galois_element_for_rotation};
@@ -181,11 +182,12 @@ impl KeyCounts {
 /// digits); the bootstrapping circuit's keys at the circuit's levels. For a bootstrapping plan
 /// `crate::bootstrap` makes conjugation, relinearisation and the encapsulation keys.
 struct KeyPlan {
-    /// Rotation Galois elements (the plan's and the circuit's) with the level their key serves,
+    /// Rotation Galois elements (the plan's and the circuits') with the level their key serves,
     /// without the identity and conjugation.
     rotations: Vec<(u64, usize)>,
     bootstrap_rotations: usize,
-    circuit: Option<BootstrapCircuit>,
+    /// The plan's bootstrapping circuits (by slot count), if it bootstraps.
+    circuit: Option<PlanBootstraps>,
     /// Levels of the conjugation and relinearisation keys, if needed.
     conjugation: Option<usize>,
     relinearization: Option<usize>,
@@ -221,26 +223,13 @@ impl KeyPlan {
             .iter()
             .map(|&k| galois_element_for_rotation(k, n))
             .collect();
-        let first_bootstrap = plan
-            .instrs
-            .iter()
-            .position(|i| matches!(i.op, CtOp::Bootstrap { .. }));
-        let circuit = match first_bootstrap {
-            None => None,
-            Some(index) => {
-                let preset =
-                    bootstrap_preset_of(&plan.params).ok_or(ExecError::BootstrapUnsupported {
-                        index,
-                        node: ": the plan's parameters are no bootstrapping preset".into(),
-                    })?;
-                Some(BootstrapCircuit::new(params, &preset.boot)?)
-            }
-        };
+        // Every bootstrapping circuit the plan uses (one per slot count), their keys together.
+        let circuit = PlanBootstraps::new(plan, params)?;
         let mut bootstrap_rotations = 0;
         if let Some(c) = &circuit {
-            // The circuit's keys at the levels the circuit uses them (or the plan's, if higher):
-            // 4.98 -> 4.82 GiB at BOOT_N16_L10 (`BootstrapCircuit::key_levels`); the compiler's
-            // count (`fhec_compiler::cost::key_memory`) takes the same levels.
+            // The circuits' keys at the levels they use them (or the plan's, if higher): 4.98 ->
+            // 4.82 GiB at BOOT_N16_L10 (`BootstrapCircuit::key_levels`); the compiler's count
+            // (`fhec_compiler::cost::key_memory`) takes the same levels.
             let circuit_levels = c.key_levels();
             for (&g, &level) in &circuit_levels.rotations {
                 match rotation_level.get_mut(&g) {
@@ -524,7 +513,7 @@ pub fn generate_keys_with(
         sink(EvalKey::Galois(g, keygen.galois_key_up_to(g, level)))?;
         tick(1);
     }
-    if let Some(circuit) = &key_plan.circuit {
+    if let Some(circuit) = key_plan.circuit.as_ref().and_then(PlanBootstraps::primary) {
         // The bootstrapping module makes conjugation, relinearisation and the encapsulation keys (the
         // rotation keys are all made above, so that the bar counts each of them).
         if let Some(pb) = progress {

@@ -309,18 +309,8 @@ impl<'p> PlanExecutor<'p> {
     ) -> Result<Self, ExecError> {
         check_params(plan, params)?;
         let set = PlanBootstraps::new(plan, params)?;
-        let mut resident = crate::exec::keywindow::resident_elements(
-            params,
-            set.as_ref().and_then(|s| s.primary()),
-        );
         // Every circuit's keys are held, not only the primary one's.
-        if let Some(s) = &set {
-            resident.extend(
-                s.rotations()
-                    .into_iter()
-                    .map(|k| crate::ring::automorphism::galois_element_for_rotation(k, params.n())),
-            );
-        }
+        let resident = crate::exec::keywindow::resident_elements(params, set.as_ref());
         let keys = file.load_set(resident.iter().copied())?;
         let bootstrap = match set {
             Some(_) => file.load_encapsulation()?,

@@ -26,10 +26,10 @@ use crate::exec::files::EvalKeyFile;
 use crate::ring::automorphism::{galois_element_for_rotation, ntt_permutation};
 
 /// The keys held for the whole run by an executor on a key file: relinearisation (tag 0),
-/// conjugation, and the bootstrapping circuit's rotations.
+/// conjugation, and the rotations of every bootstrapping circuit the plan uses.
 pub(crate) fn resident_elements(
     params: &Parameters,
-    circuit: Option<&crate::bootstrap::BootstrapCircuit>,
+    circuit: Option<&crate::exec::bootstraps::PlanBootstraps>,
 ) -> HashSet<u64> {
     let n = params.n();
     let mut resident: HashSet<u64> = [
