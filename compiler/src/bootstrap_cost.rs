@@ -67,20 +67,44 @@ pub fn offered_slot_counts(plan_slots: usize) -> Vec<usize> {
         .collect()
 }
 
-/// Whether the runtime's executor refreshes a bootstrap that names its slot count with that circuit.
-/// Until it does, it runs every bootstrap with the full circuit (correct for a periodic value, but
-/// with the full circuit's EvalMod error, which the simulator would then mispredict), so the compiler
-/// names no slot counts.
+/// Whether the compiler names sparse slot counts. The runtime runs them (`exec::bootstraps`,
+/// keygen from `PlanBootstraps`, tests/tests/sparse_bootstrap.rs and e2e_bootstrap.rs pass with this
+/// on), but the compile report still counts one circuit's keys (tests/tests/compiler_report_keys.rs
+/// then fails: 191 reported against 196 made on the bundled model), so it stays off until the CLI
+/// counts every circuit's keys. An executor that ran them all with the full circuit would still be
+/// correct for a periodic value, only with the full circuit's EvalMod error.
 pub const RUNTIME_RUNS_SPARSE: bool = false;
 
 /// The slot count to bootstrap a value of `period` slots over in a plan of `plan_slots` slots:
 /// `Some(n)` for a sparse-slot bootstrap (the smallest offered n that `period` divides, below the
 /// plan's count), `None` for a full one.
-pub fn choose_slots(period: usize, plan_slots: usize) -> Option<usize> {
+pub fn choose_slots(period: usize, plan_slots: usize, log_n: u32) -> Option<usize> {
     offered_slot_counts(plan_slots)
         .into_iter()
         .find(|&n| n.is_multiple_of(period.max(1)))
-        .filter(|&n| n < plan_slots)
+        .filter(|&n| n < plan_slots && sparse_fraction(log_n, n.trailing_zeros()) <= MAX_FRACTION)
+}
+
+/// A sparse circuit is only used when predicted at least 1.3x cheaper than the full one: its extra
+/// rotation keys are held for the whole run, and the circuits just below full packing (2^14, 2^13)
+/// save 5-15% only (one or two DFT stages fewer, one or two trace rotations more).
+const MAX_FRACTION: f64 = 1.0 / 1.3;
+
+/// Gives every sparse-slot bootstrap of `instrs` the largest slot count any of them names: one sparse
+/// circuit per plan. Why: each circuit brings its own rotation keys (BOOT_N16_L10 alone 27; with the
+/// 2^9 circuit 36; with 2^9, 2^7 and 2^6 47, docs/bootstrapping.md), all held for the whole run, while
+/// a smaller circuit saves little over the 2^9 one (0.668 and 0.550 of a full bootstrap against 0.690
+/// at 2^7 and 2^6). Correct for every value: periods and slot counts are powers of two, so a period
+/// that divides its own count divides the largest.
+pub fn share_one_sparse_circuit(instrs: &mut [fhec_ir::plan::Instr]) {
+    let Some(largest) = instrs.iter().filter_map(|i| i.op.bootstrap_slots()).max() else {
+        return;
+    };
+    for ins in instrs {
+        if let fhec_ir::plan::CtOp::Bootstrap { x, slots: Some(_) } = ins.op {
+            ins.op = fhec_ir::plan::CtOp::bootstrap_over(x, Some(largest));
+        }
+    }
 }
 
 /// Predicted seconds of one bootstrap over `slots` (`None`: full) on `table`'s parameters.
@@ -118,24 +142,45 @@ mod tests {
     }
 
     #[test]
+    fn sparse_bootstraps_share_the_largest_circuit() {
+        use fhec_ir::plan::{CtId, CtOp, Instr};
+        let ins = |out: u32, op: CtOp| Instr {
+            out: CtId(out),
+            op,
+            level: 0,
+            log_scale: 40.0,
+            node: None,
+            free_after: Vec::new(),
+        };
+        let mut instrs = vec![
+            ins(1, CtOp::bootstrap_over(CtId(0), Some(64))),
+            ins(2, CtOp::bootstrap(CtId(1))),
+            ins(3, CtOp::bootstrap_over(CtId(2), Some(512))),
+            ins(4, CtOp::Neg { x: CtId(3) }),
+        ];
+        share_one_sparse_circuit(&mut instrs);
+        let slots: Vec<Option<usize>> = instrs.iter().map(|i| i.op.bootstrap_slots()).collect();
+        assert_eq!(
+            slots,
+            vec![Some(512), None, Some(512), None],
+            "full ones stay full"
+        );
+    }
+
+    #[test]
     fn the_chosen_count_is_the_smallest_multiple_of_the_period() {
-        assert_eq!(choose_slots(512, 32768), Some(512));
+        assert_eq!(choose_slots(512, 32768, 16), Some(512));
         assert_eq!(
-            choose_slots(2, 32768),
+            choose_slots(2, 32768, 16),
             Some(16),
-            "below 2^4 the smallest circuit"
+            "below 2^4 the smallest"
         );
-        assert_eq!(
-            choose_slots(100, 32768),
-            None,
-            "not a power of two: nothing divides"
-        );
-        assert_eq!(
-            choose_slots(32768, 32768),
-            None,
-            "full: no slot count named"
-        );
-        assert_eq!(choose_slots(16384, 32768), Some(16384));
+        assert_eq!(choose_slots(100, 32768, 16), None, "not a power of two");
+        assert_eq!(choose_slots(32768, 32768, 16), None, "full: no slot count");
+        // Half the slots saves ~5%: not worth a second set of keys.
+        assert_eq!(choose_slots(16384, 32768, 16), None);
+        assert_eq!(choose_slots(1024, 32768, 16), Some(1024));
+        assert_eq!(choose_slots(8, 1024, 11), Some(16));
         assert_eq!(offered_slot_counts(32), vec![16, 32]);
     }
 }

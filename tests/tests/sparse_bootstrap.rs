@@ -198,3 +198,50 @@ fn the_compiler_names_the_smallest_slot_count_and_the_verifier_checks_it() {
     // Dense layers only: the simulated error is EvalMod's systematic one, ~1e-9 at |m| <= 1.
     assert!(err < 1e-6, "simulated vs reference {err:e}");
 }
+
+/// The linear plan encrypted end to end (keygen for every circuit, the executor's sparse-slot
+/// bootstraps), against the f64 reference interpreter and the simulator.
+#[test]
+fn a_plan_with_sparse_bootstraps_runs_encrypted_within_its_bound() {
+    use fhec_runtime::exec::{
+        encrypt_inputs, generate_keys, ExecOptions, PlanDecryptor, PlanExecutor,
+    };
+    let (graph, plan) = compile_linear();
+    let params = Parameters::new(&plan.params, AllowInsecure::YesForTestsOnly).unwrap();
+    let keys = generate_keys(&plan, &params, None).unwrap();
+    let decryptor = PlanDecryptor::new(&params, keys.secret).unwrap();
+    let executor = PlanExecutor::with_bootstrap(&plan, &params, keys.eval, keys.bootstrap).unwrap();
+    let boots = plan
+        .instrs
+        .iter()
+        .filter(|i| matches!(i.op, CtOp::Bootstrap { .. }))
+        .count();
+    let mut worst_ref = 0.0f64;
+    let mut worst_sim = 0.0f64;
+    for f in &frames(&[1, 8], 2, 77, 1.0).unwrap() {
+        let x = f[0].data.clone();
+        let cts = encrypt_inputs(&plan, &params, &keys.public, std::slice::from_ref(&x)).unwrap();
+        let run = executor.run(cts, &ExecOptions::default()).unwrap();
+        assert_eq!(run.stats.bootstraps, boots);
+        let got = decryptor
+            .decrypt_tensor(&plan.outputs[0], &run.outputs[0])
+            .unwrap();
+        let want = interpret(&graph, f).unwrap();
+        let sim = simulate(&plan, std::slice::from_ref(&x)).unwrap();
+        let d = |a: &[f64], b: &[f64]| {
+            a.iter()
+                .zip(b)
+                .map(|(p, q)| (p - q).abs())
+                .fold(0.0, f64::max)
+        };
+        worst_ref = worst_ref.max(d(&got, &want[0].data));
+        worst_sim = worst_sim.max(d(&got, &sim.outputs[0]));
+    }
+    eprintln!("{boots} bootstraps ({:?} sparse): decrypted vs reference {worst_ref:e}, vs simulated {worst_sim:e}", sparse_bootstraps(&plan));
+    // Seven dense layers on |x| <= 1: the plan refreshes one value (period 8) over 16 slots, whose
+    // noise is ~2^-25 of its magnitude at N = 2^11, plus a fresh-noise-sized rounding per level (~1e-8
+    // at 2^40); measured 3.3e-9. 1e-6 leaves a 300x margin for other keys and frames; a wrong circuit,
+    // a wrong view or a missing replication errs by O(1).
+    assert!(worst_ref < 1e-6, "decrypted vs reference {worst_ref:e}");
+    assert!(worst_sim < 1e-6, "decrypted vs simulated {worst_sim:e}");
+}

@@ -57,8 +57,9 @@ struct Emitter<'a> {
     available: u32,
     /// The proven slot period of every emitted value (`fhec_ir::plan::period`).
     periods: PeriodTracker,
-    /// The plan's slot count.
+    /// The plan's slot count and ring degree (log2).
     slots: usize,
+    log_n: u32,
     /// The slot count chosen for each sparse-slot bootstrap (by its output value).
     sparse_slots: BTreeMap<CtId, usize>,
 }
@@ -139,7 +140,7 @@ impl Emitter<'_> {
         // A value repeating every p slots is refreshed by the circuit of the smallest offered slot
         // count p divides (`bootstrap_cost`), when that is below the plan's.
         let period = self.periods.get(m.id).unwrap_or(self.slots);
-        let slots = choose_slots(period, self.slots).filter(|_| RUNTIME_RUNS_SPARSE);
+        let slots = choose_slots(period, self.slots, self.log_n).filter(|_| RUNTIME_RUNS_SPARSE);
         let b = self.emit(
             CtOp::bootstrap_over(m.id, slots),
             spec.output_level,
@@ -209,6 +210,7 @@ struct Schedule<'a> {
     /// A tracker over the plan's inputs and constants, cloned (empty) for each scheduling.
     periods: PeriodTracker,
     slots: usize,
+    log_n: u32,
 }
 
 impl<'a> Schedule<'a> {
@@ -237,6 +239,7 @@ impl<'a> Schedule<'a> {
             available: self.available,
             periods: self.periods.clone(),
             slots: self.slots,
+            log_n: self.log_n,
             sparse_slots: BTreeMap::new(),
         };
         let mut cur: HashMap<CtId, M> = HashMap::with_capacity(self.instrs.len());
@@ -431,7 +434,11 @@ fn hint_groups(instrs: &[Instr], hints: &BTreeMap<CtId, u32>) -> Vec<Vec<CtId>> 
 /// The placement search's objective: the predicted seconds of the emitted instructions, each sparse-slot
 /// bootstrap at its circuit's price (`bootstrap_cost`) rather than the full one's.
 fn placement_seconds(table: &CostTable, em: &Emitter<'_>) -> f64 {
-    instrs_seconds(table, &em.out) - sparse_savings(table, em.sparse_slots.values().copied())
+    // Priced as the plan will run them: all on the one sparse circuit of the largest count
+    // (`share_one_sparse_circuit`).
+    let largest = em.sparse_slots.values().copied().max().unwrap_or(0);
+    let shared = std::iter::repeat_n(largest, em.sparse_slots.len());
+    instrs_seconds(table, &em.out) - sparse_savings(table, shared)
 }
 
 fn bootstraps_in(instrs: &[Instr]) -> usize {
@@ -559,6 +566,7 @@ impl Pass for ManageScales {
             available,
             periods: PeriodTracker::new(&plan.inputs, &plan.constants, plan.slots),
             slots: plan.slots,
+            log_n: params.log_n,
         };
         let (mut em, cur) = match &plan.bootstrap {
             Some(_) => {
@@ -602,6 +610,7 @@ impl Pass for ManageScales {
                 d.value = m.id;
             }
         }
+        crate::bootstrap_cost::share_one_sparse_circuit(&mut em.out);
         plan.instrs = em.out;
         if plan.bootstrap.is_some() {
             let frames: Vec<Vec<Vec<f64>>> = state
