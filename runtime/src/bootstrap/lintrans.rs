@@ -471,7 +471,9 @@ impl BsgsPlan {
             "baby rotations (hoisted key switches)",
             level,
             babies.len(),
-            || rotate_hoisted_sequential(eval, ct, &shifts),
+            // Key switches one after the other: inside the circuit's own joins the evaluator's side-by-side
+            // key switches measured 4-11% more wall and 7-13% more CPU (docs/bootstrapping.md, session 5).
+            || eval.rotate_hoisted_sequential(ct, &shifts),
         )?;
         let baby_of: BTreeMap<usize, &Ciphertext> = shifts
             .iter()
@@ -916,52 +918,4 @@ impl BsgsPlan {
 thread_local! {
     /// One giant group's plaintext limbs (terms x N words: 4 MiB for 8 terms at N = 2^16), per thread.
     static LIMB_SCRATCH: std::cell::RefCell<Vec<u64>> = const { std::cell::RefCell::new(Vec::new()) };
-}
-
-/// `Evaluator::rotate_hoisted` with its keys applied one after the other, each key switch limb-parallel:
-/// inside the circuit's own `rayon::join`s (two Horner chains, the next group beside a rotation) the
-/// evaluator's `par_iter` over the keys measured 4-11% more wall and 7-13% more CPU for the baby
-/// rotations at N = 2^16 on 2 threads (two back-to-back profile pairs, docs/bootstrapping.md, session 5).
-/// The same ciphertexts bit for bit.
-fn rotate_hoisted_sequential(
-    eval: &Evaluator,
-    a: &Ciphertext,
-    ks: &[i64],
-) -> Result<Vec<Ciphertext>, RuntimeError> {
-    use crate::ckks::keyswitch::{check_key_level, decompose, switch_key};
-    use crate::ring::automorphism::galois_element_for_rotation;
-    let params = eval.params();
-    let n = params.n();
-    let ring = params.ring();
-    let dec = decompose(params, &a.polys[1]);
-    ks.iter()
-        .map(|&k| {
-            let g = galois_element_for_rotation(k, n);
-            if g == 1 {
-                return Ok(a.clone());
-            }
-            let (key, perm) = eval
-                .galois_key(g)
-                .ok_or_else(|| RuntimeError::MissingGaloisKey {
-                    op: "rotate",
-                    what: format!("rotation by {k}"),
-                })?;
-            check_key_level("rotate", key, a.level, || format!("rotation by {k}"))?;
-            let (mut c0, c1) = switch_key(params, &dec, key, Some(perm));
-            c0.data_mut()
-                .par_chunks_mut(n)
-                .zip(a.polys[0].data().par_chunks(n))
-                .enumerate()
-                .for_each(|(i, (out, s))| {
-                    crate::ring::limbs::permute_add(ring.modulus(a.level + 1, i), s, perm, out)
-                });
-            Ok(Ciphertext {
-                polys: vec![c0, c1],
-                level: a.level,
-                scale: a.scale,
-                slots: a.slots,
-                fingerprint: a.fingerprint,
-            })
-        })
-        .collect()
 }
