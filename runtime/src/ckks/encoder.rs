@@ -432,7 +432,10 @@ impl Encoder {
             for (at, c) in [(i * gap, v.re), (i * gap + n / 2, v.im)] {
                 let r = (c * scale).round();
                 if !r.is_finite() {
-                    return Err(RuntimeError::NonFiniteValue { index: at, value: r });
+                    return Err(RuntimeError::NonFiniteValue {
+                        index: at,
+                        value: r,
+                    });
                 }
                 if r.abs() >= SMALL {
                     return Ok(None);
