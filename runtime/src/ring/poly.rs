@@ -369,6 +369,21 @@ impl RingContext {
         });
     }
 
+    /// `count` pooled, uninitialised polynomials of `shape(k)` = (q_len, p_len, form), for the `map_*_of`
+    /// functions to fill.
+    fn pooled_outputs(
+        &self,
+        count: usize,
+        shape: impl Fn(usize) -> (usize, usize, Form),
+    ) -> Vec<RnsPoly> {
+        (0..count)
+            .map(|k| {
+                let (q_len, p_len, form) = shape(k);
+                RnsPoly::pooled_uninit(self.n, q_len, p_len, form)
+            })
+            .collect()
+    }
+
     /// `map_limbs_of` for element-wise work, in the chunks of `for_each_chunk_of`.
     pub fn map_chunks_of(
         &self,
@@ -376,12 +391,7 @@ impl RingContext {
         shape: impl Fn(usize) -> (usize, usize, Form),
         f: impl Fn(usize, usize, std::ops::Range<usize>, &Modulus, &mut [u64]) + Sync + Send,
     ) -> Vec<RnsPoly> {
-        let mut out: Vec<RnsPoly> = (0..count)
-            .map(|k| {
-                let (q_len, p_len, form) = shape(k);
-                RnsPoly::pooled_uninit(self.n, q_len, p_len, form)
-            })
-            .collect();
+        let mut out = self.pooled_outputs(count, shape);
         self.for_each_chunk_of(&mut out, f);
         out
     }
@@ -394,12 +404,7 @@ impl RingContext {
         shape: impl Fn(usize) -> (usize, usize, Form),
         f: impl Fn(usize, usize, &Modulus, &mut [u64]) + Sync + Send,
     ) -> Vec<RnsPoly> {
-        let mut out: Vec<RnsPoly> = (0..count)
-            .map(|k| {
-                let (q_len, p_len, form) = shape(k);
-                RnsPoly::pooled_uninit(self.n, q_len, p_len, form)
-            })
-            .collect();
+        let mut out = self.pooled_outputs(count, shape);
         self.for_each_limb_of(&mut out, f);
         out
     }
