@@ -4,7 +4,9 @@
 #![allow(clippy::unwrap_used)] // tests may unwrap
 
 use fhec_ir::ckks_params::AllowInsecure;
-use fhec_runtime::bootstrap::params::{TEST_INSECURE_BOOT_N11, TEST_INSECURE_BOOT_N11_SPARSE};
+use fhec_runtime::bootstrap::params::{
+    TEST_INSECURE_BOOT_N11, TEST_INSECURE_BOOT_N11_SINE, TEST_INSECURE_BOOT_N11_SPARSE,
+};
 use fhec_runtime::bootstrap::{
     generate_keys, precision_bits, BootstrapCircuit, BootstrapPreset, Bootstrapper,
 };
@@ -87,5 +89,11 @@ fn bootstrap_full_packing_precision() {
 #[test]
 fn bootstrap_sparse_packing_precision() {
     let bits = refresh(TEST_INSECURE_BOOT_N11_SPARSE);
+    assert!(bits >= 20.0, "mean precision {bits:.2} bits");
+}
+
+#[test]
+fn bootstrap_sine_full_packing_precision() {
+    let bits = refresh(TEST_INSECURE_BOOT_N11_SINE);
     assert!(bits >= 20.0, "mean precision {bits:.2} bits");
 }

@@ -81,6 +81,44 @@ pub struct BootstrapSpec {
     pub max_abs_input: f64,
 }
 
+/// The systematic error of a bootstrap's EvalMod, as the simulator applies it
+/// (`simulate::evalmod_model_of`): a coefficient t = Delta a of the message polynomial comes back as
+/// a (1 - c y^p), y = 2 pi t / q_0.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EvalModError {
+    /// The arcsine-corrected sine, arcsin3(sin y) = y - (3/40) y^5 + O(y^7): c = 3/40, p = 4
+    /// (BOOT_N16_L10 and every plan written before this field existed).
+    #[default]
+    ArcsineQuintic,
+    /// The sine alone, sin y = y - y^3 / 6 + O(y^5): c = 1/6, p = 2 (BOOT_N16_L14).
+    SineCubic,
+}
+
+impl EvalModError {
+    /// The power p of y in the relative error c y^p.
+    pub fn power(self) -> i32 {
+        match self {
+            Self::ArcsineQuintic => 4,
+            Self::SineCubic => 2,
+        }
+    }
+}
+
+impl BootstrapSpec {
+    /// A bootstrap refreshing to `output_level` from any level >= `min_input_level`, for inputs up to
+    /// `max_abs_input`, with the error model of the arcsine-corrected EvalMod (what a plan without
+    /// an error model means). Build specs with this, not a struct literal: fields with serde
+    /// defaults are added to the format, and a literal would stop compiling.
+    pub fn new(output_level: u32, min_input_level: u32, max_abs_input: f64) -> Self {
+        Self {
+            output_level,
+            min_input_level,
+            max_abs_input,
+        }
+    }
+}
+
 /// One run of slots holding evenly spaced tensor elements: for k in 0..count, slot
 /// `slot_start + k*slot_step` holds flat (row-major) element `element_start + k*element_step`.
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]

@@ -9,7 +9,9 @@ use std::collections::{BTreeMap, BTreeSet, HashMap};
 
 use super::complex::C64;
 use super::error::PlanError;
-use super::format::{ConstData, CtId, CtOp, PackedCt, Plan, SlotRun, TensorSignature};
+use super::format::{
+    ConstData, CtId, CtOp, EvalModError, PackedCt, Plan, SlotRun, TensorSignature,
+};
 
 /// What a slot holds in the simulation: complex in general, f64 when the plan is real throughout.
 trait Slot:
@@ -108,21 +110,54 @@ pub struct SimOutput {
 
 /// (3/40) (2 pi)^4: EvalMod's arcsine-corrected sine, arcsin3(sin y) = y + y^3/6 composed with
 /// sin y, is y - (3/40) y^5 + O(y^7); with y = 2 pi t / q_0 a coefficient t = Delta a of the
-/// message polynomial comes back as a (1 - (3/40) (2 pi t / q_0)^4). The runtime's presets all use
-/// this correction (`BootstrapParams::arcsine`); the Chebyshev fit of the sine and the double angles
-/// are exact far below it (docs/bootstrapping.md) and count as noise.
+/// message polynomial comes back as a (1 - (3/40) (2 pi t / q_0)^4) ([`EvalModError::ArcsineQuintic`]).
+/// The Chebyshev fit of the sine and the double angles are exact far below it
+/// (docs/bootstrapping.md) and count as noise.
 pub const EVALMOD_QUINTIC: f64 = 0.075 * 1_558.545_456_544;
+
+/// (1/6) (2 pi)^2: EvalMod without the arcsine returns sin y = y - y^3/6 + O(y^5), so a coefficient
+/// comes back as a (1 - (2 pi t / q_0)^2 / 6) ([`EvalModError::SineCubic`]; the y^5 / 120 term is
+/// y^2 / 20 ~ 1e-6 of it at the presets' q_0 / Delta = 2^10 and is left out).
+pub const EVALMOD_CUBIC: f64 = 39.478_417_604_357_43 / 6.0;
+
+impl EvalModError {
+    /// The constant c of the relative error c (2 pi)^-p y^p, in units of (t / q_0)^p.
+    pub fn coefficient(self) -> f64 {
+        match self {
+            Self::ArcsineQuintic => EVALMOD_QUINTIC,
+            Self::SineCubic => EVALMOD_CUBIC,
+        }
+    }
+}
+
+/// [`evalmod_model_of`] with the arcsine-corrected EvalMod (BOOT_N16_L10, and every plan without an
+/// error model).
+pub fn evalmod_model(z: &[C64], log_scale: f64, log_q0: f64, real_slots: bool) -> Vec<C64> {
+    evalmod_model_of(
+        z,
+        log_scale,
+        log_q0,
+        real_slots,
+        EvalModError::ArcsineQuintic,
+    )
+}
 
 /// EvalMod's systematic error on one refreshed slot vector `z` (n slots, the message of a ring of
 /// degree 2n, the subring of a sparse packing) labelled at 2^`log_scale`, with a first prime of
 /// `log_q0` bits. EvalMod acts on the polynomial's coefficients, not on the slots: the coefficients
 /// a_j of z (inverse canonical embedding, slot k at the root zeta^(5^k)) each lose
-/// `EVALMOD_QUINTIC (a_j 2^log_scale / q_0)^4` of themselves, and the slots are re-embedded. A message
-/// spread over many slots has coefficients far below its largest slot (the slot-wise bound
+/// `c (a_j 2^log_scale / q_0)^p` of themselves (`model`: c and p), and the slots are re-embedded. A
+/// message spread over many slots has coefficients far below its largest slot (the slot-wise bound
 /// overstates the error of the bundled models' refreshes by ~300x); a constant message has one
 /// coefficient equal to it. `real_slots`: the full-packing circuit refreshes the real parts, as
 /// x + conj(x) at twice the label, which doubles every coefficient t.
-pub fn evalmod_model(z: &[C64], log_scale: f64, log_q0: f64, real_slots: bool) -> Vec<C64> {
+pub fn evalmod_model_of(
+    z: &[C64],
+    log_scale: f64,
+    log_q0: f64,
+    real_slots: bool,
+    model: EvalModError,
+) -> Vec<C64> {
     let n = z.len();
     if n == 0 || !n.is_power_of_two() {
         return z.to_vec();
@@ -146,13 +181,15 @@ pub fn evalmod_model(z: &[C64], log_scale: f64, log_q0: f64, real_slots: bool) -
     // a_j = (1 / degree) zeta^-j sum_r w_r omega^-jr, zeta = exp(i pi / degree), omega = zeta^2.
     dft(&mut w, -1.0, roots);
     let doubled = if real_slots { 1.0 } else { 0.0 };
-    let d4 = (log_scale + doubled - log_q0).exp2().powi(4);
+    let power = model.power();
+    let dp = (log_scale + doubled - log_q0).exp2().powi(power);
+    let c = model.coefficient();
     // In place, w_j becomes delta_j zeta^j: the slot error is sum_j delta_j zeta^(j e_k) =
     // sum_j (delta_j zeta^j) omega^(j r_k).
     for (j, wj) in w.iter_mut().enumerate() {
         let zeta_j = zetas[j];
         let a = (*wj * zeta_j.conj()).re / degree as f64;
-        *wj = zeta_j.scale(-EVALMOD_QUINTIC * d4 * a.powi(5));
+        *wj = zeta_j.scale(-c * dp * a.powi(power + 1));
     }
     dft(&mut w, 1.0, roots);
     exponent
@@ -162,13 +199,24 @@ pub fn evalmod_model(z: &[C64], log_scale: f64, log_q0: f64, real_slots: bool) -
         .collect()
 }
 
+/// [`sparse_evalmod_model_of`] with the arcsine-corrected EvalMod.
+pub fn sparse_evalmod_model(z: &[C64], k: usize, log_scale: f64, log_q0: f64) -> Vec<C64> {
+    sparse_evalmod_model_of(z, k, log_scale, log_q0, EvalModError::ArcsineQuintic)
+}
+
 /// EvalMod's systematic error on a sparse-slot bootstrap of `z` (the full slot vector) over `k` slots
-/// ([`evalmod_model`] on the subring): the runtime's trace averages the
+/// ([`evalmod_model_of`] on the subring): the runtime's trace averages the
 /// copies of every k-slot block (the identity on a k-periodic vector, which the verifier demands),
 /// EvalMod then sees the coefficients of the subring polynomial of degree 2k that encodes that block
 /// (the full ring's coefficients at stride N/2k are exactly those), and the result is the refreshed
 /// block, replicated. The sparse circuit has no real-slot projection: the coefficients are not doubled.
-pub fn sparse_evalmod_model(z: &[C64], k: usize, log_scale: f64, log_q0: f64) -> Vec<C64> {
+pub fn sparse_evalmod_model_of(
+    z: &[C64],
+    k: usize,
+    log_scale: f64,
+    log_q0: f64,
+    model: EvalModError,
+) -> Vec<C64> {
     if k == 0 || !z.len().is_multiple_of(k) {
         return z.to_vec();
     }
@@ -180,7 +228,7 @@ pub fn sparse_evalmod_model(z: &[C64], k: usize, log_scale: f64, log_q0: f64) ->
         }
     }
     let block: Vec<C64> = block.iter().map(|b| b.scale(1.0 / copies as f64)).collect();
-    let refreshed = evalmod_model(&block, log_scale, log_q0, false);
+    let refreshed = evalmod_model_of(&block, log_scale, log_q0, false, model);
     refreshed.iter().copied().cycle().take(z.len()).collect()
 }
 

@@ -56,9 +56,24 @@ pub struct BootstrapPreset {
 
 /// The 128-bit secure preset: N = 2^16, 2^15 slots, 10 computation levels.
 pub const BOOT_N16: &str = "BOOT_N16_L10";
+/// The 128-bit secure preset with the shorter EvalMod (no arcsine, 2 double angles, degree 55): the same
+/// ring, secret and key shape, 14 computation levels.
+pub const BOOT_N16_L14: &str = "BOOT_N16_L14";
 /// Small test-only presets (insecure; need `AllowInsecure::YesForTestsOnly`).
 pub const TEST_INSECURE_BOOT_N11: &str = "TEST_INSECURE_BOOT_N11";
 pub const TEST_INSECURE_BOOT_N11_SPARSE: &str = "TEST_INSECURE_BOOT_N11_SPARSE";
+/// BOOT_N16_L14's circuit (EvalMod without arcsine) at N = 2^11, full packing, 2 computation levels.
+pub const TEST_INSECURE_BOOT_N11_SINE: &str = "TEST_INSECURE_BOOT_N11_SINE";
+
+/// Every preset with a chain of its own (the sparse-slot variants share their base preset's literal),
+/// so that a plan's parameters name at most one of them.
+pub const BASE_PRESETS: [&str; 5] = [
+    BOOT_N16,
+    BOOT_N16_L14,
+    TEST_INSECURE_BOOT_N11,
+    TEST_INSECURE_BOOT_N11_SPARSE,
+    TEST_INSECURE_BOOT_N11_SINE,
+];
 
 /// Sparse-slot variants of `BOOT_N16_L10`: the same chain, secret, key shape and output level (10 levels
 /// left), with a bootstrapping circuit for 2^k message slots (k = 4..14, `BOOT_N16_L10_S<k>`). A plan
@@ -78,6 +93,21 @@ pub const BOOT_N16_SPARSE: [(&str, u32); 11] = [
     ("BOOT_N16_L10_S14", 14),
 ];
 
+/// The sparse-slot variants of `BOOT_N16_L14` (`BOOT_N16_L14_S<k>`), as `BOOT_N16_SPARSE` for L10.
+pub const BOOT_N16_L14_SPARSE: [(&str, u32); 11] = [
+    ("BOOT_N16_L14_S4", 4),
+    ("BOOT_N16_L14_S5", 5),
+    ("BOOT_N16_L14_S6", 6),
+    ("BOOT_N16_L14_S7", 7),
+    ("BOOT_N16_L14_S8", 8),
+    ("BOOT_N16_L14_S9", 9),
+    ("BOOT_N16_L14_S10", 10),
+    ("BOOT_N16_L14_S11", 11),
+    ("BOOT_N16_L14_S12", 12),
+    ("BOOT_N16_L14_S13", 13),
+    ("BOOT_N16_L14_S14", 14),
+];
+
 const Q0_BITS: u32 = 50;
 const COMPUTE_BITS: u32 = 40;
 const S2C_BITS: u32 = 40;
@@ -88,18 +118,46 @@ const EVALMOD_BITS: u32 = 60;
 const C2S_BITS: u32 = 60;
 const P_BITS: u32 = 60;
 
-/// The circuit used by every preset: K = 16 (failure probability in docs/bootstrapping.md), degree 39,
-/// 3 double angles (sine error ~2^-47; the double angles multiply every error by up to 4 each, so fewer
-/// is more precise), the arcsine correction, 3 + 3 DFT levels.
-fn circuit(log_slots: u32) -> BootstrapParams {
+/// EvalMod's shape: the Chebyshev degree, the double angles and whether the arcsine follows.
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct EvalModShape {
+    cheb_degree: usize,
+    double_angles: u32,
+    arcsine: bool,
+}
+
+/// BOOT_N16_L10's EvalMod, 11 levels: degree 39, 3 double angles (sine error ~2^-42; the double angles
+/// multiply every error by up to 4 each, so fewer is more precise), the arcsine correction.
+const EVALMOD_ARCSINE: EvalModShape = EvalModShape {
+    cheb_degree: 39,
+    double_angles: 3,
+    arcsine: true,
+};
+
+/// BOOT_N16_L14's EvalMod, 8 levels: degree 55 with 2 double angles has the same sine error as degree
+/// 39 with 3 (2^-42.3 against 2^-41.8 on [-1, 1], f64) in the same 6 levels of the splitting scheme
+/// (55 is the largest degree whose split p = q T_32 + r keeps q within 5 levels), and no arcsine:
+/// 3 levels of 60 bits freed, 4 computation primes of 40 bits bought. The sine's curvature is left
+/// as a systematic error, -(2 pi t / q_0)^2 / 6 of every coefficient t, which the plan's simulator
+/// models (`fhec_ir::plan::simulate::evalmod_model`) and the compiler's bootstrap-input scaling
+/// trades against the noise.
+const EVALMOD_SINE: EvalModShape = EvalModShape {
+    cheb_degree: 55,
+    double_angles: 2,
+    arcsine: false,
+};
+
+/// The circuit of a preset: K = 16 (failure probability in docs/bootstrapping.md), `evalmod`, 3 + 3 DFT
+/// levels.
+fn circuit(log_slots: u32, evalmod: EvalModShape) -> BootstrapParams {
     BootstrapParams {
         log_slots,
         c2s_levels: 3,
         s2c_levels: 3,
         k_range: 16.0,
-        cheb_degree: 39,
-        double_angles: 3,
-        arcsine: true,
+        cheb_degree: evalmod.cheb_degree,
+        double_angles: evalmod.double_angles,
+        arcsine: evalmod.arcsine,
         ephemeral_hamming_weight: 32,
         ephemeral_prime_bits: 61,
         real_slots: true,
@@ -138,16 +196,21 @@ impl BootstrapPreset {
     /// A named preset:
     /// - `BOOT_N16_L10`: N = 2^16, 2^15 slots, q = 50 + 10x40 (compute) + 3x40 (S2C) + 11x60 (EvalMod)
     ///   + 3x60 (C2S), P = 6x60, dnum 5: log2(QP) <= 1770 of the 1772 allowed, dense ternary secret.
+    /// - `BOOT_N16_L14`: the same ring with q = 50 + 14x40 + 3x40 + 8x60 (EvalMod without arcsine)
+    ///   + 3x60, P = 6x60, dnum 5: log2(QP) <= 1750.
     /// - `TEST_INSECURE_BOOT_N11`: N = 2^11 with full packing (2^10 slots), 2 compute levels.
     /// - `TEST_INSECURE_BOOT_N11_SPARSE`: the same ring with 2^5 slots.
+    /// - `TEST_INSECURE_BOOT_N11_SINE`: BOOT_N16_L14's circuit at N = 2^11, 2^10 slots, 2 compute levels.
+    /// - `BOOT_N16_L10_S<k>`, `BOOT_N16_L14_S<k>` (k = 4..14): the sparse-slot variants.
     pub fn named(name: &str) -> Result<Self, RuntimeError> {
         let make = |name: &'static str,
                     log_n: u32,
                     log_slots: u32,
+                    evalmod: EvalModShape,
                     compute: usize,
                     dnum: u32,
                     p_count: usize| {
-            let boot = circuit(log_slots);
+            let boot = circuit(log_slots, evalmod);
             let literal = CkksParamsLiteral {
                 log_n,
                 log_q: chain(&boot, compute),
@@ -165,30 +228,65 @@ impl BootstrapPreset {
                 compute_levels: compute,
             }
         };
+        let l10 = || make(BOOT_N16, 16, 15, EVALMOD_ARCSINE, 10, 5, 6);
+        let l14 = || make(BOOT_N16_L14, 16, 15, EVALMOD_SINE, 14, 5, 6);
         if let Some(&(sparse_name, log_slots)) = BOOT_N16_SPARSE.iter().find(|(n, _)| *n == name) {
-            return make(BOOT_N16, 16, 15, 10, 5, 6).with_log_slots(sparse_name, log_slots);
+            return l10().with_log_slots(sparse_name, log_slots);
+        }
+        if let Some(&(sparse_name, log_slots)) =
+            BOOT_N16_L14_SPARSE.iter().find(|(n, _)| *n == name)
+        {
+            return l14().with_log_slots(sparse_name, log_slots);
         }
         match name {
-            BOOT_N16 => Ok(make(BOOT_N16, 16, 15, 10, 5, 6)),
-            TEST_INSECURE_BOOT_N11 => Ok(make(TEST_INSECURE_BOOT_N11, 11, 10, 2, 3, 7)),
-            TEST_INSECURE_BOOT_N11_SPARSE => {
-                Ok(make(TEST_INSECURE_BOOT_N11_SPARSE, 11, 5, 2, 3, 7))
-            }
+            BOOT_N16 => Ok(l10()),
+            BOOT_N16_L14 => Ok(l14()),
+            TEST_INSECURE_BOOT_N11 => Ok(make(
+                TEST_INSECURE_BOOT_N11,
+                11,
+                10,
+                EVALMOD_ARCSINE,
+                2,
+                3,
+                7,
+            )),
+            TEST_INSECURE_BOOT_N11_SPARSE => Ok(make(
+                TEST_INSECURE_BOOT_N11_SPARSE,
+                11,
+                5,
+                EVALMOD_ARCSINE,
+                2,
+                3,
+                7,
+            )),
+            TEST_INSECURE_BOOT_N11_SINE => Ok(make(
+                TEST_INSECURE_BOOT_N11_SINE,
+                11,
+                10,
+                EVALMOD_SINE,
+                2,
+                3,
+                7,
+            )),
             _ => Err(RuntimeError::Params(
                 fhec_ir::ckks_params::CkksParamsError::UnknownPreset {
                     name: name.to_string(),
-                    known: [
-                        BOOT_N16,
-                        TEST_INSECURE_BOOT_N11,
-                        TEST_INSECURE_BOOT_N11_SPARSE,
-                    ]
-                    .into_iter()
-                    .chain(BOOT_N16_SPARSE.iter().map(|(n, _)| *n))
-                    .collect::<Vec<_>>()
-                    .join(", "),
+                    known: BASE_PRESETS
+                        .into_iter()
+                        .chain(BOOT_N16_SPARSE.iter().map(|(n, _)| *n))
+                        .chain(BOOT_N16_L14_SPARSE.iter().map(|(n, _)| *n))
+                        .collect::<Vec<_>>()
+                        .join(", "),
                 },
             )),
         }
+    }
+
+    /// What a plan compiled for this preset declares about its bootstraps: output level
+    /// `compute_levels` (which the circuit's depth leaves by construction of the chain, tested for
+    /// every preset), inputs at any level with |m| <= 1 (as `Bootstrapper::bootstrap` states).
+    pub fn plan_spec(&self) -> fhec_ir::plan::BootstrapSpec {
+        fhec_ir::plan::BootstrapSpec::new(self.compute_levels as u32, 0, 1.0)
     }
 }
 
