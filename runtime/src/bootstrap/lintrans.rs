@@ -634,7 +634,8 @@ fn multiply_accumulate(
 }
 
 /// Checks that the terms of one giant group agree in level, slots, scale and parameters (with `first`),
-/// and returns the output ciphertext's shape: zero polynomials at that level, scale x.scale * pt_scale.
+/// and returns the output ciphertext's shape: polynomials at that level with unspecified contents (the
+/// caller writes every limb), scale x.scale * pt_scale.
 fn group_output(
     eval: &Evaluator,
     xs: &[&Ciphertext],
@@ -656,9 +657,13 @@ fn group_output(
             what: "BSGS terms of one giant group differ in level, slots, scale or parameters",
         });
     }
-    let ring = eval.params().ring();
+    let n = eval.params().n();
     Ok(Ciphertext {
-        polys: vec![ring.zero(level + 1, 0, crate::ring::Form::Ntt); first.polys.len()],
+        // Pooled buffers (every caller writes every limb in full): fresh zeroed ones cost page faults
+        // and kernel zeroing, 28 MiB per giant group at the top of BOOT_N16_L10.
+        polys: (0..first.polys.len())
+            .map(|_| crate::ring::RnsPoly::pooled_uninit(n, level + 1, 0, crate::ring::Form::Ntt))
+            .collect(),
         level,
         scale: first.scale * pt_scale,
         slots: first.slots,
@@ -731,42 +736,54 @@ fn accumulate_limb(
     o1: &mut [u64],
     simd: bool,
 ) {
-    if simd && ifma_accumulate_limb(m.value(), pts, c0, c1, o0, o1) {
+    if simd && simd_accumulate_limb(m.value(), pts, c0, c1, o0, o1) {
         return;
     }
     accumulate_limb_u128(m, pts, c0, o0);
     accumulate_limb_u128(m, pts, c1, o1);
 }
 
-/// o = sum_t pts_t xs_t mod m in u128, one reduction per `CHUNK` products.
+/// o = sum_t pts_t xs_t mod m in u128, one reduction per `CHUNK` products, block by block of
+/// coefficients (the accumulators live on the stack: a fresh N-word u128 buffer per limb and call was
+/// 1 MiB of allocation and zeroing each time at N = 2^16).
 fn accumulate_limb_u128(m: &crate::ring::Modulus, pts: &[&[u64]], xs: &[&[u64]], o: &mut [u64]) {
     // Residues are below q < 2^61, so each product is below 2^122: 32 of them plus a reduced carry fit in
     // a u128.
     const CHUNK: usize = 32;
-    let mut acc = vec![0u128; o.len()];
-    for (pc, xc) in pts.chunks(CHUNK).zip(xs.chunks(CHUNK)) {
-        for (ps, xs) in pc.iter().zip(xc) {
-            for ((a, &xv), &pv) in acc.iter_mut().zip(*xs).zip(*ps) {
-                *a += xv as u128 * pv as u128;
+    const BLOCK: usize = 256;
+    let mut acc = [0u128; BLOCK];
+    for (b, ob) in o.chunks_mut(BLOCK).enumerate() {
+        let start = b * BLOCK;
+        let acc = &mut acc[..ob.len()];
+        acc.fill(0);
+        for (pc, xc) in pts.chunks(CHUNK).zip(xs.chunks(CHUNK)) {
+            for (ps, xs) in pc.iter().zip(xc) {
+                let (ps, xs) = (&ps[start..start + ob.len()], &xs[start..start + ob.len()]);
+                for ((a, &xv), &pv) in acc.iter_mut().zip(xs).zip(ps) {
+                    *a += xv as u128 * pv as u128;
+                }
+            }
+            for a in acc.iter_mut() {
+                *a = m.reduce_u128(*a) as u128;
             }
         }
-        for a in acc.iter_mut() {
-            *a = m.reduce_u128(*a) as u128;
+        for (o, &a) in ob.iter_mut().zip(acc.iter()) {
+            *o = a as u64;
         }
-    }
-    for (o, &a) in o.iter_mut().zip(&acc) {
-        *o = a as u64;
     }
 }
 
-/// `accumulate_limb` on the IFMA inner-product kernel; false (nothing written) when the CPU lacks IFMA,
-/// the prime or the term count does not fit it, or the length is not a multiple of 8.
+/// `accumulate_limb` on the IFMA inner-product kernel (primes below 2^51) or the 64-bit AVX-512 one
+/// (30-bit split products, primes below 2^60 and at most `avx512::SPLIT_TERMS` terms: CoeffsToSlots'
+/// 60-bit limbs, which took the u128 loop until session 6); false (nothing written) when the CPU, the
+/// prime or the term count fits neither, or the length is not a multiple of 8. Both kernels reduce
+/// fully, so they give the u128 loop's residues.
 #[cfg(target_arch = "x86_64")]
 #[expect(
     unsafe_code,
-    reason = "calls the IFMA kernel after checking the CPU, the prime and the lengths"
+    reason = "calls the IFMA and AVX-512 kernels after checking the CPU, the prime and the lengths"
 )]
-fn ifma_accumulate_limb(
+fn simd_accumulate_limb(
     p: u64,
     pts: &[&[u64]],
     c0: &[&[u64]],
@@ -774,27 +791,43 @@ fn ifma_accumulate_limb(
     o0: &mut [u64],
     o1: &mut [u64],
 ) -> bool {
-    use crate::ring::ifma;
+    use crate::ring::{avx512, ifma};
     let n = o0.len();
     let lengths_agree = o1.len() == n
         && [pts, c0, c1]
             .iter()
             .all(|v| v.len() == pts.len() && v.iter().all(|l| l.len() == n));
-    if !n.is_multiple_of(8)
-        || !lengths_agree
-        || !ifma::inner_product_fits(pts.len(), p)
-        || !ifma::available()
-    {
+    if !n.is_multiple_of(8) || !lengths_agree {
         return false;
     }
-    // SAFETY: the CPU has IFMA and the sum fits (checked above); all limbs have n residues below p
-    // (reduced NTT-form polynomials at one level); the kernel asserts the lengths again.
-    unsafe { ifma::inner_product_limb(pts, c0, c1, None, &ifma::FoldConsts::new(p), o0, o1) };
-    true
+    if ifma::inner_product_fits(pts.len(), p) && ifma::available() {
+        // SAFETY: the CPU has IFMA and the sum fits (checked above); all limbs have n residues below p
+        // (reduced NTT-form polynomials at one level); the kernel asserts the lengths again.
+        unsafe { ifma::inner_product_limb(pts, c0, c1, None, &ifma::FoldConsts::new(p), o0, o1) };
+        return true;
+    }
+    if pts.len() <= avx512::SPLIT_TERMS && avx512::split_fits(p) && avx512::available() {
+        // SAFETY: the CPU has AVX-512 F + DQ, the prime is below 2^60 and the terms fit (checked
+        // above); residues as above; the kernel asserts the lengths again.
+        unsafe {
+            avx512::inner_product_split_limb(
+                pts,
+                c0,
+                c1,
+                None,
+                None,
+                &avx512::SplitFold::new(p),
+                o0,
+                o1,
+            )
+        };
+        return true;
+    }
+    false
 }
 
 #[cfg(not(target_arch = "x86_64"))]
-fn ifma_accumulate_limb(
+fn simd_accumulate_limb(
     _: u64,
     _: &[&[u64]],
     _: &[&[u64]],

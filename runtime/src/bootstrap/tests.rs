@@ -204,8 +204,8 @@ fn subring_evaluation_matches_the_ntt() {
     assert!(sub.encode(&coeffs, 3, 2f64.powi(70)).unwrap().is_none());
 }
 
-/// The IFMA and the scalar BSGS multiply-accumulate agree exactly, at a level whose chain mixes primes
-/// below 2^51 (IFMA) and 60-bit ones (scalar), for one and for eight terms.
+/// The vector and the scalar BSGS multiply-accumulate agree exactly, at a level whose chain mixes primes
+/// below 2^51 (IFMA) and 60-bit ones (the 30-bit split AVX-512 kernel up to 8 terms), for 1 to 9 terms.
 #[test]
 fn simd_and_scalar_multiply_accumulate_agree() {
     use crate::bootstrap::lintrans::multiply_accumulate_with;
@@ -221,7 +221,7 @@ fn simd_and_scalar_multiply_accumulate_agree() {
     let eval = Evaluator::new(&params, keygen.evaluation_keys(&[], false)).unwrap();
     let mut enc = Encryptor::new(&params, pk).unwrap();
     let slots = params.max_slots();
-    let cts: Vec<_> = (0..8)
+    let cts: Vec<_> = (0..9)
         .map(|i| {
             let pt = encoder
                 .encode_complex(&sweep(slots, 0.1 * i as f64), slots, level, 2f64.powi(40))
@@ -242,7 +242,9 @@ fn simd_and_scalar_multiply_accumulate_agree() {
             )
         })
         .collect();
-    for count in [1, 8] {
+    // 8 terms take the vector kernels (IFMA below 2^51, the 30-bit split one at the 60-bit limbs), 9 the
+    // split kernel's limit plus one (the u128 loop at the 60-bit limbs).
+    for count in [1, 5, 8, 9] {
         let simd = multiply_accumulate_with(&eval, &terms[..count], true).unwrap();
         let scalar = multiply_accumulate_with(&eval, &terms[..count], false).unwrap();
         assert_eq!(simd.polys, scalar.polys, "{count} terms");

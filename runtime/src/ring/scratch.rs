@@ -1,29 +1,90 @@
-//! A small pool of large word buffers for the temporaries of key switching (digits, coefficient copies,
+//! A pool of large word buffers for the temporaries of key switching (digits, coefficient copies,
 //! conversion outputs): at N = 2^16 one rotation needed ~150 MB of fresh allocations, and fresh pages cost
 //! a page fault and kernel zeroing each (22 s of system time in one benchmark run). Buffers come back
 //! with stale contents: `take` is only for buffers the caller overwrites entirely.
 
 use std::sync::Mutex;
 
-/// Buffers kept at most (a rotation at 2^16 holds 3 digits, 1 coefficient copy and 2 conversion outputs
-/// at a time, per concurrent key switch).
-const MAX_KEPT: usize = 12;
+/// Words kept at most, summed over the kept buffers (an upper bound on what the pool holds beyond the
+/// live polynomials). Until session 6 the pool kept 12 buffers: a bootstrap at N = 2^16 has far more
+/// buffers in flight (the 8 hoisted babies of a transform alone are 16 polynomials of 14 MiB), so most of
+/// them went back to the allocator, which purges freed memory after a delay, and the next operation paid
+/// page faults and zeroing again (10.9% of a one-thread bootstrap's samples in `clear_page_erms`).
+/// 96 Mi words = 768 MiB: a bootstrap's working set at 2^16 (0.6-0.65 GiB) fits.
+const MAX_KEPT_WORDS: usize = 96 << 20;
 
-static POOL: Mutex<Vec<Vec<u64>>> = Mutex::new(Vec::new());
+struct Pool {
+    buffers: Vec<Vec<u64>>,
+    /// Sum of the kept buffers' capacities.
+    words: usize,
+}
 
-/// A buffer of exactly `len` words with unspecified contents (zeros if freshly allocated).
-pub fn take(len: usize) -> Vec<u64> {
-    let found = POOL.lock().ok().and_then(|mut pool| {
+static POOL: Mutex<Pool> = Mutex::new(Pool {
+    buffers: Vec::new(),
+    words: 0,
+});
+
+impl Pool {
+    /// Drops the smallest kept buffers until `extra` more words fit the budget `max_words`.
+    fn make_room(&mut self, extra: usize, max_words: usize) {
+        while self.words + extra > max_words {
+            let Some(min) = self
+                .buffers
+                .iter()
+                .enumerate()
+                .min_by_key(|(_, b)| b.capacity())
+                .map(|(i, _)| i)
+            else {
+                return;
+            };
+            let dropped = self.buffers.swap_remove(min);
+            self.words -= dropped.capacity();
+        }
+    }
+
+    /// The smallest kept buffer of at least `len` words; on a miss, first drops kept buffers (too small
+    /// for this request) that the fresh allocation would take beyond the budget.
+    fn take(&mut self, len: usize, max_words: usize) -> Option<Vec<u64>> {
         // The smallest kept allocation that is large enough (growing a smaller one would copy it: a
         // fresh allocation is cheaper then).
-        let best = pool
+        let best = self
+            .buffers
             .iter()
             .enumerate()
             .filter(|(_, v)| v.capacity() >= len)
             .min_by_key(|(_, v)| v.capacity())
-            .map(|(i, _)| i)?;
-        Some(pool.swap_remove(best))
-    });
+            .map(|(i, _)| i);
+        match best {
+            Some(i) => {
+                let v = self.buffers.swap_remove(i);
+                self.words -= v.capacity();
+                Some(v)
+            }
+            None => {
+                self.make_room(len, max_words);
+                None
+            }
+        }
+    }
+
+    /// Keeps `v`, then drops the smallest kept buffers while over the budget.
+    fn give(&mut self, v: Vec<u64>, max_words: usize) {
+        let words = v.capacity();
+        if words == 0 || words > max_words {
+            return;
+        }
+        self.words += words;
+        self.buffers.push(v);
+        self.make_room(0, max_words);
+    }
+}
+
+/// A buffer of exactly `len` words with unspecified contents (zeros if freshly allocated).
+pub fn take(len: usize) -> Vec<u64> {
+    let found = POOL
+        .lock()
+        .ok()
+        .and_then(|mut pool| pool.take(len, MAX_KEPT_WORDS));
     match found {
         Some(mut v) => {
             // Within the capacity: no reallocation; only words beyond the old length are zeroed.
@@ -38,24 +99,10 @@ pub fn take(len: usize) -> Vec<u64> {
     }
 }
 
-/// Returns a buffer to the pool (the smallest kept one is dropped if the pool is full).
+/// Returns a buffer to the pool (the smallest kept ones are dropped while the pool is over its budget).
 pub fn give(v: Vec<u64>) {
-    if v.capacity() == 0 {
-        return;
-    }
     if let Ok(mut pool) = POOL.lock() {
-        if pool.len() < MAX_KEPT {
-            pool.push(v);
-        } else if let Some(min) = pool
-            .iter()
-            .enumerate()
-            .min_by_key(|(_, b)| b.capacity())
-            .map(|(i, _)| i)
-        {
-            if pool[min].capacity() < v.capacity() {
-                pool[min] = v;
-            }
-        }
+        pool.give(v, MAX_KEPT_WORDS);
     }
 }
 
@@ -77,5 +124,36 @@ mod tests {
         give(w);
         assert_eq!(take(900).len(), 900);
         assert_eq!(take(5000).len(), 5000);
+    }
+
+    /// The pool keeps at most its budget in words, drops the smallest buffers first, serves a request
+    /// from the smallest buffer that is large enough, and on a miss makes room for the fresh allocation.
+    #[test]
+    fn pool_keeps_its_word_budget() {
+        let budget = 1000;
+        let mut pool = Pool {
+            buffers: Vec::new(),
+            words: 0,
+        };
+        for len in [100, 400, 200, 300] {
+            pool.give(Vec::with_capacity(len), budget);
+        }
+        assert_eq!(pool.words, 1000);
+        // A fifth buffer pushes the smallest (100) and then the next smallest (200) out.
+        pool.give(Vec::with_capacity(250), budget);
+        let mut kept: Vec<usize> = pool.buffers.iter().map(Vec::capacity).collect();
+        kept.sort_unstable();
+        assert_eq!(kept, vec![250, 300, 400]);
+        assert_eq!(pool.words, 950);
+        // The smallest buffer that is large enough serves a request.
+        assert_eq!(pool.take(260, budget).map(|v| v.capacity()), Some(300));
+        assert_eq!(pool.words, 650);
+        // A miss (nothing of 700 words) drops buffers until 700 more words fit: 650 + 700 > 1000, so
+        // the 250 goes first, then the 400.
+        assert!(pool.take(700, budget).is_none());
+        assert_eq!(pool.words, 0);
+        // A buffer beyond the budget is not kept at all.
+        pool.give(Vec::with_capacity(2000), budget);
+        assert_eq!(pool.words, 0);
     }
 }
