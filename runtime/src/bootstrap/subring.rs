@@ -4,14 +4,32 @@
 //! transform (twist by w^k, cyclic NTT with root w^2) plus N lookups per limb, against the N-point NTT.
 //! The DFT factors made of the short butterfly stages have period 32 or 1024 (t = 64 or 2048).
 
+use std::sync::OnceLock;
+
 use num_complex::Complex64;
 
 use crate::ckks::Parameters;
 use crate::error::RuntimeError;
-use crate::ring::{Form, RnsPoly};
+use crate::ring::{limbs, Form, NttPlan, RnsPoly};
 
 /// The largest coefficient count transformed directly: the N lookups stay the main cost up to here.
 pub const MAX_TERMS: usize = 4096;
+
+/// The smallest t-point transform tfhe-ntt plans (its vector kernels assume full registers); below, the
+/// scalar `cyclic_ntt` serves.
+const SMALLEST_PLAN: usize = 16;
+
+/// What `limb_into` needs for one coefficient count t, built on first use.
+#[derive(Clone, Debug)]
+struct ShortTables {
+    /// Which i (value g(w^(2i+1))) NTT slot j holds: one entry per aligned run of `run` slots when every
+    /// such run holds a single i (then a limb is t constant fills), else one per slot.
+    index: Vec<u32>,
+    run: usize,
+    /// Per q prime, for t >= `SMALLEST_PLAN`: tfhe-ntt's t-point negacyclic plan and, per i, the output
+    /// slot holding g(w^(2i+1)) (the plan evaluates at the 2t-th roots in its own order).
+    plans: Vec<(NttPlan, Vec<u32>)>,
+}
 
 /// Per-prime roots and the NTT slot order, to evaluate subring polynomials in NTT form.
 #[derive(Clone, Debug)]
@@ -21,6 +39,8 @@ pub struct SubringNtt {
     exponents: Vec<u32>,
     /// psi of each q prime: the value at the slot with exponent 1 of the NTT of X.
     psi: Vec<u64>,
+    /// Entry k: the tables for t = 2^k coefficients (k <= log2 `MAX_TERMS`).
+    short: Vec<OnceLock<Result<ShortTables, RuntimeError>>>,
 }
 
 impl SubringNtt {
@@ -48,7 +68,75 @@ impl SubringNtt {
             params: params.clone(),
             exponents,
             psi,
+            short: (0..=MAX_TERMS.trailing_zeros())
+                .map(|_| OnceLock::new())
+                .collect(),
         })
+    }
+
+    /// The tables for t coefficients (a power of two <= `MAX_TERMS`), built on first use.
+    fn tables(&self, t: usize) -> Result<&ShortTables, RuntimeError> {
+        let k = t.trailing_zeros() as usize;
+        let entry = self.short.get(k).ok_or(RuntimeError::Internal {
+            what: "subring transform beyond MAX_TERMS coefficients",
+        })?;
+        entry
+            .get_or_init(|| self.build_tables(t))
+            .as_ref()
+            .map_err(Clone::clone)
+    }
+
+    fn build_tables(&self, t: usize) -> Result<ShortTables, RuntimeError> {
+        let n = self.params.n();
+        let mask = 2 * t - 1;
+        let per_slot: Vec<u32> = self
+            .exponents
+            .iter()
+            .map(|&e| ((e as usize & mask) >> 1) as u32)
+            .collect();
+        let run = n / t;
+        let runs_hold = per_slot.chunks(run).all(|c| c.iter().all(|&i| i == c[0]));
+        let index = if runs_hold {
+            per_slot.chunks(run).map(|c| c[0]).collect()
+        } else {
+            per_slot
+        };
+        let plans = if t >= SMALLEST_PLAN {
+            let gap = (n / t) as u64;
+            self.params
+                .ring()
+                .q_plans()
+                .iter()
+                .zip(&self.psi)
+                .map(|(big, &psi)| -> Result<(NttPlan, Vec<u32>), RuntimeError> {
+                    let m = big.modulus();
+                    let plan = NttPlan::new(t, m.value())?;
+                    // The plan's evaluation points: its transform of X.
+                    let mut points = vec![0u64; t];
+                    points[1] = 1;
+                    plan.forward(&mut points);
+                    let slot_of_point: std::collections::HashMap<u64, u32> = points
+                        .iter()
+                        .enumerate()
+                        .map(|(k, &x)| (x, k as u32))
+                        .collect();
+                    let w = m.pow(psi, gap);
+                    let w2 = m.mul(w, w);
+                    let mut point = w;
+                    let mut slot_of = Vec::with_capacity(t);
+                    for _ in 0..t {
+                        slot_of.push(*slot_of_point.get(&point).ok_or(RuntimeError::Internal {
+                            what: "a 2t-th root missing from the short transform's points",
+                        })?);
+                        point = m.mul(point, w2);
+                    }
+                    Ok((plan, slot_of))
+                })
+                .collect::<Result<Vec<_>, _>>()?
+        } else {
+            Vec::new()
+        };
+        Ok(ShortTables { index, run, plans })
     }
 
     /// The plaintext of subring coefficients `coeffs` (as `Encoder::slot_coefficients` returns them for
@@ -105,13 +193,47 @@ impl SubringNtt {
             .collect()
     }
 
-    /// Limb `i` (prime q_i) of the NTT form of the subring polynomial `g` (from `rounded`).
+    /// Limb `i` (prime q_i) of the NTT form of the subring polynomial `g` (from `rounded`): the t values
+    /// g(w^(2i+1)) by tfhe-ntt's t-point negacyclic transform (the scalar twist and cyclic transform
+    /// below 16 points, or if the tables cannot be built), then spread over the N slots, t constant
+    /// fills where the slot order allows (it does for tfhe-ntt's order).
     pub fn limb_into(&self, g: &[i64], i: usize, limb: &mut [u64]) {
+        let t = g.len();
+        let m = self.params.ring().q_plans()[i].modulus();
+        let Ok(tables) = self.tables(t) else {
+            self.limb_into_scalar(g, i, limb);
+            return;
+        };
+        let (values, slot_of) = match tables.plans.get(i) {
+            Some((plan, slot_of)) => {
+                let mut values = vec![0u64; t];
+                limbs::reduce_signed(m, g, &mut values);
+                plan.forward(&mut values);
+                (values, Some(slot_of))
+            }
+            None => (self.short_values(g, i), None),
+        };
+        let value = |k: u32| match slot_of {
+            Some(s) => values[s[k as usize] as usize],
+            None => values[k as usize],
+        };
+        if tables.index.len() == t {
+            for (out, &k) in limb.chunks_mut(tables.run).zip(&tables.index) {
+                out.fill(value(k));
+            }
+        } else {
+            for (out, &k) in limb.iter_mut().zip(&tables.index) {
+                *out = value(k);
+            }
+        }
+    }
+
+    /// values[i] = g(w^(2i + 1)) mod q_i by the twist by w^k and the scalar cyclic transform with root w^2.
+    fn short_values(&self, g: &[i64], i: usize) -> Vec<u64> {
         let t = g.len();
         let gap = (self.params.n() / t) as u64;
         let m = self.params.ring().q_plans()[i].modulus();
         let w = m.pow(self.psi[i], gap);
-        // values[i] = g(w^(2i + 1)): twist by w^k, then the cyclic transform with root w^2.
         let mut values: Vec<u64> = Vec::with_capacity(t);
         let mut wk = 1u64;
         for &gk in g {
@@ -119,6 +241,14 @@ impl SubringNtt {
             wk = m.mul(wk, w);
         }
         cyclic_ntt(m, &mut values, m.mul(w, w));
+        values
+    }
+
+    /// `limb_into` by `short_values` and a lookup per slot (the path before session 6; the reference of
+    /// the tests).
+    pub(crate) fn limb_into_scalar(&self, g: &[i64], i: usize, limb: &mut [u64]) {
+        let t = g.len();
+        let values = self.short_values(g, i);
         let mask = 2 * t - 1;
         // NTT exponents are odd: e mod 2t = 2i + 1. 2t is a power of two, so a mask reduces it (a
         // division per slot cost as much as the NTT this replaces).
@@ -159,5 +289,66 @@ fn cyclic_ntt(m: &crate::ring::Modulus, a: &mut [u64], r: u64) {
             }
         }
         len <<= 1;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use fhec_ir::ckks_params::{AllowInsecure, CkksParamsLiteral};
+    use proptest::prelude::*;
+
+    /// Parameter sets at N = 2^11 (40-60-bit primes: the bootstrap's test chain), 2^12 and 2^13.
+    fn param_sets() -> Vec<Parameters> {
+        let boot = crate::bootstrap::BootstrapPreset::named(
+            crate::bootstrap::params::TEST_INSECURE_BOOT_N11,
+        )
+        .unwrap();
+        let mut n13 = CkksParamsLiteral::preset("TEST_INSECURE_N12_L8").unwrap();
+        n13.log_n = 13;
+        [
+            boot.literal,
+            CkksParamsLiteral::preset("TEST_INSECURE_N12_L8").unwrap(),
+            n13,
+        ]
+        .iter()
+        .map(|lit| Parameters::new(lit, AllowInsecure::YesForTestsOnly).unwrap())
+        .collect()
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(8))]
+        /// The t-point tfhe-ntt transform with the constant fills gives the scalar twist-and-transform
+        /// path's limbs bit for bit, for every power-of-two t from 2 to min(N, MAX_TERMS), on every limb,
+        /// with coefficients of both signs up to 2^62.
+        #[test]
+        fn planned_limbs_equal_the_scalar_path(seed in any::<u64>()) {
+            for params in param_sets() {
+                let sub = SubringNtt::new(&params).unwrap();
+                let n = params.n();
+                let mut s = seed | 1;
+                let mut t = 2;
+                while t <= n.min(MAX_TERMS) {
+                    let g: Vec<i64> = (0..t)
+                        .map(|k| {
+                            s ^= s << 13;
+                            s ^= s >> 7;
+                            s ^= s << 17;
+                            let v = (s >> 2) as i64 >> (k % 40);
+                            if k % 3 == 0 { -v } else { v }
+                        })
+                        .collect();
+                    for i in 0..params.q().len() {
+                        let (mut got, mut want) = (vec![0u64; n], vec![1u64; n]);
+                        sub.limb_into(&g, i, &mut got);
+                        sub.limb_into_scalar(&g, i, &mut want);
+                        prop_assert_eq!(&got, &want, "N {}, t {}, limb {}", n, t, i);
+                    }
+                    // tfhe-ntt's slot order makes every t a set of constant runs (the fast fill).
+                    prop_assert_eq!(sub.tables(t).unwrap().index.len(), t);
+                    t <<= 1;
+                }
+            }
+        }
     }
 }
