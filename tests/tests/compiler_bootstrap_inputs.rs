@@ -12,7 +12,7 @@ use fhec_compiler::testutil::{dense, frames, options};
 use fhec_ir::ckks_params::AllowInsecure;
 use fhec_ir::plan::{simulate, CtOp, Plan};
 use fhec_ir::{interpret, Graph};
-use fhec_runtime::bootstrap::params::TEST_INSECURE_BOOT_N11;
+use fhec_runtime::bootstrap::params::{TEST_INSECURE_BOOT_N11, TEST_INSECURE_BOOT_N11_SINE};
 use fhec_runtime::ckks::Parameters;
 use fhec_runtime::exec::{
     bootstrap_declaration, encrypt_inputs, generate_keys, ExecOptions, PlanDecryptor, PlanExecutor,
@@ -146,18 +146,21 @@ fn scaled_bootstrap_inputs_remove_the_evalmod_error_the_simulator_predicts() {
     );
 }
 
-/// The simulator's EvalMod model against the runtime's bootstrap on messages of growing magnitude
-/// at the waterline, full packing (real slots): a constant (one coefficient holds it all), an
-/// alternating one and a pseudo-random one (spread over every coefficient); mean |error| measured
-/// vs predicted.
-#[test]
-fn the_evalmod_model_matches_the_runtime_bootstrap() {
+/// The simulator's EvalMod model against the runtime's bootstrap of `preset` on messages of the
+/// given magnitudes at the waterline, full packing (real slots): a constant (one coefficient holds it
+/// all), an alternating one and a pseudo-random one (spread over every coefficient). Per shape and
+/// magnitude: (shape, m, mean |error| measured, mean |error| predicted).
+fn evalmod_model_against_the_runtime(
+    preset: &str,
+    model: fhec_ir::plan::EvalModError,
+    magnitudes: &[f64],
+) -> Vec<(&'static str, f64, f64, f64)> {
     use fhec_compiler::testutil::pseudo_random;
-    use fhec_ir::plan::simulate::evalmod_model;
+    use fhec_ir::plan::simulate::evalmod_model_of;
     use fhec_ir::plan::C64;
     use fhec_runtime::bootstrap::{generate_keys as boot_keys, BootstrapCircuit, Bootstrapper};
     use fhec_runtime::ckks::{Decryptor, Encoder, Encryptor, KeyGenerator};
-    let preset = fhec_runtime::bootstrap::BootstrapPreset::named(TEST_INSECURE_BOOT_N11).unwrap();
+    let preset = fhec_runtime::bootstrap::BootstrapPreset::named(preset).unwrap();
     let params = Parameters::new(&preset.literal, AllowInsecure::YesForTestsOnly).unwrap();
     let circuit = BootstrapCircuit::new(&params, &preset.boot).unwrap();
     let mut keygen = KeyGenerator::new(&params).unwrap();
@@ -179,8 +182,9 @@ fn the_evalmod_model_matches_the_runtime_bootstrap() {
         ),
         ("random", Box::new(move |i| random[i])),
     ];
+    let mut rows = Vec::new();
     for (shape, f) in &shapes {
-        for m in [8.0, 16.0, 32.0, 64.0] {
+        for &m in magnitudes {
             let x: Vec<f64> = (0..slots).map(|i| m * f(i)).collect();
             let pt = encoder
                 .encode_real(&x, slots, 0, params.default_scale())
@@ -190,17 +194,52 @@ fn the_evalmod_model_matches_the_runtime_bootstrap() {
             let mean = |v: &mut dyn Iterator<Item = f64>| v.sum::<f64>() / slots as f64;
             let measured = mean(&mut got.iter().zip(&x).map(|(g, w)| (g - w).abs()));
             let z: Vec<C64> = x.iter().map(|&v| C64::real(v)).collect();
-            let model = evalmod_model(&z, log_scale, log_q0, true);
-            let predicted = mean(&mut model.iter().zip(&x).map(|(p, w)| (p.re - w).abs()));
+            let modelled = evalmod_model_of(&z, log_scale, log_q0, true, model);
+            let predicted = mean(&mut modelled.iter().zip(&x).map(|(p, w)| (p.re - w).abs()));
             eprintln!("{shape} m {m}: measured {measured:.3e}, predicted {predicted:.3e}");
-            // Where the systematic error is well above the bootstrap's noise (~2^-20 relative at
-            // |m| <= 1, i.e. ~1e-6 m here), the model holds to 2x.
-            if predicted > 1e-4 * m {
-                assert!(
-                    measured > predicted / 2.0 && measured < predicted * 2.0,
-                    "{shape} m {m}: measured {measured:e}, predicted {predicted:e}"
-                );
-            }
+            rows.push((*shape, m, measured, predicted));
         }
+    }
+    rows
+}
+
+#[test]
+fn the_evalmod_model_matches_the_runtime_bootstrap() {
+    let rows = evalmod_model_against_the_runtime(
+        TEST_INSECURE_BOOT_N11,
+        fhec_ir::plan::EvalModError::ArcsineQuintic,
+        &[8.0, 16.0, 32.0, 64.0],
+    );
+    for (shape, m, measured, predicted) in rows {
+        // Where the systematic error is well above the bootstrap's noise (~2^-20 relative at
+        // |m| <= 1, i.e. ~1e-6 m here), the model holds to 2x.
+        if predicted > 1e-4 * m {
+            assert!(
+                measured > predicted / 2.0 && measured < predicted * 2.0,
+                "{shape} m {m}: measured {measured:e}, predicted {predicted:e}"
+            );
+        }
+    }
+}
+
+/// The same for the sine without arcsine (BOOT_N16_L14's circuit at 2^11): its cubic term is
+/// ~2.5e-5 m^3 of a coefficient, so it shows from magnitude 1.
+#[test]
+fn the_sine_evalmod_model_matches_the_runtime_bootstrap() {
+    let rows = evalmod_model_against_the_runtime(
+        TEST_INSECURE_BOOT_N11_SINE,
+        fhec_ir::plan::EvalModError::SineCubic,
+        &[1.0, 2.0, 4.0, 8.0],
+    );
+    for (shape, m, measured, predicted) in rows {
+        // Every row, to 1% plus the bootstrap's noise (2^-27.4 mean at 2^11, the refresh test;
+        // 2^-26 bounds it): the model leaves out the quintic term, y^2 / 20 of the cubic one
+        // (< 0.05% at m = 8). Measured: within 0.1% wherever the cubic term is above the noise
+        // (e.g. constant m 8: 1.284e-2 against 1.285e-2; random m 2: 5.365e-8 against 5.362e-8).
+        let tolerance = 0.01 * predicted + 2f64.powi(-26);
+        assert!(
+            (measured - predicted).abs() <= tolerance,
+            "{shape} m {m}: measured {measured:e}, predicted {predicted:e}"
+        );
     }
 }
