@@ -516,7 +516,9 @@ pub fn key_switch_profile_threads(
         for _ in 0..reps.max(1) {
             let t = stamp();
             let mut coeff = c1.clone();
-            ring.to_coeff(&mut coeff);
+            // As the key switch does it: without the 1/N pass, which ModUp's constants absorb.
+            ring.for_each_limb(&mut coeff, |_, plan, limb| plan.inverse_unnormalized(limb));
+            coeff.set_form(Form::Coeff);
             phases[0].1.push(ms(t));
             let alpha = params.alpha();
             let mut digits = Vec::new();

@@ -91,7 +91,8 @@ fn decompose_image(params: &Parameters, c: &RnsPoly, perm: Option<&[u32]>) -> De
                     None => own_limb.copy_from_slice(c.limb(i)),
                 }
                 out.copy_from_slice(own_limb);
-                ring.plan(q_len, i).inverse(out);
+                // N times the coefficients: the conversion's constants absorb the 1/N.
+                ring.plan(q_len, i).inverse_unnormalized(out);
             });
     }
     for (d, (ext, &(lo, hi))) in digits.iter_mut().zip(&ranges).enumerate() {
@@ -380,7 +381,7 @@ pub fn mod_down(params: &Parameters, mut x: RnsPoly) -> RnsPoly {
     x.data_mut()[q_len * n..]
         .par_chunks_mut(n)
         .zip(ring.p_plans())
-        .for_each(|(limb, plan)| plan.inverse(limb));
+        .for_each(|(limb, plan)| plan.inverse_unnormalized(limb));
     // Written in full by the conversion.
     let mut conv = pooled_uninit(n, q_len, 0, Form::Coeff);
     params
@@ -429,7 +430,7 @@ pub fn mod_down_rescale(params: &Parameters, mut x: RnsPoly) -> Option<RnsPoly> 
     x.data_mut()[level * n..]
         .par_chunks_mut(n)
         .enumerate()
-        .for_each(|(j, limb)| ring.plan(q_len, level + j).inverse(limb));
+        .for_each(|(j, limb)| ring.plan(q_len, level + j).inverse_unnormalized(limb));
     // Written in full by the conversion; then holds the result.
     let mut out = pooled_uninit(n, level, 0, Form::Coeff);
     conv.convert(
@@ -492,6 +493,108 @@ mod tests {
             let want = decompose(&params, &image);
             let got = decompose_permuted(&params, &c, &perm);
             assert_eq!(got.digits, want.digits, "level {level}");
+        }
+    }
+
+    /// Key switching's conversions take inverse NTTs without the 1/N pass and fold it into their first
+    /// constant: ModUp, ModDown and ModDown + rescale give exactly the residues of the normalised
+    /// inverse NTT followed by the plain conversions (the path before session 6), at the top level and
+    /// a lower one, on 40-50-bit primes and the bootstrap chain's 60-bit ones.
+    #[test]
+    fn conversions_without_the_inverse_normalisation_are_bit_identical() {
+        use crate::ring::{BasisConverter, Form, Modulus};
+        let boot = crate::bootstrap::BootstrapPreset::named(
+            crate::bootstrap::params::TEST_INSECURE_BOOT_N11,
+        )
+        .unwrap();
+        let sets = [
+            Parameters::preset("TEST_INSECURE_N11_L6", AllowInsecure::YesForTestsOnly).unwrap(),
+            Parameters::new(&boot.literal, AllowInsecure::YesForTestsOnly).unwrap(),
+        ];
+        let mut rng = crate::ckks::sampling::os_seeded_rng().unwrap();
+        for params in sets {
+            let ring = params.ring();
+            let n = params.n();
+            let (qm, pm) = (ring.q_moduli(), ring.p_moduli());
+            let p_len = pm.len();
+            for level in [params.max_level(), 2] {
+                let q_len = level + 1;
+                // ModUp: digits of a random c against the old recipe.
+                let c = uniform_poly(ring, &mut rng, q_len, 0);
+                let got = decompose(&params, &c);
+                let mut coeff = c.clone();
+                ring.to_coeff(&mut coeff);
+                for (d, digit) in got.digits.iter().enumerate() {
+                    let (lo, hi) = (d * params.alpha(), ((d + 1) * params.alpha()).min(q_len));
+                    let to: Vec<Modulus> = qm[..lo]
+                        .iter()
+                        .chain(&qm[hi..q_len])
+                        .chain(&pm)
+                        .copied()
+                        .collect();
+                    let mut want = RnsPoly::zero(n, q_len, p_len, Form::Ntt);
+                    want.data_mut()[lo * n..hi * n].copy_from_slice(&c.data()[lo * n..hi * n]);
+                    let outs: Vec<&mut [u64]> = want
+                        .data_mut()
+                        .chunks_mut(n)
+                        .enumerate()
+                        .filter(|(i, _)| *i < lo || *i >= hi)
+                        .map(|(_, s)| s)
+                        .collect();
+                    BasisConverter::new(&qm[lo..hi], &to).convert(
+                        n,
+                        &coeff.data()[lo * n..hi * n],
+                        outs,
+                    );
+                    for (i, limb) in want.data_mut().chunks_mut(n).enumerate() {
+                        if i < lo || i >= hi {
+                            ring.plan(q_len, i).forward(limb);
+                        }
+                    }
+                    assert_eq!(digit, &want, "ModUp digit {d}, level {level}");
+                }
+                // ModDown of a random x over Q_l P.
+                let x = uniform_poly(ring, &mut rng, q_len, p_len);
+                let got = mod_down(&params, x.clone());
+                let mut p_part = x.p_part().to_vec();
+                for (limb, plan) in p_part.chunks_mut(n).zip(ring.p_plans()) {
+                    plan.inverse(limb);
+                }
+                let mut want = RnsPoly::zero(n, q_len, 0, Form::Ntt);
+                BasisConverter::new_centered(&pm, &qm[..q_len]).convert(
+                    n,
+                    &p_part,
+                    want.data_mut().chunks_mut(n).collect(),
+                );
+                for (i, limb) in want.data_mut().chunks_mut(n).enumerate() {
+                    let plan = ring.plan(q_len, i);
+                    plan.forward(limb);
+                    limbs::sub_mul_const(plan.modulus(), x.limb(i), limb, params.p_inv_mod_q()[i]);
+                }
+                assert_eq!(got, want, "ModDown, level {level}");
+                // ModDown + rescale: the special limbs q_l, P to q_0..q_{l-1}.
+                let got = mod_down_rescale(&params, x.clone()).unwrap();
+                let mut special = x.data()[level * n..].to_vec();
+                for (j, limb) in special.chunks_mut(n).enumerate() {
+                    ring.plan(q_len, level + j).inverse(limb);
+                }
+                let from: Vec<Modulus> = std::iter::once(qm[level])
+                    .chain(pm.iter().copied())
+                    .collect();
+                let mut want = RnsPoly::zero(n, level, 0, Form::Ntt);
+                BasisConverter::new_centered(&from, &qm[..level]).convert(
+                    n,
+                    &special,
+                    want.data_mut().chunks_mut(n).collect(),
+                );
+                let inv = &params.moddown_rescale(level).unwrap().1;
+                for (i, limb) in want.data_mut().chunks_mut(n).enumerate() {
+                    let plan = ring.plan(level, i);
+                    plan.forward(limb);
+                    limbs::sub_mul_const(plan.modulus(), x.limb(i), limb, inv[i]);
+                }
+                assert_eq!(got, want, "ModDown + rescale, level {level}");
+            }
         }
     }
 

@@ -63,6 +63,9 @@ impl Parameters {
             .map(|&b| draw(b))
             .collect::<Result<Vec<_>, _>>()?;
         let ring = RingContext::new(n, &q, &p)?;
+        // The key switch's conversions read inverse NTTs without their 1/N pass
+        // (`NttPlan::inverse_unnormalized`): their inputs are N times the coefficients.
+        let unnormalized = |from: &[Modulus]| vec![n as u64; from.len()];
         let qm = ring.q_moduli();
         let pm = ring.p_moduli();
         let chain = q.len();
@@ -81,12 +84,16 @@ impl Parameters {
                             .copied()
                             .collect();
                         BasisConverter::new(&qm[lo..hi], &to)
+                            .with_input_factors(&unnormalized(&qm[lo..hi]))
                     })
                     .collect()
             })
             .collect();
         let moddown = (0..chain)
-            .map(|level| BasisConverter::new_centered(&pm, &qm[..=level]))
+            .map(|level| {
+                BasisConverter::new_centered(&pm, &qm[..=level])
+                    .with_input_factors(&unnormalized(&pm))
+            })
             .collect();
         let moddown_rescale = (0..chain)
             .map(|level| {
@@ -95,7 +102,8 @@ impl Parameters {
                     // Q_level P, so that ModDown+rescale converts them in place.
                     let from: Vec<Modulus> =
                         std::iter::once(&qm[level]).chain(&pm).copied().collect();
-                    let conv = BasisConverter::new_centered(&from, &qm[..level]);
+                    let conv = BasisConverter::new_centered(&from, &qm[..level])
+                        .with_input_factors(&unnormalized(&from));
                     let inv = qm[..level]
                         .iter()
                         .map(|qi| {
@@ -204,6 +212,9 @@ impl Parameters {
     pub fn alpha(&self) -> usize {
         self.0.alpha
     }
+    /// ModUp's conversion of `digit` at `level`. Its input is the digit's limbs as
+    /// `NttPlan::inverse_unnormalized` leaves them (N times the coefficients); so is every converter's
+    /// below.
     pub fn modup(&self, level: usize, digit: usize) -> &BasisConverter {
         &self.0.modup[level][digit]
     }

@@ -243,6 +243,20 @@ impl BasisConverter {
         conv
     }
 
+    /// The same conversion of inputs given times `factors[i]` mod q_i (a unit per source prime): the
+    /// first step's constant (Q/q_i)^-1 becomes (Q/q_i)^-1 / factors[i], so that y_i and hence every
+    /// output are those of the plain conversion of the undivided input, residue for residue. With
+    /// factors = N, it takes `NttPlan::inverse_unnormalized`'s output and saves the 1/N pass.
+    pub fn with_input_factors(mut self, factors: &[u64]) -> Self {
+        debug_assert_eq!(factors.len(), self.from.len());
+        for ((qi, w), &f) in self.from.iter().zip(self.hat_inv.iter_mut()).zip(factors) {
+            *w = ShoupConst::new(qi, qi.mul(w.w, qi.inv(qi.reduce(f))));
+        }
+        self.simd = self.simd_tables();
+        self.wide = self.wide_tables();
+        self
+    }
+
     pub fn from_len(&self) -> usize {
         self.from.len()
     }

@@ -39,6 +39,14 @@ impl NttPlan {
         self.plan.normalize(values);
     }
 
+    /// Evaluations to N times the coefficients (residues in [0, q)), in place: `inverse` without its
+    /// pass of products by 1/N, for callers that multiply every residue by a constant next anyway and
+    /// fold 1/N into it (the basis conversions of key switching: `BasisConverter::with_input_factors`).
+    #[inline]
+    pub fn inverse_unnormalized(&self, values: &mut [u64]) {
+        self.plan.inv(values);
+    }
+
     /// For each evaluation slot j, the odd exponent e_j in [0, 2N) such that slot j holds a(psi^e_j) for the
     /// plan's primitive 2N-th root psi. Found by transforming the polynomial X and taking discrete logs by
     /// walking the powers of psi = (value at the slot of X's smallest exponent).
