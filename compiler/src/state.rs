@@ -148,11 +148,32 @@ pub struct CompileState {
     /// needs (set by `lower`); bootstrap placement refreshes such a value before that consumer when
     /// fewer levels are left, instead of refreshing values in the middle of an approximation.
     pub level_hints: BTreeMap<fhec_ir::plan::CtId, u32>,
+    /// ReLUs lowered with both a fused and an unfused last stage (set by `lower`); `manage-scales`
+    /// keeps, per ciphertext, the one that leaves more levels where it runs.
+    pub relu_variants: Vec<ReluVariant>,
     /// What the bootstrap placement search found (set by `manage-scales` when bootstrapping is
     /// declared).
     pub placement: Option<PlacementSummary>,
     /// How the bootstrap inputs were scaled into the declared range (set by `manage-scales`).
     pub bootstrap_inputs: Option<crate::passes::bootstrap_inputs::BootstrapInputs>,
+}
+
+/// A ReLU ciphertext whose last stage was emitted twice (unmanaged ids): fused with the product by
+/// `(M/2) u` (`fhec_approx::CompgRelu::plan_pair`) in `fused` and unfused in `unfused` (half-open id
+/// ranges, each after the shared stages). Users read `fused_out`; when the unfused twin is kept,
+/// `fused_out` stands for `unfused_out`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ReluVariant {
+    /// The ReLU's input ciphertext (the factors of the fused stage are products of it by constants).
+    pub input: fhec_ir::plan::CtId,
+    /// The last stage's input.
+    pub last_stage_input: fhec_ir::plan::CtId,
+    /// Levels of the last stage in both (the unfused one then takes one more for the product).
+    pub last_stage_depth: u32,
+    pub fused: (u32, u32),
+    pub fused_out: fhec_ir::plan::CtId,
+    pub unfused: (u32, u32),
+    pub unfused_out: fhec_ir::plan::CtId,
 }
 
 /// The bootstrap placement search's result against the greedy placement it starts from.
@@ -184,6 +205,7 @@ impl CompileState {
             managed: false,
             depth_needed: None,
             level_hints: BTreeMap::new(),
+            relu_variants: Vec::new(),
             placement: None,
             bootstrap_inputs: None,
         }

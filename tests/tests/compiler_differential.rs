@@ -115,11 +115,7 @@ fn fixtures_three_way_within_the_predicted_error() {
             .map(|t| vec![t])
             .collect();
         let mut opts = options("N16_L30", 10).unwrap();
-        opts.bootstrap = Some(fhec_ir::plan::BootstrapSpec {
-            output_level: 24,
-            min_input_level: 0,
-            max_abs_input: 1.0,
-        });
+        opts.bootstrap = Some(fhec_ir::plan::BootstrapSpec::new(24, 0, 1.0));
         let out = compile(fx.graph.clone(), opts, frames.clone(), None, false).unwrap();
         let predicted = out.report.predicted_output_max_abs_error;
         for (i, f) in frames.iter().enumerate() {
@@ -164,11 +160,7 @@ fn small_navigation_model_compiles_compactly_and_meets_the_error_target() {
             .collect();
     let mut opts = options("N16_L30", 10).unwrap();
     opts.model_name = "navigation".into();
-    opts.bootstrap = Some(fhec_ir::plan::BootstrapSpec {
-        output_level: 24,
-        min_input_level: 0,
-        max_abs_input: 1.0,
-    });
+    opts.bootstrap = Some(fhec_ir::plan::BootstrapSpec::new(24, 0, 1.0));
     let out = compile(graph.clone(), opts, calibration, None, false).unwrap();
     let rotations = out
         .plan

@@ -68,11 +68,7 @@ fn tanh_mlp(layers: usize) -> Graph {
 fn declared_bootstrapping_places_bootstraps_and_simulates() {
     let cal = frames(&[1, 8], 8, 1, 1.0).unwrap();
     let mut opts = options("TEST_INSECURE_N12_L8", 8).unwrap();
-    opts.bootstrap = Some(BootstrapSpec {
-        output_level: 8,
-        min_input_level: 0,
-        max_abs_input: 1.0,
-    });
+    opts.bootstrap = Some(BootstrapSpec::new(8, 0, 1.0));
     let g = tanh_mlp(4);
     let out = compile(g.clone(), opts, cal, None, false).unwrap();
     let boots = out

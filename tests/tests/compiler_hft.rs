@@ -709,11 +709,7 @@ fn conv_hft_on_a_fixture_simulates_within_the_packed_error() {
         .collect();
     let compile_with = |conv| {
         let mut opts = fhec_compiler::testutil::options("N16_L30", 10).unwrap();
-        opts.bootstrap = Some(fhec_ir::plan::BootstrapSpec {
-            output_level: 24,
-            min_input_level: 0,
-            max_abs_input: 1.0,
-        });
+        opts.bootstrap = Some(fhec_ir::plan::BootstrapSpec::new(24, 0, 1.0));
         opts.conv = conv;
         fhec_compiler::compile(fx.graph.clone(), opts, frames.clone(), None, false).unwrap()
     };

@@ -13,10 +13,11 @@
 //! ```
 //! use fhec_approx::{remez, CompgRelu};
 //!
-//! // ReLU for |y| <= 4 at alpha = 10 bits, eps = 2^-8: CompG n = 3, (dg, df) = (3, 3), plus the product by u.
+//! // ReLU for |y| <= 4 at alpha = 10 bits, eps = 2^-8: CompG n = 3, (dg, df) = (3, 3), the product by u
+//! // fused into the last f_3 (no level of its own).
 //! let relu = CompgRelu::new(4.0, 10.0, 2f64.powi(-8))?;
 //! let plan = relu.plan()?; // input u = y / 4
-//! assert_eq!((plan.depth, plan.ct_mults), (19, 31));
+//! assert_eq!((plan.depth, plan.ct_mults), (18, 34));
 //! let y = 1.5;
 //! assert!((plan.execute(y / 4.0)? - y).abs() <= relu.error_bound()?);
 //!
@@ -49,5 +50,5 @@ pub use evalmod::ScaledCosine;
 pub use minimax_sign::{CompositeSign, MinimaxRelu};
 pub use plan::{Checkpoint, EvalPlan, PlanBuilder, PlanOptions, Step};
 pub use poly::{OddPoly, Poly};
-pub use relu::CompgRelu;
+pub use relu::{CompgRelu, ReluPlanPair};
 pub use remez::{Minimax, OddMinimax};

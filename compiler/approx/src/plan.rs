@@ -106,6 +106,11 @@ impl PlanBuilder {
 
     pub const INPUT: ValueId = 0;
 
+    /// Steps emitted so far.
+    pub fn step_count(&self) -> usize {
+        self.steps.len()
+    }
+
     /// Depth of a value defined so far (0 for an unknown id, which `finish` then rejects).
     pub fn depth_of(&self, v: ValueId) -> u32 {
         self.depths.get(v).copied().unwrap_or(0)

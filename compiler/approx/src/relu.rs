@@ -16,7 +16,7 @@ use serde::{Deserialize, Serialize};
 use crate::compg::{self, CompG};
 use crate::error::{ApproxError, Result};
 use crate::grid;
-use crate::plan::{EvalPlan, PlanBuilder};
+use crate::plan::{EvalPlan, PlanBuilder, ValueId};
 
 /// ReLU built on CompG.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -107,16 +107,25 @@ impl CompgRelu {
         Ok(predicted_relu_error(sign, self.bound, self.eps))
     }
 
-    /// The plan on the scaled input `u = y / M` (fold `1 / M` into the preceding linear layer): the sign plan,
-    /// then `((M/2) u) * (p(u) + 1)`; `(M/2) u` is made at depth 1 alongside, so this adds one level and one
-    /// product to the sign.
+    /// The plan on the scaled input `u = y / M` (fold `1 / M` into the preceding linear layer): the sign's
+    /// stages, the last one fused with the product by `(M/2) u` ([`compg_relu_plan`]), so with two or more
+    /// stages the ReLU takes exactly the sign's depth.
     pub fn plan(&self) -> Result<EvalPlan> {
-        relu_plan(&self.sign.plan()?, self.bound, false)
+        compg_relu_plan(&self.sign, self.bound, false)
     }
 
     /// The plan on the raw input `y`: one more level for the product by `1 / M`.
     pub fn plan_raw(&self) -> Result<EvalPlan> {
-        relu_plan(&self.sign.plan()?, self.bound, true)
+        compg_relu_plan(&self.sign, self.bound, true)
+    }
+
+    /// The fused plan ([`Self::plan`] or [`Self::plan_raw`]) and its unfused twin (the last stage,
+    /// then the product by `(M/2) u` at one more level), sharing their first steps: the better one
+    /// depends on levels only the bootstrap placement knows (the fused stage is held to the level of
+    /// `u`, the unfused product only its last level). `None` for a sign of one stage (the fused plan
+    /// is never deeper then).
+    pub fn plan_pair(&self, raw: bool) -> Result<Option<ReluPlanPair>> {
+        compg_relu_plan_pair(&self.sign, self.bound, raw)
     }
 }
 
@@ -164,6 +173,172 @@ pub(crate) fn relu_plan(sign: &EvalPlan, bound: f64, raw: bool) -> Result<EvalPl
     b.finish(out)
 }
 
+/// `M u (p(u) + 1) / 2` for a CompG sign `p = q o r`, `q` its last stage (an odd polynomial
+/// `sum_i c_i x^(2i+1)`) and `r` the stages before it, with the final product fused into `q`:
+/// `(M/2) u + sum_i ((c_i M/2) u * x) * y^i`, `x = r(u)`, `y = x^2`. The factors `(c_i M/2) u` are
+/// products by constants of `u`, which is shallower than `x` (it is the sign's input), so each leaf
+/// `(c_i M/2) u * x` costs one level above `x`, like `c_i x` in the plain odd plan, and the sum, split
+/// at powers of `y` ([`fused_odd_sum`]), has `q`'s depth. The ReLU thus saves the level the separate
+/// product `((M/2) u) * (p + 1)` took, for a few more ciphertext products (3 for `f_3`).
+/// When `r` is empty (`x = u`) on a prescaled input nothing is shallower than `x` and the depth is the
+/// unfused one; on a raw input `y` the factors `(c_i / 2) y` skip `u`'s level, so the level is saved.
+pub(crate) fn compg_relu_plan(sign: &CompG, bound: f64, raw: bool) -> Result<EvalPlan> {
+    match compg_relu_plan_pair(sign, bound, raw)? {
+        Some(pair) => Ok(pair.fused),
+        None => compg_relu_fused(sign, bound, raw).map(|(plan, _, _)| plan),
+    }
+}
+
+/// A fused ReLU plan and its unfused twin ([`CompgRelu::plan_pair`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct ReluPlanPair {
+    pub fused: EvalPlan,
+    pub unfused: EvalPlan,
+    /// The steps both plans begin with (the input scaling and every stage but the last), identical in
+    /// both, so their values are shared.
+    pub shared_steps: usize,
+    /// The last stage's input (a shared value).
+    pub last_stage_input: ValueId,
+    /// Levels the last stage takes in either plan (the unfused one then takes one more).
+    pub last_stage_depth: u32,
+}
+
+fn compg_relu_plan_pair(sign: &CompG, bound: f64, raw: bool) -> Result<Option<ReluPlanPair>> {
+    if sign.dg + sign.df < 2 {
+        return Ok(None);
+    }
+    let (fused, shared_steps, x) = compg_relu_fused(sign, bound, raw)?;
+    let (prefix, last) = split_last_stage(sign)?;
+    let last_plan = EvalPlan::odd_poly(&last)?;
+    let mut b = PlanBuilder::new();
+    let u = if raw {
+        b.mul_const(PlanBuilder::INPUT, 1.0 / bound)
+    } else {
+        PlanBuilder::INPUT
+    };
+    let x2 = b.append(&prefix.plan()?, u);
+    b.checkpoint(x2, last_plan.depth);
+    let p = b.append(&last_plan, x2);
+    let p1 = b.add_const(p, 1.0);
+    let half_y = b.mul_const(u, bound / 2.0);
+    let out = b.mul(half_y, p1);
+    let unfused = b.finish(out)?;
+    if x2 != x || unfused.steps.get(..shared_steps) != fused.steps.get(..shared_steps) {
+        return Err(ApproxError::InvalidParameter {
+            what: "relu",
+            name: "shared steps",
+            value: shared_steps as f64,
+            reason: "the fused and unfused plans do not begin alike (a bug in their builders)",
+        });
+    }
+    Ok(Some(ReluPlanPair {
+        fused,
+        unfused,
+        shared_steps,
+        last_stage_input: x,
+        last_stage_depth: last_plan.depth,
+    }))
+}
+
+/// The sign's stages but the last, and the last one's polynomial.
+fn split_last_stage(sign: &CompG) -> Result<(CompG, crate::poly::OddPoly)> {
+    match (sign.dg, sign.df) {
+        (_, 1..) => Ok((
+            CompG {
+                df: sign.df - 1,
+                ..*sign
+            },
+            compg::f_poly(sign.n)?,
+        )),
+        (1.., 0) => Ok((
+            CompG {
+                dg: sign.dg - 1,
+                ..*sign
+            },
+            compg::g_poly(sign.n)?,
+        )),
+        (0, 0) => Err(ApproxError::InvalidParameter {
+            what: "relu",
+            name: "stages",
+            value: 0.0,
+            reason: "a sign of no stages has no last stage to fuse the product into",
+        }),
+    }
+}
+
+/// The fused plan, the number of steps before its last stage, and the last stage's input.
+fn compg_relu_fused(sign: &CompG, bound: f64, raw: bool) -> Result<(EvalPlan, usize, ValueId)> {
+    check_bound(bound)?;
+    if sign.dg + sign.df == 0 {
+        let plan = relu_plan(&sign.plan()?, bound, raw)?;
+        return Ok((plan, 0, PlanBuilder::INPUT));
+    }
+    let (prefix, last) = split_last_stage(sign)?;
+    // The input is u (prescaled) or y = M u (raw); `k` turns a factor of u into one of the input.
+    let k = if raw { 1.0 / bound } else { 1.0 };
+    let mut b = PlanBuilder::new();
+    let u = if raw {
+        b.mul_const(PlanBuilder::INPUT, k)
+    } else {
+        PlanBuilder::INPUT
+    };
+    let x = b.append(&prefix.plan()?, u);
+    b.checkpoint(x, EvalPlan::odd_poly(&last)?.depth);
+    let shared = b.step_count();
+    let factors: Vec<f64> = last.coeffs.iter().map(|c| c * k * bound / 2.0).collect();
+    let sum = fused_odd_sum(&mut b, x, &factors)?;
+    let half_y = b.mul_const(PlanBuilder::INPUT, k * bound / 2.0);
+    let out = b.add(half_y, sum);
+    Ok((b.finish(out)?, shared, x))
+}
+
+/// `sum_i (c_i input * x) * y^i` with `y = x^2`, split recursively at `y^(2^m)`: the leaves at depth
+/// `max(1, depth x) + 1`, each split one level more, so `k + 1` terms take `ceil(log2(k + 1))` levels
+/// above the leaves. Zero factors are skipped.
+fn fused_odd_sum(b: &mut PlanBuilder, x: ValueId, factors: &[f64]) -> Result<ValueId> {
+    let size = factors.len().next_power_of_two();
+    // y^(2^m) for 2^m < size, made on first use.
+    let mut powers: Vec<ValueId> = Vec::new();
+    fn split(
+        b: &mut PlanBuilder,
+        x: ValueId,
+        factors: &[f64],
+        lo: usize,
+        size: usize,
+        powers: &mut Vec<ValueId>,
+    ) -> Option<ValueId> {
+        if size == 1 {
+            let c = factors.get(lo).copied().filter(|c| *c != 0.0)?;
+            let scaled = b.mul_const(PlanBuilder::INPUT, c);
+            return Some(b.mul(scaled, x));
+        }
+        let half = size / 2;
+        let low = split(b, x, factors, lo, half, powers);
+        let Some(high) = split(b, x, factors, lo + half, half, powers) else {
+            return low;
+        };
+        let m = half.trailing_zeros() as usize;
+        while powers.len() <= m {
+            let next = match powers.last() {
+                Some(&p) => b.mul(p, p),
+                None => b.mul(x, x),
+            };
+            powers.push(next);
+        }
+        let shifted = b.mul(high, powers[m]);
+        Some(match low {
+            Some(l) => b.add(l, shifted),
+            None => shifted,
+        })
+    }
+    split(b, x, factors, 0, size, &mut powers).ok_or(ApproxError::InvalidParameter {
+        what: "relu",
+        name: "last stage",
+        value: 0.0,
+        reason: "the sign's last stage has no nonzero coefficient",
+    })
+}
+
 pub(crate) fn check_bound(bound: f64) -> Result<()> {
     if bound.is_finite() && bound > 0.0 {
         Ok(())
@@ -208,19 +383,72 @@ mod tests {
     }
 
     #[test]
-    fn plan_adds_one_level_and_one_product() {
+    fn plan_fuses_the_final_product_into_the_last_stage() {
         let r = CompgRelu::new(3.0, 10.0, 2f64.powi(-8)).unwrap();
         let sign = r.sign.cost().unwrap();
+        assert!(r.sign.dg + r.sign.df >= 2);
         let plan = r.plan().unwrap();
-        assert_eq!(plan.depth, sign.depth + 1);
-        assert_eq!(plan.ct_mults, sign.ct_mults + 1);
+        // The sign's depth exactly (the unfused plan took one more level); the fused f_3 (4 leaves,
+        // y and y^2, 3 splits: 9 products) costs 3 more than f_3's 5 and the separate product.
+        assert_eq!(r.sign.n, 3);
+        assert_eq!(plan.depth, sign.depth);
+        assert_eq!(plan.ct_mults, sign.ct_mults + 1 + 3);
         let raw = r.plan_raw().unwrap();
-        assert_eq!(raw.depth, sign.depth + 2);
+        assert_eq!(raw.depth, sign.depth + 1);
         for y in [-3.0, -1.0, -0.001, 0.0, 0.004, 0.7, 2.9] {
             let want = r.eval(y).unwrap();
-            // Same arithmetic, different association: 1e-12 absolute at |y| <= 3.
+            // Same polynomial, different association: 1e-12 absolute at |y| <= 3.
             assert!((raw.execute(y).unwrap() - want).abs() < 1e-12);
             assert!((plan.execute(y / 3.0).unwrap() - want).abs() < 1e-12);
+        }
+    }
+
+    #[test]
+    fn fused_plan_matches_the_unfused_one_for_every_shape() {
+        // Every n, a last stage of g or of f, and a sign of one stage (nothing to fuse into):
+        // against the unfused plan of the same sign, at 1e-11 absolute on |y| <= M = 20 (the fused
+        // sum's terms reach ~3 M before cancelling; f64 rounding there is ~1e-14 relative).
+        for n in 1..=compg::MAX_N {
+            for (dg, df) in [(0, 1), (1, 0), (2, 0), (0, 2), (2, 1), (3, 2)] {
+                let sign = CompG::new(n, dg, df).unwrap();
+                let r = CompgRelu::with_sign(sign, 20.0, 0.01).unwrap();
+                let unfused = relu_plan(&sign.plan().unwrap(), 20.0, false).unwrap();
+                let fused = r.plan().unwrap();
+                // The level is saved with two or more stages; on a raw input the factors come from
+                // y itself, shallower than u = y / M, so also with one. (The 3 and 5 terms of n = 2
+                // and 4 split unevenly, which may save one more.)
+                let saved = u32::from(dg + df >= 2);
+                assert!(
+                    fused.depth + saved <= unfused.depth,
+                    "n {n} dg {dg} df {df}"
+                );
+                assert!(r.plan_raw().unwrap().depth <= unfused.depth);
+                if (n + 1).is_power_of_two() {
+                    assert_eq!(fused.depth + saved, unfused.depth, "n {n} dg {dg} df {df}");
+                }
+                // One checkpoint per stage, the last one's input included.
+                assert_eq!(fused.checkpoints.len(), (dg + df) as usize);
+                // The pair: the fused plan and the unfused one, alike up to the last stage.
+                if let Some(pair) = r.plan_pair(false).unwrap() {
+                    assert_eq!(pair.fused, fused);
+                    assert_eq!(pair.unfused.depth, unfused.depth);
+                    assert_eq!(
+                        pair.fused.steps[..pair.shared_steps],
+                        pair.unfused.steps[..pair.shared_steps]
+                    );
+                    for y in [-20.0, -0.3, 0.0, 2e-3, 19.9] {
+                        let want = unfused.execute(y / 20.0).unwrap();
+                        assert!((pair.unfused.execute(y / 20.0).unwrap() - want).abs() < 1e-11);
+                    }
+                } else {
+                    assert!(dg + df < 2);
+                }
+                for y in [-20.0, -7.5, -0.3, -1e-4, 0.0, 2e-3, 0.9, 13.0, 19.9] {
+                    let want = unfused.execute(y / 20.0).unwrap();
+                    assert!((fused.execute(y / 20.0).unwrap() - want).abs() < 1e-11);
+                    assert!((r.plan_raw().unwrap().execute(y).unwrap() - want).abs() < 1e-11);
+                }
+            }
         }
     }
 

@@ -16,9 +16,9 @@ use rayon::prelude::*;
 
 use super::builder::CircuitBuilder;
 use super::layout::GridLayout;
-use super::poly::emit_eval_plan;
+use super::poly::{checkpoints_on, emit_eval_plan, emit_plan_head, emit_plan_tail};
 use crate::error::CompileError;
-use crate::state::{ApproxChoice, Range, ReluMethod};
+use crate::state::{ApproxChoice, Range, ReluMethod, ReluVariant};
 
 /// Absolute error targets of the approximations, per activation kind (the default when no
 /// `--precision` is given).
@@ -63,6 +63,8 @@ pub struct Lowered {
     pub choices: Vec<ApproxChoice>,
     pub domains: Vec<DomainCheck>,
     pub checkpoints: Vec<(CtId, u32)>,
+    /// Ciphertexts whose last ReLU stage was emitted fused and unfused (`manage-scales` keeps one).
+    pub variants: Vec<ReluVariant>,
 }
 
 /// One domain check per ciphertext of `x`, on its valid slots.
@@ -98,6 +100,46 @@ fn emit_per_ct(
         cts.push(b.add_const(e.out, offset));
     }
     Ok((x.with_cts(cts), checkpoints))
+}
+
+/// Emits a CompG ReLU's plan pair on every ciphertext of `x`: the shared stages once, then the fused
+/// and the unfused last stage; the result is the fused one's.
+fn emit_pair_per_ct(
+    b: &mut CircuitBuilder,
+    x: &GridLayout,
+    pair: &fhec_approx::ReluPlanPair,
+    node: &str,
+) -> Result<(GridLayout, Vec<(CtId, u32)>, Vec<ReluVariant>), CompileError> {
+    let mut cts = Vec::with_capacity(x.cts.len());
+    let mut checkpoints = Vec::new();
+    let mut variants = Vec::new();
+    for &ct in &x.cts {
+        let vals = emit_plan_head(b, ct, &pair.fused, pair.shared_steps, node)?;
+        checkpoints.extend(checkpoints_on(&vals, &pair.fused, node)?);
+        let fused_from = b.next_id();
+        let fused_out = emit_plan_tail(b, &vals, &pair.fused, node)?;
+        let unfused_from = b.next_id();
+        let unfused_out = emit_plan_tail(b, &vals, &pair.unfused, node)?;
+        let last_stage_input = *vals.get(pair.last_stage_input).ok_or_else(|| {
+            approx_err(node)(fhec_approx::ApproxError::InvalidParameter {
+                what: "relu",
+                name: "last stage input",
+                value: pair.last_stage_input as f64,
+                reason: "not among the shared values",
+            })
+        })?;
+        variants.push(ReluVariant {
+            input: ct,
+            last_stage_input,
+            last_stage_depth: pair.last_stage_depth,
+            fused: (fused_from, unfused_from),
+            fused_out,
+            unfused: (unfused_from, b.next_id()),
+            unfused_out,
+        });
+        cts.push(fused_out);
+    }
+    Ok((x.with_cts(cts), checkpoints, variants))
 }
 
 fn approx_err(node: &str) -> impl Fn(fhec_approx::ApproxError) -> CompileError + '_ {
@@ -138,7 +180,8 @@ pub fn lower_relu(
                          raw: Result<EvalPlan, fhec_approx::ApproxError>| {
         if prescaled.is_some() { plan } else { raw }.map_err(approx_err(node))
     };
-    let (what, plan, bound): (String, EvalPlan, f64) = match (s.relu, s.precision_bits) {
+    let pair_of = |r: &CompgRelu| r.plan_pair(prescaled.is_none()).map_err(approx_err(node));
+    let (what, plan, bound, pair): (String, EvalPlan, f64, _) = match (s.relu, s.precision_bits) {
         (ReluMethod::CompG, Some(bits)) => {
             let alpha = f64::from(bits);
             let eps = 2f64.powi(-(bits as i32 - 2));
@@ -154,6 +197,7 @@ pub fn lower_relu(
                 ),
                 raw_or_scaled(r.plan(), r.plan_raw())?,
                 bound,
+                pair_of(&r)?,
             )
         }
         (ReluMethod::CompG, None) => {
@@ -166,6 +210,7 @@ pub fn lower_relu(
                 ),
                 raw_or_scaled(r.plan(), r.plan_raw())?,
                 bound,
+                pair_of(&r)?,
             )
         }
         (ReluMethod::Minimax, bits) => {
@@ -185,10 +230,17 @@ pub fn lower_relu(
                 ),
                 raw_or_scaled(r.plan(), r.plan_raw())?,
                 r.error_bound(),
+                None,
             )
         }
     };
-    let (out, checkpoints) = emit_per_ct(b, x, &plan, node, 0.0)?;
+    let (out, checkpoints, variants) = match &pair {
+        Some(pair) => emit_pair_per_ct(b, x, pair, node)?,
+        None => {
+            let (out, checkpoints) = emit_per_ct(b, x, &plan, node, 0.0)?;
+            (out, checkpoints, Vec::new())
+        }
+    };
     let (lo, hi) = if prescaled.is_some() {
         (-1.0, 1.0)
     } else {
@@ -205,6 +257,7 @@ pub fn lower_relu(
         }],
         domains: domains(x, format!("relu input of \"{node}\""), lo, hi),
         checkpoints,
+        variants,
     })
 }
 
@@ -278,6 +331,7 @@ pub fn lower_odd_fn(
         choices: vec![choice],
         domains: domains(x, format!("{name} input of \"{node}\""), lo, hi),
         checkpoints,
+        variants: Vec::new(),
     })
 }
 
@@ -295,6 +349,7 @@ pub fn lower_clip(
     let mut choices = Vec::new();
     let mut domains = Vec::new();
     let mut checkpoints = Vec::new();
+    let mut variants = Vec::new();
     if hi.is_finite() {
         let shifted: Vec<_> = x.cts.iter().map(|&c| b.add_const(c, -hi)).collect();
         let r = lower_relu(
@@ -314,6 +369,7 @@ pub fn lower_clip(
         choices.extend(r.choices);
         domains.extend(r.domains);
         checkpoints.extend(r.checkpoints);
+        variants.extend(r.variants);
     }
     if lo.is_finite() {
         let shifted: Vec<_> = x
@@ -341,12 +397,14 @@ pub fn lower_clip(
         choices.extend(r.choices);
         domains.extend(r.domains);
         checkpoints.extend(r.checkpoints);
+        variants.extend(r.variants);
     }
     Ok(Lowered {
         out: x.with_cts(out),
         choices,
         domains,
         checkpoints,
+        variants,
     })
 }
 

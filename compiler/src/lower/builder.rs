@@ -44,6 +44,11 @@ impl CircuitBuilder {
         self.node = u32::try_from(idx).ok();
     }
 
+    /// The id the next emitted instruction gets.
+    pub fn next_id(&self) -> u32 {
+        self.next
+    }
+
     pub fn emit(&mut self, op: CtOp) -> CtId {
         let out = CtId(self.next);
         self.next += 1;

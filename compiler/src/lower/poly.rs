@@ -16,6 +16,13 @@ pub struct EmittedPlan {
     pub checkpoints: Vec<(CtId, u32)>,
 }
 
+fn bad_value(node: &str, v: usize) -> CompileError {
+    CompileError::Approx {
+        node: node.to_string(),
+        message: format!("evaluation plan uses value {v} before defining it"),
+    }
+}
+
 /// Emits `plan` on input `x`.
 pub fn emit_eval_plan(
     b: &mut CircuitBuilder,
@@ -25,11 +32,74 @@ pub fn emit_eval_plan(
 ) -> Result<EmittedPlan, CompileError> {
     let mut vals: Vec<CtId> = Vec::with_capacity(plan.steps.len() + 1);
     vals.push(x);
-    let bad = |v: usize| CompileError::Approx {
-        node: node.to_string(),
-        message: format!("evaluation plan uses value {v} before defining it"),
-    };
-    for step in &plan.steps {
+    emit_steps(b, &mut vals, &plan.steps, node)?;
+    let checkpoints = checkpoints_on(&vals, plan, node)?;
+    let out = vals
+        .get(plan.output)
+        .copied()
+        .ok_or_else(|| bad_value(node, plan.output))?;
+    Ok(EmittedPlan { out, checkpoints })
+}
+
+/// Emits the first `count` steps of `plan` on input `x`; returns the values (the input's first).
+pub fn emit_plan_head(
+    b: &mut CircuitBuilder,
+    x: CtId,
+    plan: &EvalPlan,
+    count: usize,
+    node: &str,
+) -> Result<Vec<CtId>, CompileError> {
+    let mut vals = vec![x];
+    emit_steps(
+        b,
+        &mut vals,
+        plan.steps.get(..count).unwrap_or(&plan.steps),
+        node,
+    )?;
+    Ok(vals)
+}
+
+/// The checkpoints of `plan` on emitted values `vals`.
+pub fn checkpoints_on(
+    vals: &[CtId],
+    plan: &EvalPlan,
+    node: &str,
+) -> Result<Vec<(CtId, u32)>, CompileError> {
+    plan.checkpoints
+        .iter()
+        .map(|c| {
+            vals.get(c.value)
+                .map(|&ct| (ct, c.stage_depth))
+                .ok_or_else(|| bad_value(node, c.value))
+        })
+        .collect()
+}
+
+/// Emits the steps after the first `vals.len() - 1` of `plan` (those are already emitted, their
+/// values in `vals`); returns the ciphertext of its output.
+pub fn emit_plan_tail(
+    b: &mut CircuitBuilder,
+    vals: &[CtId],
+    plan: &EvalPlan,
+    node: &str,
+) -> Result<CtId, CompileError> {
+    let mut vals = vals.to_vec();
+    let from = vals.len() - 1;
+    emit_steps(b, &mut vals, plan.steps.get(from..).unwrap_or(&[]), node)?;
+    vals.get(plan.output)
+        .copied()
+        .ok_or_else(|| bad_value(node, plan.output))
+}
+
+/// Emits `steps`, appending each one's value to `vals`.
+fn emit_steps(
+    b: &mut CircuitBuilder,
+    vals: &mut Vec<CtId>,
+    steps: &[Step],
+    node: &str,
+) -> Result<(), CompileError> {
+    let bad = |v: usize| bad_value(node, v);
+    for step in steps {
         let get = |v: usize| vals.get(v).copied().ok_or_else(|| bad(v));
         let out = match *step {
             Step::Mul { a, b: c } => {
@@ -55,18 +125,5 @@ pub fn emit_eval_plan(
         };
         vals.push(out);
     }
-    let checkpoints = plan
-        .checkpoints
-        .iter()
-        .map(|c| {
-            vals.get(c.value)
-                .map(|&ct| (ct, c.stage_depth))
-                .ok_or_else(|| bad(c.value))
-        })
-        .collect::<Result<Vec<_>, _>>()?;
-    let out = vals
-        .get(plan.output)
-        .copied()
-        .ok_or_else(|| bad(plan.output))?;
-    Ok(EmittedPlan { out, checkpoints })
+    Ok(())
 }

@@ -214,6 +214,7 @@ impl Pass for Lower {
         let (mut conv_blocks, mut linear_blocks) = (0usize, 0usize);
         let mut approximations = Vec::new();
         let mut level_hints = BTreeMap::new();
+        let mut relu_variants = Vec::new();
         let output_nodes: Vec<NodeId> = g.outputs().iter().map(|o| o.value.node).collect();
 
         for id in g.topo_order()? {
@@ -578,6 +579,7 @@ impl Pass for Lower {
                 for (ct, stage_depth) in l.checkpoints {
                     level_hints.insert(ct, stage_depth);
                 }
+                relu_variants.extend(l.variants);
             }
             let is_output = output_nodes.contains(&id);
             // The Gym surrogate (the MLP standing in for the action clip) is one block, as in the
@@ -620,6 +622,7 @@ impl Pass for Lower {
         }
         state.approximations = approximations;
         state.level_hints = level_hints;
+        state.relu_variants = relu_variants;
         state.plan = Some(b.finish());
         state.managed = false;
         Ok(())

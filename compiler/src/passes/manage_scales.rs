@@ -22,7 +22,7 @@ use fhec_ir::plan::{CtId, CtOp, Instr};
 use super::bootstrap_inputs::{scale_bootstrap_inputs, BOUND_FRAMES};
 use crate::bootstrap_cost::{choose_slots, sparse_savings, RUNTIME_RUNS_SPARSE};
 use crate::cost::{instrs_seconds, CostTable};
-use crate::state::PlacementSummary;
+use crate::state::{PlacementSummary, ReluVariant};
 
 use crate::error::CompileError;
 use crate::pass::Pass;
@@ -211,6 +211,68 @@ struct Schedule<'a> {
     periods: PeriodTracker,
     slots: usize,
     log_n: u32,
+    variants: &'a [ReluVariant],
+    /// Each instruction (by output id) of a ReLU variant: (variant, on the fused side).
+    variant_of: HashMap<CtId, (usize, bool)>,
+}
+
+/// The instructions of each ReLU variant's two sides, by output id: the id ranges `lower` recorded,
+/// plus the products `relinearize` moved to fresh ids (their relinearisation kept the original id).
+fn variant_members(instrs: &[Instr], variants: &[ReluVariant]) -> HashMap<CtId, (usize, bool)> {
+    let mut of = HashMap::new();
+    let side = |id: CtId| {
+        variants.iter().enumerate().find_map(|(k, v)| {
+            if (v.fused.0..v.fused.1).contains(&id.0) {
+                Some((k, true))
+            } else if (v.unfused.0..v.unfused.1).contains(&id.0) {
+                Some((k, false))
+            } else {
+                None
+            }
+        })
+    };
+    if variants.is_empty() {
+        return of;
+    }
+    for ins in instrs {
+        if let Some(tag) = side(ins.out) {
+            of.insert(ins.out, tag);
+            if let CtOp::Relinearize { x } = ins.op {
+                of.insert(x, tag);
+            }
+        }
+    }
+    of
+}
+
+/// Refreshes hinted value `v` before its first use when its consumer needs more levels than are left
+/// (or its group is forced); the hint is consumed.
+fn apply_hint(
+    em: &mut Emitter<'_>,
+    cur: &mut HashMap<CtId, M>,
+    hints: &mut BTreeMap<CtId, u32>,
+    forced: &HashSet<CtId>,
+    v: CtId,
+) -> Result<(), CompileError> {
+    let Some(spec) = em.bootstrap.clone() else {
+        return Ok(());
+    };
+    let Some(need) = hints.remove(&v) else {
+        return Ok(());
+    };
+    let Some(m) = cur.get(&v).copied() else {
+        return Ok(());
+    };
+    let m = em.rescale(m)?;
+    let short = need < spec.output_level && m.level < need + spec.min_input_level;
+    if short || (forced.contains(&v) && m.level < spec.output_level) {
+        let b = em.boot(m)?;
+        em.refreshed_hints.insert(v);
+        cur.insert(v, b);
+    } else {
+        cur.insert(v, m);
+    }
+    Ok(())
 }
 
 impl<'a> Schedule<'a> {
@@ -244,28 +306,29 @@ impl<'a> Schedule<'a> {
         };
         let mut cur: HashMap<CtId, M> = HashMap::with_capacity(self.instrs.len());
         let mut hints = self.hints.clone();
+        // Per ReLU variant: whether its fused side is kept (decided at its first instruction).
+        let mut keep_fused: HashMap<usize, bool> = HashMap::new();
         for ins in self.instrs {
+            if let Some(&(k, fused_side)) = self.variant_of.get(&ins.out) {
+                let keep = match keep_fused.get(&k) {
+                    Some(&keep) => keep,
+                    None => {
+                        em.node = ins.node;
+                        let keep =
+                            self.fused_leaves_more(k, &mut em, &mut cur, &mut hints, forced)?;
+                        keep_fused.insert(k, keep);
+                        keep
+                    }
+                };
+                if keep != fused_side {
+                    continue;
+                }
+            }
             // Refresh a node's input before the node when its lowering needs more levels than are left
             // (only with bootstrapping; the hint is consumed at the first use).
-            if let Some(spec) = em.bootstrap.clone() {
-                for v in ins.op.operands() {
-                    let Some(need) = hints.remove(&v) else {
-                        continue;
-                    };
-                    let Some(m) = cur.get(&v).copied() else {
-                        continue;
-                    };
-                    em.node = ins.node;
-                    let m = em.rescale(m)?;
-                    let short = need < spec.output_level && m.level < need + spec.min_input_level;
-                    if short || (forced.contains(&v) && m.level < spec.output_level) {
-                        let b = em.boot(m)?;
-                        em.refreshed_hints.insert(v);
-                        cur.insert(v, b);
-                    } else {
-                        cur.insert(v, m);
-                    }
-                }
+            em.node = ins.node;
+            for v in ins.op.operands() {
+                apply_hint(&mut em, &mut cur, &mut hints, forced, v)?;
             }
             em.node = ins.node;
             em.node_name = ins
@@ -400,8 +463,45 @@ impl<'a> Schedule<'a> {
                 }
             };
             cur.insert(ins.out, m);
+            if let Some(&(k, false)) = self.variant_of.get(&ins.out) {
+                if let Some(v) = self.variants.get(k).filter(|v| v.unfused_out == ins.out) {
+                    cur.insert(v.fused_out, m);
+                }
+            }
         }
         Ok((em, cur))
+    }
+
+    /// Whether ReLU variant `k`'s fused last stage ends higher than its unfused twin, at the levels
+    /// reached here: the fused stage's leaves multiply the last stage's input `x` by products of the
+    /// ReLU input `u` by constants (one level below `u`), so it ends at `min(L_u - 1, L_x) - d`; the
+    /// unfused one at `min(L_u - 1, L_x - d) - 1` (d the stage's depth). Fused wins when `u` is above
+    /// `x`, which it is unless a refresh inside the ReLU lifted `x` over it; on a tie the unfused one
+    /// is kept (fewer products). The last stage input's hint is applied first (its refresh, if due).
+    fn fused_leaves_more(
+        &self,
+        k: usize,
+        em: &mut Emitter<'_>,
+        cur: &mut HashMap<CtId, M>,
+        hints: &mut BTreeMap<CtId, u32>,
+        forced: &HashSet<CtId>,
+    ) -> Result<bool, CompileError> {
+        let Some(v) = self.variants.get(k) else {
+            return Ok(true);
+        };
+        apply_hint(em, cur, hints, forced, v.last_stage_input)?;
+        let level =
+            |m: Option<&M>| m.map(|m| i64::from(m.level) - i64::from(m.scale > self.delta + 0.5));
+        let (Some(lu), Some(lx)) = (
+            level(cur.get(&v.input)),
+            level(cur.get(&v.last_stage_input)),
+        ) else {
+            return Ok(true);
+        };
+        let d = i64::from(v.last_stage_depth);
+        let fused = (lu - 1).min(lx) - d;
+        let unfused = (lu - 1).min(lx - d) - 1;
+        Ok(fused > unfused)
     }
 }
 
@@ -523,7 +623,18 @@ impl Pass for ManageScales {
         let params = plan.params.clone();
         let delta = f64::from(params.log_default_scale);
         let available = plan.max_level();
-        let (depth, first_at) = depths(&plan.instrs);
+        let variant_of = variant_members(&plan.instrs, &state.relu_variants);
+        // The circuit's depth with every ReLU's fused side (never the deeper one where the levels
+        // are not cut by refreshes).
+        let fused_only: Vec<Instr> = plan
+            .instrs
+            .iter()
+            .filter(|i| !matches!(variant_of.get(&i.out), Some((_, false))))
+            .cloned()
+            .collect();
+        let (depth, _) = depths(&fused_only);
+        drop(fused_only);
+        let (_, first_at) = depths(&plan.instrs);
         let needed = depth.values().copied().max().unwrap_or(0);
         state.depth_needed = Some(needed);
         let node_name = |k: usize| -> String {
@@ -567,6 +678,8 @@ impl Pass for ManageScales {
             periods: PeriodTracker::new(&plan.inputs, &plan.constants, plan.slots),
             slots: plan.slots,
             log_n: params.log_n,
+            variants: &state.relu_variants,
+            variant_of,
         };
         let (mut em, cur) = match &plan.bootstrap {
             Some(_) => {
