@@ -250,13 +250,7 @@ pub fn run(args: &CompileArgs) -> Result<(), CompileCmdError> {
                 message: format!("must be in 1..={max_level}"),
             })
         }
-        Some(l) => {
-            target.bootstrap = Some(BootstrapSpec {
-                output_level: l,
-                min_input_level: 0,
-                max_abs_input: 1.0,
-            })
-        }
+        Some(l) => target.bootstrap = Some(BootstrapSpec::new(l, 0, 1.0)),
         None => {}
     }
     let cal_path = match &args.calibration {

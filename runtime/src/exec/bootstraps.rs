@@ -166,7 +166,7 @@ mod tests {
     use crate::bootstrap::BootstrapPreset;
     use crate::ckks::{Decryptor, Encoder, Encryptor, KeyGenerator};
     use fhec_ir::ckks_params::AllowInsecure;
-    use fhec_ir::plan::{BootstrapSpec, CtId, Instr, PLAN_FORMAT_VERSION};
+    use fhec_ir::plan::{CtId, Instr, PLAN_FORMAT_VERSION};
 
     /// A plan of TEST_INSECURE_BOOT_N11 whose only ops are an input, a full-slot bootstrap and a
     /// bootstrap over `sparse` slots (what `PlanBootstraps::new` reads of a plan).
@@ -186,12 +186,8 @@ mod tests {
             model_fingerprint: "0".into(),
             source_model: None,
             slots: 1 << preset.literal.log_slots,
+            bootstrap: Some(preset.plan_spec()),
             params: preset.literal,
-            bootstrap: Some(BootstrapSpec {
-                output_level: preset.compute_levels as u32,
-                min_input_level: 0,
-                max_abs_input: 1.0,
-            }),
             inputs: Vec::new(),
             outputs: Vec::new(),
             constants: Vec::new(),

@@ -75,17 +75,10 @@ impl EncapsulationKeys {
     }
 }
 
-/// Names of the bootstrapping presets a plan's parameters may be.
-const BOOTSTRAP_PRESETS: [&str; 3] = [
-    crate::bootstrap::params::BOOT_N16,
-    crate::bootstrap::params::TEST_INSECURE_BOOT_N11,
-    crate::bootstrap::params::TEST_INSECURE_BOOT_N11_SPARSE,
-];
-
 /// The bootstrapping preset whose CKKS literal is `literal`: a plan names its preset by its parameters
 /// (each preset's chain is built for its circuit, so the literal determines the circuit).
 pub fn bootstrap_preset_of(literal: &CkksParamsLiteral) -> Option<BootstrapPreset> {
-    BOOTSTRAP_PRESETS
+    crate::bootstrap::params::BASE_PRESETS
         .iter()
         .filter_map(|n| BootstrapPreset::named(n).ok())
         .find(|p| &p.literal == literal)
@@ -98,11 +91,7 @@ pub fn bootstrap_preset_of(literal: &CkksParamsLiteral) -> Option<BootstrapPrese
 /// literal's security.
 pub fn bootstrap_declaration(name: &str) -> Result<(CkksParamsLiteral, BootstrapSpec), ExecError> {
     let preset = BootstrapPreset::named(name)?;
-    let spec = BootstrapSpec {
-        output_level: preset.compute_levels as u32,
-        min_input_level: 0,
-        max_abs_input: 1.0,
-    };
+    let spec = preset.plan_spec();
     Ok((preset.literal, spec))
 }
 
@@ -709,7 +698,7 @@ mod tests {
     /// level the built circuit leaves, for every preset a plan can name.
     #[test]
     fn declared_output_level_is_the_circuits() {
-        for name in BOOTSTRAP_PRESETS {
+        for name in crate::bootstrap::params::BASE_PRESETS {
             let (literal, spec) = bootstrap_declaration(name).unwrap();
             let preset = BootstrapPreset::named(name).unwrap();
             let params = Parameters::new(
