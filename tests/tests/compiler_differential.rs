@@ -196,11 +196,12 @@ fn small_navigation_model_compiles_compactly_and_meets_the_error_target() {
 /// error budget, the runtime's BOOT_N16_L10 bootstrapping), on both bundled models' held-out frames
 /// (small: 16, full: 64) against the reference interpreter: action max error <= 1e-3 (target 2e-3),
 /// every block's MAE <= 5e-4 (target 1e-3), R^2 >= 0.9999; the compile report's predicted output error
-/// within 2x of the measured one (issue #6); and the bootstraps the budget was designed for (small 14,
-/// full 16 when this test was written; 27 and 28 with the old uniform 10 bits), with a little slack.
+/// within 2x of the measured one (issue #6); and the bootstraps reached: 14 on both since the ReLUs'
+/// fused last stage and the budget on 16 sensitivity frames (14 and 16 before; 27 and 28 with the old
+/// uniform 10 bits), so that a regression fails.
 #[test]
 fn bundled_models_meet_the_targets_at_the_default_options() {
-    for (model, max_bootstraps) in [("small", 16), ("full", 18)] {
+    for (model, max_bootstraps) in [("small", 14), ("full", 14)] {
         let dir = models_small().join("..").join(model);
         let graph = fhec_onnx::import_file(&dir.join("navigation.onnx")).unwrap();
         let frames = |file: &str| -> Vec<Vec<Tensor>> {

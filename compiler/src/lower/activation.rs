@@ -409,20 +409,22 @@ pub fn lower_clip(
 }
 
 /// Largest action (graph output) deviation the ReLU budget allows on the sensitivity frames, summed
-/// over the ReLUs: issue #6's 2e-3 with a 2x margin (the bundled models' target, 1e-3), and about 3x
-/// more because a few calibration frames see less than the worst of 64 held-out ones and the Tanh
-/// fits, CKKS noise and the interplay of the ReLUs' errors come on top (full model, measured on its
-/// 64 test frames: 5e-4 here gave 9.1e-4, 3e-4 gives 6.4e-4).
-pub const BUDGET_OUTPUT_ERROR: f64 = 3e-4;
+/// over the ReLUs: issue #6's 2e-3 with a 2x margin (the bundled models' target, 1e-3), and 2x more
+/// for the Tanh fits, CKKS noise and the interplay of the ReLUs' errors. Measured on the bundled
+/// models' held-out frames (`fhec simulate`, 16 small / 64 full) at this value with 16 sensitivity
+/// frames: max error 2.3e-4 / 2.8e-4, every block's MAE <= 1.7e-4. (With 4 sensitivity frames the
+/// full model's worst frames were not seen and 3e-4 here gave 7.3e-4 on its 64 test frames.)
+pub const BUDGET_OUTPUT_ERROR: f64 = 5e-4;
 
 /// Largest mean deviation the ReLU budget allows at every activation and output (issue #7's per-block
-/// MAE of 1e-3 with a 2x margin and 2.5x for the same reasons); on the bundled models the output
-/// target binds first.
-pub const BUDGET_BLOCK_MAE: f64 = 2e-4;
+/// MAE of 1e-3 with a 2x margin, and about 1.7x for the same reasons as above).
+pub const BUDGET_BLOCK_MAE: f64 = 3e-4;
 
 /// Calibration frames on which the sensitivities are measured (the first ones; each costs one
-/// interpreter run per ReLU, downstream of it).
-pub const SENSITIVITY_FRAMES: usize = 4;
+/// interpreter run per ReLU rung looked at, downstream of it). 16, all the bundled models'
+/// calibration frames: 4 saw a worst case ~2.5x below the full model's 64 held-out frames, which
+/// forced a 2.5x tighter target than needed on the small model.
+pub const SENSITIVITY_FRAMES: usize = 16;
 
 /// The loosest ReLU error the budget starts from (worst case on the calibrated bound).
 pub const BUDGET_RELU_LOOSEST: f64 = 4e-3;
