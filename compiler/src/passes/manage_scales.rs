@@ -12,7 +12,11 @@
 //!   dropping the higher one.
 //! - Bootstrapping (when the parameters declare it): greedy. A value about to be multiplied with no
 //!   level left to rescale the product is bootstrapped first; with several operands, each one low on
-//!   levels is refreshed. This keeps the count minimal along a chain; it does not search placements.
+//!   levels is refreshed. This keeps the count minimal along a chain; `place_bootstraps` then searches
+//!   forced refreshes at layer and stage boundaries by predicted time.
+//! - ReLU variants (`CompileState::relu_variants`): a CompG ReLU's last stage comes twice, fused with the
+//!   product by `(M/2) u` and unfused; at its first instruction the schedule keeps the side that ends
+//!   at the higher level there (`Schedule::fused_leaves_more`) and never emits the other.
 
 use std::collections::{BTreeMap, HashMap, HashSet};
 
