@@ -1,18 +1,20 @@
 //! Bootstrap inputs scaled into the declared range (part of `manage-scales`, after placement).
 //!
-//! EvalMod reduces the coefficients t = Delta a of the message polynomial modulo q_0: its
-//! arcsine-corrected sine leaves a relative error of `EVALMOD_QUINTIC (t / q_0)^4` per coefficient
-//! (`fhec_ir::plan::simulate::evalmod_model`, which the simulator applies; checked against the
+//! EvalMod reduces the coefficients t = Delta a of the message polynomial modulo q_0, and leaves a
+//! systematic relative error of c (t / q_0)^p per coefficient: the arcsine-corrected sine
+//! `EVALMOD_QUINTIC (t / q_0)^4` (BOOT_N16_L10), the sine alone `EVALMOD_CUBIC (t / q_0)^2`
+//! (BOOT_N16_L14), as the plan's `BootstrapSpec::evalmod_error` says
+//! (`fhec_ir::plan::simulate::evalmod_model_of`, which the simulator applies; checked against the
 //! runtime in tests/tests/compiler_bootstrap_inputs.rs). Labelling a bootstrap input at Delta / B
 //! instead of Delta keeps the message and makes its coefficients B times smaller, so that error
-//! drops by B^4; the runtime's bootstrap returns t / (input scale), i.e. the message again at Delta,
-//! and nothing after it changes. But the bootstrap's own noise (absolute at its input label, ~2^-20
-//! at the BOOT presets) grows by B. Per bootstrap, with e the simulated EvalMod error at the
-//! waterline on the calibration frames, B minimises e / B^4 + noise B: B = (4 e / noise)^(1/5),
-//! at most the input's bound over the declared range (`BootstrapSpec::max_abs_input`); below 1.05
-//! nothing is done. A message spread over many slots has small coefficients (the bundled models'
-//! refreshes: e ~ 1e-9 or less), so it is left at the waterline; a large structured one (a constant,
-//! a replicated few values) is scaled.
+//! drops by B^p; the runtime's bootstrap returns t / (input scale), i.e. the message again at Delta,
+//! and nothing after it changes. But the bootstrap's own noise (absolute at its input label,
+//! `BootstrapSpec::noise`: ~2^-20 at the BOOT presets) grows by B. Per bootstrap, with e the simulated
+//! EvalMod error at the waterline on the calibration frames, B minimises e / B^p + noise B:
+//! B = (p e / noise)^(1/(p+1)), at most the input's bound over the declared range
+//! (`BootstrapSpec::max_abs_input`); below 1.05 nothing is done. A message spread over many slots has
+//! small coefficients (the bundled models' refreshes at BOOT_N16_L10: e ~ 1e-9 or less), so it is
+//! left at the waterline; a large structured one (a constant, a replicated few values) is scaled.
 //!
 //! The label is lowered without a level where the input is a sum of plaintext or constant products
 //! used nowhere else (the lazily rescaled end of a polynomial or matvec): each such product's factor
@@ -34,23 +36,6 @@ pub const BOUND_FRAMES: usize = 2;
 
 /// A plaintext factor is not encoded below this scale (its rounding is then 2^-24 of a unit).
 const MIN_FACTOR_LOG_SCALE: f64 = 24.0;
-
-/// The bootstrap's noise, absolute at its input's label: the BOOT presets' stated precision
-/// (20.07-20.65 bits at 2^16, docs/bootstrapping.md; 27 bits at 2^11, where this overstates it).
-pub const BOOTSTRAP_NOISE: f64 = 9.5e-7;
-
-/// The sparse-slot circuits' noise, absolute at the input's label: 24.0-25.7 bits measured at 2^16
-/// (BOOT_N16_L10_S6..S10, docs/bootstrapping.md), so 2^-24 (fewer DFT stages amplify less).
-pub const SPARSE_BOOTSTRAP_NOISE: f64 = 6.0e-8;
-
-/// The noise of a bootstrap over `slots` (`None`: full packing).
-fn bootstrap_noise(slots: Option<usize>) -> f64 {
-    if slots.is_some() {
-        SPARSE_BOOTSTRAP_NOISE
-    } else {
-        BOOTSTRAP_NOISE
-    }
-}
 
 /// Below this factor a bootstrap input is left at its label.
 const MIN_FACTOR: f64 = 1.05;
@@ -142,7 +127,7 @@ fn cone(
 
 /// Labels every bootstrap input of `plan` at the waterline over the factor that minimises its
 /// predicted refresh error (module doc), measured over `frames` (per frame, the flat inputs) with
-/// the bound and the error widened by `margin` (the error as its 5th power).
+/// the bound and the error widened by `margin` (the error as its (p + 1)-th power).
 pub fn scale_bootstrap_inputs(
     plan: &mut Plan,
     frames: &[Vec<Vec<f64>>],
@@ -188,13 +173,17 @@ pub fn scale_bootstrap_inputs(
     // Label drops (instruction -> bits) and, per bootstrap, the product and rescale inserted before it.
     let mut drops: HashMap<usize, f64> = HashMap::new();
     let mut inserts: HashMap<usize, [Instr; 2]> = HashMap::new();
+    // The error's power in the coefficient: the absolute error grows as the bound's p + 1-th power.
+    let power = spec.evalmod_error.power();
     for (j, &bi) in boots.iter().enumerate() {
         let b = margin * worst(j, false);
-        let e = margin.powi(5) * worst(j, true);
+        let e = margin.powi(power + 1) * worst(j, true);
         summary.max_bound = summary.max_bound.max(b);
         summary.max_evalmod_error = summary.max_evalmod_error.max(e);
-        let noise = bootstrap_noise(plan.instrs[bi].op.bootstrap_slots());
-        let factor = (4.0 * e / noise).powf(0.2).min(b / range);
+        let noise = spec.noise_over(plan.instrs[bi].op.bootstrap_slots());
+        let factor = (f64::from(power) * e / noise)
+            .powf(1.0 / f64::from(power + 1))
+            .min(b / range);
         if factor < MIN_FACTOR {
             summary.max_scaled = summary.max_scaled.max(b / margin);
             summary.max_predicted_error = summary.max_predicted_error.max(e + noise);
@@ -250,7 +239,7 @@ pub fn scale_bootstrap_inputs(
         summary.max_factor = summary.max_factor.max(factor);
         summary.max_predicted_error = summary
             .max_predicted_error
-            .max(e / factor.powi(4) + noise * factor);
+            .max(e / factor.powi(power) + noise * factor);
     }
     for (&i, &k) in &drops {
         let ins = &mut plan.instrs[i];

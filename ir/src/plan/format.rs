@@ -79,6 +79,34 @@ pub struct BootstrapSpec {
     pub min_input_level: u32,
     /// Largest |slot value| the bootstrap handles accurately; inputs must be scaled into this range.
     pub max_abs_input: f64,
+    /// EvalMod's systematic error, which the simulator applies (absent in plans written before it
+    /// existed: the arcsine model they were made for).
+    #[serde(default)]
+    pub evalmod_error: EvalModError,
+    /// The refresh's noise, absolute at its input's label (the mean error of the preset's measured
+    /// precision), of a full-slot and of a sparse-slot bootstrap: what the compiler's bootstrap-input
+    /// scaling trades EvalMod's error against, and what a prediction of the refresh error adds to it.
+    /// Absent: BOOT_N16_L10's.
+    #[serde(default = "default_bootstrap_noise")]
+    pub noise: f64,
+    #[serde(default = "default_sparse_bootstrap_noise")]
+    pub sparse_noise: f64,
+}
+
+/// BOOT_N16_L10's full-slot refresh noise, absolute at the input's label: 20.07-21.08 bits measured
+/// at 2^16 (docs/bootstrapping.md), so 2^-20 (27 bits at 2^11, where this overstates it).
+pub const DEFAULT_BOOTSTRAP_NOISE: f64 = 9.5e-7;
+
+/// BOOT_N16_L10's sparse-slot circuits' noise: 24.0-25.7 bits measured at 2^16 (S6..S10), so 2^-24
+/// (fewer DFT stages amplify less).
+pub const DEFAULT_SPARSE_BOOTSTRAP_NOISE: f64 = 6.0e-8;
+
+fn default_bootstrap_noise() -> f64 {
+    DEFAULT_BOOTSTRAP_NOISE
+}
+
+fn default_sparse_bootstrap_noise() -> f64 {
+    DEFAULT_SPARSE_BOOTSTRAP_NOISE
 }
 
 /// The systematic error of a bootstrap's EvalMod, as the simulator applies it
@@ -107,14 +135,41 @@ impl EvalModError {
 
 impl BootstrapSpec {
     /// A bootstrap refreshing to `output_level` from any level >= `min_input_level`, for inputs up to
-    /// `max_abs_input`, with the error model of the arcsine-corrected EvalMod (what a plan without
-    /// an error model means). Build specs with this, not a struct literal: fields with serde
-    /// defaults are added to the format, and a literal would stop compiling.
+    /// `max_abs_input`, with the arcsine-corrected EvalMod's error model and BOOT_N16_L10's noise
+    /// (what a plan without these fields means). Build specs with this (and set the error model
+    /// with [`Self::with_error_model`]), not a struct literal.
     pub fn new(output_level: u32, min_input_level: u32, max_abs_input: f64) -> Self {
         Self {
             output_level,
             min_input_level,
             max_abs_input,
+            evalmod_error: EvalModError::default(),
+            noise: DEFAULT_BOOTSTRAP_NOISE,
+            sparse_noise: DEFAULT_SPARSE_BOOTSTRAP_NOISE,
+        }
+    }
+
+    /// This spec with another EvalMod error model and noise floors (full-slot, sparse-slot).
+    pub fn with_error_model(
+        self,
+        evalmod_error: EvalModError,
+        noise: f64,
+        sparse_noise: f64,
+    ) -> Self {
+        Self {
+            evalmod_error,
+            noise,
+            sparse_noise,
+            ..self
+        }
+    }
+
+    /// The refresh noise of a bootstrap over `slots` slots (`None`: full packing).
+    pub fn noise_over(&self, slots: Option<usize>) -> f64 {
+        if slots.is_some() {
+            self.sparse_noise
+        } else {
+            self.noise
         }
     }
 }
@@ -634,5 +689,22 @@ mod tests {
             assert_eq!(c.im, 0.0);
         }
         assert_eq!(real[4], -0.2 + 0.7, "slot 4 holds two runs");
+    }
+
+    #[test]
+    fn a_bootstrap_spec_without_an_error_model_reads_as_the_arcsine_one() {
+        // What plans wrote before the error model existed.
+        let old = r#"{"output_level":10,"min_input_level":0,"max_abs_input":1.0}"#;
+        let spec: BootstrapSpec = serde_json::from_str(old).unwrap();
+        assert_eq!(spec, BootstrapSpec::new(10, 0, 1.0));
+        assert_eq!(spec.evalmod_error, EvalModError::ArcsineQuintic);
+        assert_eq!(spec.noise_over(None), DEFAULT_BOOTSTRAP_NOISE);
+        assert_eq!(spec.noise_over(Some(512)), DEFAULT_SPARSE_BOOTSTRAP_NOISE);
+        // A new one round-trips with its fields.
+        let sine =
+            BootstrapSpec::new(14, 0, 1.0).with_error_model(EvalModError::SineCubic, 1e-6, 1e-7);
+        let text = serde_json::to_string(&sine).unwrap();
+        assert!(text.contains(r#""evalmod_error":"sine_cubic""#), "{text}");
+        assert_eq!(serde_json::from_str::<BootstrapSpec>(&text).unwrap(), sine);
     }
 }

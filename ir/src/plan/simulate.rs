@@ -106,6 +106,9 @@ pub struct SimOutput {
     pub bootstrap_input_max_abs: Vec<f64>,
     /// Per bootstrap: the largest |change| EvalMod's modelled error made to a slot.
     pub bootstrap_evalmod_error: Vec<f64>,
+    /// Per bootstrap: the predicted refresh error, EvalMod's modelled error plus the refresh noise the
+    /// plan's `BootstrapSpec` states (not simulated: a mean error, for reports).
+    pub bootstrap_predicted_error: Vec<f64>,
 }
 
 /// (3/40) (2 pi)^4: EvalMod's arcsine-corrected sine, arcsin3(sin y) = y + y^3/6 composed with
@@ -432,6 +435,12 @@ fn run<T: Slot>(plan: &Plan, inputs: &[Vec<f64>]) -> Result<SimOutput, PlanError
     let mut bootstraps = 0usize;
     let mut bootstrap_input_max_abs = Vec::new();
     let mut bootstrap_evalmod_error = Vec::new();
+    let mut bootstrap_predicted_error = Vec::new();
+    let evalmod_error = plan
+        .bootstrap
+        .as_ref()
+        .map(|b| b.evalmod_error)
+        .unwrap_or_default();
     let log_q0 = plan.params.log_q.first().map_or(0.0, |&q| f64::from(q));
     // Full packing (N/2 slots): the runtime's bootstrapping presets all refresh real slots there
     // (`BootstrapParams::real_slots`), and project complex slots onto their real parts.
@@ -547,17 +556,29 @@ fn run<T: Slot>(plan: &Plan, inputs: &[Vec<f64>]) -> Result<SimOutput, PlanError
                 let log_scale = log_scale_of.get(&x).copied().unwrap_or(ins.log_scale);
                 scratch.clear();
                 scratch.extend(v.iter().map(|c| c.to_c64()));
-                let refreshed = match ins.op.bootstrap_slots().filter(|&k| k < slots) {
-                    Some(k) => sparse_evalmod_model(&scratch, k, log_scale, log_q0),
-                    None => evalmod_model(&scratch, log_scale, log_q0, full_packing),
+                let sparse = ins.op.bootstrap_slots().filter(|&k| k < slots);
+                let refreshed = match sparse {
+                    Some(k) => {
+                        sparse_evalmod_model_of(&scratch, k, log_scale, log_q0, evalmod_error)
+                    }
+                    None => {
+                        evalmod_model_of(&scratch, log_scale, log_q0, full_packing, evalmod_error)
+                    }
                 };
-                bootstrap_evalmod_error.push(
-                    refreshed
-                        .iter()
-                        .zip(&scratch)
-                        .map(|(a, b)| (*a - *b).abs())
-                        .fold(0.0, f64::max),
-                );
+                let error = refreshed
+                    .iter()
+                    .zip(&scratch)
+                    .map(|(a, b)| (*a - *b).abs())
+                    .fold(0.0, f64::max);
+                bootstrap_evalmod_error.push(error);
+                // The noise is absolute at the input's label: 2^(waterline - label) at the
+                // waterline's scale, where the plan's values are read.
+                let waterline = f64::from(plan.params.log_default_scale);
+                let noise = plan
+                    .bootstrap
+                    .as_ref()
+                    .map_or(0.0, |b| b.noise_over(sparse));
+                bootstrap_predicted_error.push(error + noise * (waterline - log_scale).exp2());
                 out.extend(refreshed.into_iter().map(T::from_c64));
             }
         }
@@ -622,6 +643,7 @@ fn run<T: Slot>(plan: &Plan, inputs: &[Vec<f64>]) -> Result<SimOutput, PlanError
         bootstraps,
         bootstrap_input_max_abs,
         bootstrap_evalmod_error,
+        bootstrap_predicted_error,
     })
 }
 

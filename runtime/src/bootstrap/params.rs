@@ -18,6 +18,7 @@
 //! lattice estimator for our exact modulus; see docs/bootstrapping.md.
 
 use fhec_ir::ckks_params::{CkksParamsLiteral, SecretDistribution};
+use fhec_ir::plan::{BootstrapSpec, EvalModError};
 
 use crate::error::RuntimeError;
 
@@ -146,6 +147,16 @@ const EVALMOD_SINE: EvalModShape = EvalModShape {
     double_angles: 2,
     arcsine: false,
 };
+
+/// BOOT_N16_L14's full-slot refresh noise, absolute at the input's label: 21.43-21.44 bits mean at
+/// 2^16 (3 runs, random inputs in [-1, 1]; BOOT_N16_L10 21.08-21.09 in the same runs), with the
+/// margin L10's 9.5e-7 has over its mean (1.1 bits): 2^-20.3. The sine's cubic term is not in it
+/// (random messages have small coefficients; the simulator models it).
+const SINE_NOISE: f64 = 7.6e-7;
+
+/// BOOT_N16_L14's sparse-slot noise: 24.46 bits at 2^9 slots (BOOT_N16_L10_S9: 24.36), so L10's
+/// 2^-24 (`fhec_ir::plan::DEFAULT_SPARSE_BOOTSTRAP_NOISE`).
+const SINE_SPARSE_NOISE: f64 = fhec_ir::plan::DEFAULT_SPARSE_BOOTSTRAP_NOISE;
 
 /// The circuit of a preset: K = 16 (failure probability in docs/bootstrapping.md), `evalmod`, 3 + 3 DFT
 /// levels.
@@ -284,9 +295,16 @@ impl BootstrapPreset {
 
     /// What a plan compiled for this preset declares about its bootstraps: output level
     /// `compute_levels` (which the circuit's depth leaves by construction of the chain, tested for
-    /// every preset), inputs at any level with |m| <= 1 (as `Bootstrapper::bootstrap` states).
-    pub fn plan_spec(&self) -> fhec_ir::plan::BootstrapSpec {
-        fhec_ir::plan::BootstrapSpec::new(self.compute_levels as u32, 0, 1.0)
+    /// every preset), inputs at any level with |m| <= 1 (as `Bootstrapper::bootstrap` states), its
+    /// EvalMod's error model and its measured noise.
+    pub fn plan_spec(&self) -> BootstrapSpec {
+        let spec = BootstrapSpec::new(self.compute_levels as u32, 0, 1.0);
+        if self.boot.arcsine {
+            // BOOT_N16_L10's model and noise are the spec's defaults.
+            spec
+        } else {
+            spec.with_error_model(EvalModError::SineCubic, SINE_NOISE, SINE_SPARSE_NOISE)
+        }
     }
 }
 
