@@ -193,15 +193,16 @@ fn small_navigation_model_compiles_compactly_and_meets_the_error_target() {
 }
 
 /// Issue #6/#7's accuracy targets with a 2x margin, at the default options (CompG, the per-activation
-/// error budget, the runtime's BOOT_N16_L10 bootstrapping), on both bundled models' held-out frames
+/// error budget, the runtime's BOOT_N16_L14 bootstrapping), on both bundled models' held-out frames
 /// (small: 16, full: 64) against the reference interpreter: action max error <= 1e-3 (target 2e-3),
 /// every block's MAE <= 5e-4 (target 1e-3), R^2 >= 0.9999; the compile report's predicted output error
-/// within 2x of the measured one (issue #6); and the bootstraps reached: 14 on both since the ReLUs'
-/// fused last stage and the budget on 16 sensitivity frames (14 and 16 before; 27 and 28 with the old
-/// uniform 10 bits), so that a regression fails.
+/// within 2x of the measured one (issue #6); and the bootstraps reached: 10 on both at BOOT_N16_L14's
+/// 14 levels per refresh (14 on both at BOOT_N16_L10 since the ReLUs' fused last stage and the budget on
+/// 16 sensitivity frames; 14 and 16 before; 27 and 28 with the old uniform 10 bits), so that a
+/// regression fails.
 #[test]
 fn bundled_models_meet_the_targets_at_the_default_options() {
-    for (model, max_bootstraps) in [("small", 14), ("full", 14)] {
+    for (model, max_bootstraps) in [("small", 10), ("full", 10)] {
         let dir = models_small().join("..").join(model);
         let graph = fhec_onnx::import_file(&dir.join("navigation.onnx")).unwrap();
         let frames = |file: &str| -> Vec<Vec<Tensor>> {
@@ -211,10 +212,10 @@ fn bundled_models_meet_the_targets_at_the_default_options() {
                 .map(|f| vec![f])
                 .collect()
         };
-        let (params, spec) = fhec_runtime::exec::bootstrap_declaration("BOOT_N16_L10").unwrap();
+        let (params, spec) = fhec_runtime::exec::bootstrap_declaration("BOOT_N16_L14").unwrap();
         let mut opts = options("N16_L30", fhec_compiler::state::PRECISION_AUTO).unwrap();
         opts.params = params;
-        opts.params_name = "BOOT_N16_L10".into();
+        opts.params_name = "BOOT_N16_L14".into();
         opts.bootstrap = Some(spec);
         opts.relu = fhec_compiler::ReluMethod::CompG;
         opts.model_name = "navigation".into();
