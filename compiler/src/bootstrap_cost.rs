@@ -67,13 +67,12 @@ pub fn offered_slot_counts(plan_slots: usize) -> Vec<usize> {
         .collect()
 }
 
-/// Whether the compiler names sparse slot counts. The runtime runs them (`exec::bootstraps`,
-/// keygen from `PlanBootstraps`, tests/tests/sparse_bootstrap.rs and e2e_bootstrap.rs pass with this
-/// on), but the compile report still counts one circuit's keys (tests/tests/compiler_report_keys.rs
-/// then fails: 191 reported against 196 made on the bundled model), so it stays off until the CLI
-/// counts every circuit's keys. An executor that ran them all with the full circuit would still be
-/// correct for a periodic value, only with the full circuit's EvalMod error.
-pub const RUNTIME_RUNS_SPARSE: bool = false;
+/// Whether the compiler names sparse slot counts. The runtime runs them (`exec::bootstraps`, keygen
+/// and the executor from `PlanBootstraps`), and the compile report counts every circuit's keys
+/// (`fhec compile` merges the key levels of each slot count the plan uses; tests/tests/
+/// compiler_report_keys.rs checks the count against keygen's with sparse plans). Off, every bootstrap
+/// is a full-slot one (correct for a periodic value too, only dearer).
+pub const RUNTIME_RUNS_SPARSE: bool = true;
 
 /// The slot count to bootstrap a value of `period` slots over in a plan of `plan_slots` slots:
 /// `Some(n)` for a sparse-slot bootstrap (the smallest offered n that `period` divides, below the

@@ -91,6 +91,11 @@ pub struct CompileReport {
     /// Predicted seconds the sparse-slot bootstraps save against full ones (already taken off
     /// `predicted_seconds`).
     pub sparse_seconds_saved: f64,
+    /// The most key bytes a server reading its keys from the key file holds at once (resident keys
+    /// plus the widest window of the plan's own rotation keys), when the runtime supplied it
+    /// ([`CompileReport::count_server_keys`]); `predicted_peak_bytes` then counts this instead of
+    /// every key at once.
+    pub server_key_bytes: Option<u64>,
 }
 
 /// How many bootstraps refresh values over `slots` slots (a sparse-slot circuit).
@@ -293,6 +298,7 @@ pub fn build_report(state: &CompileState, plan: &Plan) -> Result<CompileReport, 
         bootstrap_inputs: state.bootstrap_inputs.clone(),
         sparse_bootstraps: sparse,
         sparse_seconds_saved,
+        server_key_bytes: None,
     })
 }
 
@@ -312,10 +318,23 @@ impl CompileReport {
         let without = plan_cost(plan);
         self.rotation_keys = with.keys.rotations;
         self.keys = with.keys.total();
-        self.predicted_peak_bytes =
-            self.predicted_peak_bytes.saturating_sub(without.keys.bytes) + with.keys.bytes;
+        // A peak that already counts the server's keys (`count_server_keys`) stays as it is.
+        if self.server_key_bytes.is_none() {
+            self.predicted_peak_bytes =
+                self.predicted_peak_bytes.saturating_sub(without.keys.bytes) + with.keys.bytes;
+        }
         self.key_bytes = with.keys.bytes;
         self.bootstrap_rotation_keys = bootstrap_rotation_keys(&with);
+    }
+
+    /// Counts the keys in the predicted peak memory as a server on a key file holds them: at most
+    /// `held_at_once` bytes (from the runtime's key liveness, which knows the bootstrapping circuits'
+    /// phases; `fhec_runtime::exec::key_memory`), instead of all `key_bytes` at once.
+    pub fn count_server_keys(&mut self, held_at_once: u64) {
+        let counted = self.server_key_bytes.unwrap_or(self.key_bytes);
+        self.predicted_peak_bytes =
+            self.predicted_peak_bytes.saturating_sub(counted) + held_at_once;
+        self.server_key_bytes = Some(held_at_once);
     }
 
     /// Human-readable form.
@@ -365,9 +384,13 @@ impl CompileReport {
             mb(self.plan_bytes)
         );
         s += &format!(
-            "predicted: {:.2} s single-threaded, peak memory {:.1} MiB\n",
+            "predicted: {:.2} s single-threaded, peak memory {:.1} MiB{}\n",
             self.predicted_seconds,
-            mb(self.predicted_peak_bytes)
+            mb(self.predicted_peak_bytes),
+            self.server_key_bytes.map_or_else(String::new, |b| format!(
+                " (keys: at most {:.1} MiB held at once by a server on its key file)",
+                mb(b)
+            ))
         );
         if let Some(p) = &self.placement {
             s += &format!(

@@ -11,8 +11,9 @@ use fhec_ir::ckks_params::AllowInsecure;
 use fhec_ir::plan::{CtOp, Plan};
 use fhec_ir::{Graph, Op};
 use fhec_runtime::bootstrap::params::TEST_INSECURE_BOOT_N11;
-use fhec_runtime::bootstrap::{BootstrapCircuit, BootstrapPreset};
+use fhec_runtime::bootstrap::BootstrapCircuit;
 use fhec_runtime::ckks::Parameters;
+use fhec_runtime::exec::bootstraps::PlanBootstraps;
 use fhec_runtime::exec::{
     bootstrap_declaration, circuit_key_levels, generate_keys, held_key_bytes, key_counts,
 };
@@ -58,10 +59,23 @@ fn circuit_keys(circuit: &BootstrapCircuit) -> BootstrapKeys {
     }
 }
 
-fn bootstrap_keys(plan: &Plan) -> BootstrapKeys {
-    let preset = BootstrapPreset::named(TEST_INSECURE_BOOT_N11).unwrap();
-    let params = Parameters::new(&plan.params, AllowInsecure::YesForTestsOnly).unwrap();
-    circuit_keys(&BootstrapCircuit::new(&params, &preset.boot).unwrap())
+/// Every circuit the plan bootstraps with (the full-slot one and the sparse-slot ones), merged as
+/// keygen merges them.
+fn bootstrap_keys(plan: &Plan, params: &Parameters) -> BootstrapKeys {
+    let set = PlanBootstraps::new(plan, params).unwrap().unwrap();
+    let mut keys = BootstrapKeys::default();
+    for n in set.slot_counts() {
+        keys.merge(&circuit_keys(set.circuit(Some(n)).unwrap()));
+    }
+    keys
+}
+
+/// How many of the plan's bootstraps are sparse-slot ones.
+fn sparse_bootstraps(plan: &Plan) -> usize {
+    plan.instrs
+        .iter()
+        .filter(|i| i.op.bootstrap_slots().is_some_and(|n| n < plan.slots))
+        .count()
 }
 
 #[test]
@@ -107,8 +121,15 @@ fn a_bootstrapping_plan_counts_the_circuit_keys_once_they_are_given() {
         .report
         .to_text()
         .contains("without the bootstrapping circuit's rotation keys"));
+    // The dense layers' values repeat every few slots: their refreshes take the sparse circuit, whose
+    // keys the count must include (keygen makes the union of every circuit's keys; the bundled model
+    // below has two circuits).
+    assert!(
+        sparse_bootstraps(&plan) > 0,
+        "the plan has no sparse-slot bootstrap"
+    );
     let peak_before = out.report.predicted_peak_bytes;
-    let circuit = bootstrap_keys(&plan);
+    let circuit = bootstrap_keys(&plan, &params);
     out.report.count_bootstrap_keys(&plan, &circuit);
     let report = &out.report;
     assert_eq!(report.keys as u64, counts.total(), "{counts:?}");
@@ -177,21 +198,22 @@ fn the_bundled_small_model_at_2_16_counts_what_keygen_would_make() {
     let params = Parameters::new(&plan.params, AllowInsecure::No).unwrap();
     let counts = key_counts(&plan, &params).unwrap();
     let full_level = out.report.keys as u64 * switching_key_bytes(&plan.params);
-    let preset = BootstrapPreset::named(BOOT_N16).unwrap();
-    let circuit = BootstrapCircuit::new(&params, &preset.boot).unwrap();
+    // The dense blocks' refreshes are sparse-slot ones (2^9 slots): two circuits' keys.
+    let sparse = sparse_bootstraps(&plan);
+    assert!(sparse > 0, "no sparse-slot bootstrap in the bundled plan");
+    let set = PlanBootstraps::new(&plan, &params).unwrap().unwrap();
+    assert!(set.slot_counts().len() >= 2, "{:?}", set.slot_counts());
     let full_circuit = key_memory(
         &plan,
-        Some(&BootstrapKeys::at_level(
-            &circuit.rotations(),
-            plan.max_level(),
-        )),
+        Some(&BootstrapKeys::at_level(&set.rotations(), plan.max_level())),
     );
     out.report
-        .count_bootstrap_keys(&plan, &circuit_keys(&circuit));
+        .count_bootstrap_keys(&plan, &bootstrap_keys(&plan, &params));
     let gib = |b: u64| b as f64 / f64::from(1u32 << 30);
     println!(
-        "small model: report {} keys, {:.2} GiB (the circuit's keys at full level {:.2} GiB, every \
+        "small model ({sparse} sparse-slot bootstraps, circuits {:?}): report {} keys, {:.2} GiB (the circuit's keys at full level {:.2} GiB, every \
          key at full level {:.2} GiB); runtime {} keys, {:.2} GiB; predicted peak {:.2} GiB",
+        set.slot_counts(),
         out.report.keys,
         gib(out.report.key_bytes),
         gib(full_circuit.bytes),

@@ -82,9 +82,14 @@ fn the_sparse_evalmod_model_matches_the_runtime_bootstrap() {
 /// x[1,8] -> 6 x dense 8 -> dense 4: seven products where TEST_INSECURE_BOOT_N11 has 2 levels between
 /// bootstraps, so dense outputs (flat, period 8 of the 1024 slots) are refreshed.
 fn linear_graph() -> Graph {
+    linear_graph_of(6)
+}
+
+/// x[1,8] -> `layers` x dense 8 -> dense 4.
+fn linear_graph_of(layers: u64) -> Graph {
     let mut g = Graph::new();
     let mut v = g.add_input("x", vec![1, 8]);
-    for layer in 0..6u64 {
+    for layer in 0..layers {
         v = dense(&mut g, &format!("fc{layer}"), v, 8, 8, 3 + 2 * layer).unwrap();
     }
     let y = dense(&mut g, "head", v, 8, 4, 31).unwrap();
@@ -94,7 +99,12 @@ fn linear_graph() -> Graph {
 
 /// The graph compiled for TEST_INSECURE_BOOT_N11, as `fhec compile --bootstrap-preset` does.
 fn compile_linear() -> (Graph, Plan) {
-    let graph = linear_graph();
+    compile_linear_of(6)
+}
+
+/// [`linear_graph_of`] compiled for TEST_INSECURE_BOOT_N11.
+fn compile_linear_of(layers: u64) -> (Graph, Plan) {
+    let graph = linear_graph_of(layers);
     let (literal, spec) =
         fhec_runtime::exec::bootstrap_declaration(TEST_INSECURE_BOOT_N11).unwrap();
     let mut opts = options("TEST_INSECURE_N12_L8", 10).unwrap();
@@ -244,4 +254,112 @@ fn a_plan_with_sparse_bootstraps_runs_encrypted_within_its_bound() {
     // a wrong view or a missing replication errs by O(1).
     assert!(worst_ref < 1e-6, "decrypted vs reference {worst_ref:e}");
     assert!(worst_sim < 1e-6, "decrypted vs simulated {worst_sim:e}");
+}
+
+/// A plan whose first refreshes are full-slot and the later ones sparse (two circuit phases), run by
+/// the server on its key file: it holds one phase's bootstrapping keys at a time (the full circuit's,
+/// then, swapped in after the last full bootstrap, the sparse circuit's), and computes the same
+/// ciphertexts, bit for bit, as the executor holding every key, in order and in parallel, frame after
+/// frame.
+#[test]
+fn a_key_file_server_holds_one_circuit_phase_of_keys_at_a_time() {
+    use fhec_runtime::exec::files::{eval_keys_with_bootstrap_to_bytes, EvalKeyFile};
+    use fhec_runtime::exec::{
+        encrypt_inputs, generate_keys, key_memory, key_window_loads, ExecOptions, PlanDecryptor,
+        PlanExecutor, Schedule,
+    };
+    // 16 dense layers: several refreshes (2 levels each at TEST_INSECURE_BOOT_N11).
+    let (graph, mut plan) = compile_linear_of(16);
+    let boots: Vec<usize> = plan
+        .instrs
+        .iter()
+        .enumerate()
+        .filter(|(_, i)| matches!(i.op, CtOp::Bootstrap { .. }))
+        .map(|(k, _)| k)
+        .collect();
+    assert!(boots.len() >= 2, "{} bootstraps", boots.len());
+    // The first half refreshed by the full circuit (correct for any value, periodic or not).
+    for &k in &boots[..boots.len() / 2] {
+        if let CtOp::Bootstrap { x, .. } = plan.instrs[k].op {
+            plan.instrs[k].op = CtOp::bootstrap(x);
+        }
+    }
+    verify(&plan).unwrap();
+    let params = Parameters::new(&plan.params, AllowInsecure::YesForTestsOnly).unwrap();
+    let set = fhec_runtime::exec::bootstraps::PlanBootstraps::new(&plan, &params)
+        .unwrap()
+        .unwrap();
+    let phases: Vec<Vec<usize>> = set.phases().iter().map(|p| p.slots.clone()).collect();
+    assert_eq!(phases, vec![vec![1024], vec![16]]);
+    // The sparse circuit needs keys the full one does not (its trace), and the other way round.
+    let (full, sparse) = (set.phase_rotations(0), set.phase_rotations(1));
+    assert!(sparse.iter().any(|k| !full.contains(k)) && full.iter().any(|k| !sparse.contains(k)));
+
+    let keys = generate_keys(&plan, &params, None).unwrap();
+    let decryptor = PlanDecryptor::new(&params, keys.secret).unwrap();
+    let switch_back = keys.bootstrap.as_ref().unwrap().switch_back_bytes();
+    let bytes =
+        eval_keys_with_bootstrap_to_bytes(&plan, &params, &keys.eval, keys.bootstrap.as_ref());
+    let lazy = PlanExecutor::from_key_file(
+        &plan,
+        &params,
+        EvalKeyFile::from_bytes(bytes, &plan, &params, "eval.keys").unwrap(),
+    )
+    .unwrap();
+    let memory = key_memory(&plan, &params).unwrap();
+    let all = PlanExecutor::with_bootstrap(&plan, &params, keys.eval, keys.bootstrap).unwrap();
+    let mut swaps = Vec::new();
+    for (f, frame) in frames(&[1, 8], 2, 31, 1.0).unwrap().iter().enumerate() {
+        let x = frame[0].data.clone();
+        let cts = encrypt_inputs(&plan, &params, &keys.public, std::slice::from_ref(&x)).unwrap();
+        let every_key = all.run(cts.clone(), &ExecOptions::default()).unwrap();
+        assert_eq!(every_key.stats.circuit_key_swaps, 0, "in memory: no swap");
+        for schedule in [Schedule::Sequential, Schedule::Parallel { width: 2 }] {
+            let options = ExecOptions {
+                schedule,
+                ..ExecOptions::default()
+            };
+            let run = lazy.run(cts.clone(), &options).unwrap();
+            assert!(
+                run.outputs == every_key.outputs,
+                "frame {f}, {schedule:?}: the key-file run differs from the one holding every key"
+            );
+            let s = &run.stats;
+            // The largest phase's keys, exactly as predicted (the prediction adds the switch back
+            // from the sparse secret, which the run counts with the encapsulation keys).
+            assert_eq!(
+                s.resident_key_bytes + switch_back,
+                memory.resident_bytes,
+                "{s:?}"
+            );
+            assert!(
+                s.resident_key_bytes < every_key.stats.resident_key_bytes,
+                "one phase's keys ({}) are fewer than every circuit's ({})",
+                s.resident_key_bytes,
+                every_key.stats.resident_key_bytes
+            );
+            if schedule == Schedule::Sequential {
+                // In order the window does what `key_window_loads` predicts, phases included.
+                let predicted = key_window_loads(&plan, &params, None).unwrap();
+                assert_eq!(s.key_loads, predicted.loads, "{s:?}");
+                assert_eq!(s.peak_window_key_bytes, predicted.peak_bytes, "{s:?}");
+            }
+            swaps.push(s.circuit_key_swaps);
+        }
+        let got = decryptor
+            .decrypt_tensor(&plan.outputs[0], &every_key.outputs[0])
+            .unwrap();
+        let want = interpret(&graph, frame).unwrap();
+        let err = got
+            .iter()
+            .zip(&want[0].data)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max);
+        // As the all-sparse plan above (1e-6, 300x the measured error); the full circuit's refreshes
+        // are as precise at |m| <= 1.
+        assert!(err < 1e-6, "frame {f}: decrypted vs reference {err:e}");
+    }
+    // The first run swaps once (into the sparse phase); every later run swaps back to the full
+    // circuit's keys at its start, then into the sparse phase.
+    assert_eq!(swaps, vec![1, 2, 2, 2]);
 }

@@ -202,6 +202,34 @@ fn default_choice_note(depth: Option<u32>, chosen: &str, levels: u32) -> String 
     }
 }
 
+/// Counts a bootstrapping plan's keys in the report as the runtime makes and holds them: every
+/// circuit the plan bootstraps with (one per slot count; `full` is the preset's full-slot one, built
+/// beside the compile), merged as keygen merges them, and in the predicted peak the keys a server on
+/// its key file holds at once (`exec::key_memory`: one circuit phase's keys plus the window).
+fn count_server_keys(
+    out: &mut fhec_compiler::CompileOutput,
+    full: fhec_runtime::bootstrap::BootstrapCircuit,
+) -> Result<(), CompileCmdError> {
+    let params = full.params().clone();
+    let runtime = |e: fhec_runtime::exec::ExecError| CompileCmdError::Params(e.to_string());
+    let Some(set) = fhec_runtime::exec::bootstraps::PlanBootstraps::with_prebuilt(
+        &out.plan,
+        &params,
+        vec![full],
+    )
+    .map_err(runtime)?
+    else {
+        return Ok(());
+    };
+    let circuits = fhec_runtime::exec::plan_circuit_key_levels(&set);
+    out.report
+        .count_bootstrap_keys(&out.plan, &crate::encrypted_infer::cost_keys(&circuits));
+    let held =
+        fhec_runtime::exec::key_memory_with(&out.plan, &params, Some(set)).map_err(runtime)?;
+    out.report.count_server_keys(held.peak_bytes());
+    Ok(())
+}
+
 pub fn run(args: &CompileArgs) -> Result<(), CompileCmdError> {
     let start = Instant::now();
     let model_bytes = std::fs::read(&args.model).map_err(|source| CompileCmdError::Io {
@@ -336,12 +364,12 @@ pub fn run(args: &CompileArgs) -> Result<(), CompileCmdError> {
             return Ok(());
         }
     }
-    // The bootstrapping circuit's rotation keys belong in the report's key count; building the circuit
+    // The bootstrapping circuits' keys belong in the report's key count; building the full circuit
     // takes about 1.5 s at 2^16, so it runs beside the compile.
-    let boot_rotations = target
+    let full_circuit = target
         .bootstrap_preset
         .clone()
-        .map(|name| std::thread::spawn(move || fhec_runtime::exec::bootstrap_key_levels(&name)));
+        .map(|name| std::thread::spawn(move || fhec_runtime::exec::bootstrap_circuit(&name)));
     let mut out = compile(
         graph.clone(),
         options_for(&target),
@@ -368,22 +396,14 @@ pub fn run(args: &CompileArgs) -> Result<(), CompileCmdError> {
         }
         choice_note = Some(default_choice_note(depth, &target.params_name, levels));
     }
-    if let (Some(handle), Some(_)) = (boot_rotations, &target.bootstrap_preset) {
-        let levels = handle
+    if let (Some(handle), Some(_)) = (full_circuit, &target.bootstrap_preset) {
+        let built = handle
             .join()
             .map_err(|_| {
                 CompileCmdError::Params("building the bootstrapping circuit failed".into())
             })?
             .map_err(|e| CompileCmdError::Params(e.to_string()))?;
-        let bootstraps = out
-            .plan
-            .instrs
-            .iter()
-            .any(|i| matches!(i.op, fhec_ir::plan::CtOp::Bootstrap { .. }));
-        if bootstraps {
-            out.report
-                .count_bootstrap_keys(&out.plan, &crate::encrypted_infer::cost_keys(&levels));
-        }
+        count_server_keys(&mut out, built)?;
     }
     for (name, text) in &out.printed {
         eprintln!("// ----- after {name} -----\n{text}");

@@ -51,6 +51,10 @@ pub struct Args {
     /// again when needed. The keys of the running instruction's hoist group are always held.
     #[arg(long, value_name = "MIB", default_value_t = DEFAULT_KEY_WINDOW_MIB)]
     key_window_mib: u64,
+    /// Measurement only: run the plan's sparse-slot bootstraps with the full-slot circuit (same plan
+    /// and placement, one circuit's keys), to compare the two in one binary.
+    #[arg(long, hide = true)]
+    full_slot_bootstraps: bool,
 }
 
 pub fn run(args: Args) -> Result<(), CliError> {
@@ -133,6 +137,7 @@ fn settings<'a>(args: &Args, frames: Option<&'a std::path::Path>) -> InferSettin
         schedule: args.schedule.schedule(),
         live_bytes_limit: encrypted_infer::mib(args.live_memory_mib),
         key_window_bytes: encrypted_infer::mib(Some(args.key_window_mib)),
+        full_slot_bootstraps: args.full_slot_bootstraps,
     }
 }
 

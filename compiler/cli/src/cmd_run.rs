@@ -104,6 +104,8 @@ pub fn run(args: Args) -> Result<(), CliError> {
             "peak_window_key_bytes": s.peak_window_key_bytes,
             "key_evictions": s.key_evictions,
             "peak_cached_plaintexts": s.peak_cached_plaintexts,
+            "circuit_key_swaps": s.circuit_key_swaps,
+            "circuit_key_swap_seconds": s.circuit_key_swap_seconds,
             "schedule": format!("{:?}", args.schedule),
             "peak_rss_bytes": peak_rss_bytes(),
         });

@@ -199,9 +199,17 @@ pub fn write_keys(
 
 /// The summary line of a run's key loading.
 pub fn key_load_line(stats: &ExecStats) -> String {
+    let swaps = if stats.circuit_key_swaps > 0 {
+        format!(
+            "; bootstrapping keys swapped {} time(s) between circuit phases ({:.1} s)",
+            stats.circuit_key_swaps, stats.circuit_key_swap_seconds
+        )
+    } else {
+        String::new()
+    };
     format!(
         "keys: {:.2} GiB resident, {} loaded at first use ({:.1} s), at most {} ({:.2} GiB) held at once, \
-         {} dropped early for the window budget",
+         {} dropped early for the window budget{swaps}",
         stats.resident_key_bytes as f64 / GIB,
         stats.key_loads,
         stats.key_load_seconds,
@@ -238,21 +246,26 @@ impl Drop for ScratchDir {
     }
 }
 
-/// The bootstrapping circuit's keys as the compiler's key count takes them (the compiler cannot see
-/// the runtime's types; the CLI joins the two).
+/// The bootstrapping circuits' keys as the compiler's key count takes them (the compiler cannot see
+/// the runtime's types; the CLI joins the two): every circuit a plan uses (one per slot count), merged
+/// as keygen makes them, each key once at the highest level any circuit uses it.
 pub fn cost_keys(
-    levels: &fhec_runtime::exec::CircuitKeyLevels,
+    circuits: &[fhec_runtime::exec::CircuitKeyLevels],
 ) -> fhec_compiler::cost::BootstrapKeys {
     let level = |l: usize| u32::try_from(l).unwrap_or(u32::MAX);
-    fhec_compiler::cost::BootstrapKeys {
-        rotations: levels
-            .rotations
-            .iter()
-            .map(|&(k, l)| (k, level(l)))
-            .collect(),
-        conjugation_level: level(levels.conjugation),
-        relinearization_level: level(levels.relinearization),
+    let mut merged = fhec_compiler::cost::BootstrapKeys::default();
+    for levels in circuits {
+        merged.merge(&fhec_compiler::cost::BootstrapKeys {
+            rotations: levels
+                .rotations
+                .iter()
+                .map(|&(k, l)| (k, level(l)))
+                .collect(),
+            conjugation_level: level(levels.conjugation),
+            relinearization_level: level(levels.relinearization),
+        });
     }
+    merged
 }
 
 /// MemAvailable from /proc/meminfo, in bytes.
@@ -289,6 +302,8 @@ struct ParamsReport {
     log_scale: u32,
     /// Bootstraps per frame.
     bootstraps: usize,
+    /// Of those, the sparse-slot ones (values of few slots, refreshed by a smaller circuit).
+    sparse_bootstraps: usize,
 }
 
 /// Every key the client made, by kind (`fhec keygen` prints the same).
@@ -405,6 +420,10 @@ struct RunReport {
     key_evictions: usize,
     /// Most plaintexts (encoded constants) cached at once.
     peak_cached_plaintexts: usize,
+    /// Swaps of the bootstrapping keys between circuit phases (full-slot, then sparse-slot
+    /// refreshes) and their seconds; `resident_key_bytes` is the largest phase's.
+    circuit_key_swaps: usize,
+    circuit_key_swap_seconds: f64,
 }
 
 /// The ReLU approximation of `fhec compile`'s default (`--relu`), which `infer MODEL.onnx` uses too.
@@ -447,6 +466,10 @@ pub struct InferSettings<'a> {
     pub live_bytes_limit: Option<u64>,
     /// Most bytes of the plan's own rotation keys held at once (`--key-window-mib`).
     pub key_window_bytes: Option<u64>,
+    /// Run every sparse-slot bootstrap with the full-slot circuit (the hidden
+    /// `--full-slot-bootstraps`: the same plan and placement without the sparse circuits, for
+    /// measuring what they change).
+    pub full_slot_bootstraps: bool,
 }
 
 /// The default of `--key-window-mib` on `run` and `infer`. Rule: the issue's 8 GiB server target
@@ -606,6 +629,14 @@ pub fn run(target: InferTarget<'_>, settings: &InferSettings<'_>) -> Result<(), 
             (plan, graph, path.display().to_string())
         }
     };
+    let mut plan = plan;
+    if settings.full_slot_bootstraps {
+        for ins in &mut plan.instrs {
+            if let fhec_ir::plan::CtOp::Bootstrap { x, slots: Some(_) } = ins.op {
+                ins.op = fhec_ir::plan::CtOp::bootstrap(x);
+            }
+        }
+    }
     let params = plan_params(&plan, settings.allow_insecure)?;
     let (batch, frames_file) = match settings.frames {
         Some(path) => (
@@ -634,11 +665,17 @@ pub fn run(target: InferTarget<'_>, settings: &InferSettings<'_>) -> Result<(), 
         .iter()
         .filter(|i| matches!(i.op, fhec_ir::plan::CtOp::Bootstrap { .. }))
         .count();
+    let sparse_bootstraps = plan
+        .instrs
+        .iter()
+        .filter(|i| i.op.bootstrap_slots().is_some_and(|n| n < plan.slots))
+        .count();
     status(format!(
-        "{shown}: plan of {} instructions, N = 2^{}, {} bootstrap(s) per frame ({:.1} s); {} frame(s) from {frames_file}",
+        "{shown}: plan of {} instructions, N = 2^{}, {} bootstrap(s) per frame ({} sparse-slot; {:.1} s); {} frame(s) from {frames_file}",
         plan.instrs.len(),
         plan.params.log_n,
         plan_bootstraps,
+        sparse_bootstraps,
         start.elapsed().as_secs_f64(),
         frames.len()
     ));
@@ -724,6 +761,8 @@ pub fn run(target: InferTarget<'_>, settings: &InferSettings<'_>) -> Result<(), 
             peak_window_key_bytes: st.peak_window_key_bytes,
             key_evictions: st.key_evictions,
             peak_cached_plaintexts: st.peak_cached_plaintexts,
+            circuit_key_swaps: st.circuit_key_swaps,
+            circuit_key_swap_seconds: st.circuit_key_swap_seconds,
             instructions: st.instructions,
             rotations: st.rotations,
             hoisted_rotations: st.hoisted_rotations,
@@ -803,6 +842,7 @@ pub fn run(target: InferTarget<'_>, settings: &InferSettings<'_>) -> Result<(), 
             levels: plan.params.max_level(),
             log_scale: plan.params.log_default_scale,
             bootstraps,
+            sparse_bootstraps,
         },
         run: run_report,
     };

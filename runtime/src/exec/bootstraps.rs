@@ -22,12 +22,80 @@ use crate::ckks::{Ciphertext, Parameters};
 use crate::exec::client::bootstrap_preset_of;
 use crate::exec::error::ExecError;
 
+/// The slot counts `plan` bootstraps over (a bootstrap naming none: the plan's), each with its first
+/// bootstrap's instruction index.
+fn first_bootstrap_by_slots(plan: &Plan) -> BTreeMap<usize, usize> {
+    let mut counts: BTreeMap<usize, usize> = BTreeMap::new();
+    for (index, ins) in plan.instrs.iter().enumerate() {
+        if matches!(ins.op, CtOp::Bootstrap { .. }) {
+            let n = ins.op.bootstrap_slots().unwrap_or(plan.slots);
+            counts.entry(n).or_insert(index);
+        }
+    }
+    counts
+}
+
+/// The slot counts `plan` bootstraps over, ascending (the plan's own count for full-slot ones): one
+/// circuit each, without building them (what a compile report needs to count their keys).
+pub fn slot_counts_of(plan: &Plan) -> Vec<usize> {
+    first_bootstrap_by_slots(plan).into_keys().collect()
+}
+
 /// Every bootstrapping circuit one plan uses, by slot count.
 #[derive(Debug)]
 pub struct PlanBootstraps {
     /// The plan's slot count (a bootstrap naming no slot count uses it).
     full_slots: usize,
     circuits: BTreeMap<usize, BootstrapCircuit>,
+    /// The stretches of the plan in which the same circuits are in use (see [`CircuitPhase`]).
+    phases: Vec<CircuitPhase>,
+    /// A circuit moved out into the `Bootstrapper` (see [`PlanBootstraps::bootstrapper_circuit`]).
+    moved: Option<usize>,
+}
+
+/// A stretch of the plan in which the same circuits are in use: each circuit is in use from its
+/// first bootstrap to its last. A server reading its keys from a file holds only the current phase's
+/// circuit keys (the bundled models: the conv blocks' full-slot refreshes, then the dense blocks'
+/// sparse ones; two phases, each with one circuit's keys instead of both).
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct CircuitPhase {
+    /// The slot counts of the circuits in use, ascending.
+    pub slots: Vec<usize>,
+    /// The instruction index of the phase's last bootstrap: instructions up to it (after the previous
+    /// phase's last) run in this phase, and everything after the last phase's in the last.
+    pub last_bootstrap: usize,
+}
+
+/// The phases of `plan` (empty when it does not bootstrap).
+fn circuit_phases(plan: &Plan) -> Vec<CircuitPhase> {
+    let slots_at: Vec<(usize, usize)> = plan
+        .instrs
+        .iter()
+        .enumerate()
+        .filter(|(_, ins)| matches!(ins.op, CtOp::Bootstrap { .. }))
+        .map(|(i, ins)| (i, ins.op.bootstrap_slots().unwrap_or(plan.slots)))
+        .collect();
+    let mut span: BTreeMap<usize, (usize, usize)> = BTreeMap::new();
+    for &(i, n) in &slots_at {
+        let s = span.entry(n).or_insert((i, i));
+        s.1 = i;
+    }
+    let mut phases: Vec<CircuitPhase> = Vec::new();
+    for &(i, _) in &slots_at {
+        let live: Vec<usize> = span
+            .iter()
+            .filter(|(_, &(first, last))| first <= i && i <= last)
+            .map(|(&n, _)| n)
+            .collect();
+        match phases.last_mut() {
+            Some(p) if p.slots == live => p.last_bootstrap = i,
+            _ => phases.push(CircuitPhase {
+                slots: live,
+                last_bootstrap: i,
+            }),
+        }
+    }
+    phases
 }
 
 impl PlanBootstraps {
@@ -35,13 +103,18 @@ impl PlanBootstraps {
     /// parameters) with the shape of the bootstrapping preset whose literal the plan names. Building a
     /// circuit at N = 2^16 takes ~0.5 s (sparse) to ~5 s (full: the DFT matrices).
     pub fn new(plan: &Plan, params: &Parameters) -> Result<Option<Self>, ExecError> {
-        let mut counts: BTreeMap<usize, usize> = BTreeMap::new();
-        for (index, ins) in plan.instrs.iter().enumerate() {
-            if matches!(ins.op, CtOp::Bootstrap { .. }) {
-                let n = ins.op.bootstrap_slots().unwrap_or(plan.slots);
-                counts.entry(n).or_insert(index);
-            }
-        }
+        Self::with_prebuilt(plan, params, Vec::new())
+    }
+
+    /// [`PlanBootstraps::new`], taking the circuits of `prebuilt` whose slot count and parameters
+    /// match instead of building them again (a compiler that built the full circuit beside the
+    /// compile).
+    pub fn with_prebuilt(
+        plan: &Plan,
+        params: &Parameters,
+        mut prebuilt: Vec<BootstrapCircuit>,
+    ) -> Result<Option<Self>, ExecError> {
+        let counts = first_bootstrap_by_slots(plan);
         let Some(&first) = counts.values().min() else {
             return Ok(None);
         };
@@ -67,7 +140,13 @@ impl PlanBootstraps {
                 log_slots: n.trailing_zeros(),
                 ..preset.boot.clone()
             };
-            let circuit = BootstrapCircuit::new(params, &boot)?;
+            let ready = prebuilt.iter().position(|c| {
+                c.boot_params() == &boot && c.params().fingerprint() == params.fingerprint()
+            });
+            let circuit = match ready {
+                Some(k) => prebuilt.swap_remove(k),
+                None => BootstrapCircuit::new(params, &boot)?,
+            };
             // Every circuit must return at the level the plan was scheduled for.
             let level = circuit.output_level();
             if *output_level.get_or_insert(level) != level
@@ -89,21 +168,102 @@ impl PlanBootstraps {
         Ok(Some(Self {
             full_slots: plan.slots,
             circuits,
+            phases: circuit_phases(plan),
+            moved: None,
         }))
+    }
+
+    /// The phases of the plan, in plan order (one when every circuit is in use across all of them).
+    pub fn phases(&self) -> &[CircuitPhase] {
+        &self.phases
+    }
+
+    /// The phase instruction `index` runs in: the first whose last bootstrap is at or after it.
+    pub fn phase_at(&self, index: usize) -> usize {
+        self.phases
+            .iter()
+            .position(|p| p.last_bootstrap >= index)
+            .unwrap_or(self.phases.len().saturating_sub(1))
+    }
+
+    /// The left rotations the circuits of `phase` need, sorted, each once.
+    pub fn phase_rotations(&self, phase: usize) -> Vec<i64> {
+        let slots = self
+            .phases
+            .get(phase)
+            .map_or(&[][..], |p| p.slots.as_slice());
+        self.rotations_of(slots)
+    }
+
+    /// The levels the circuits of `phase` use their keys at, merged.
+    pub fn phase_key_levels(&self, phase: usize) -> KeyLevels {
+        let mut levels = KeyLevels::default();
+        for n in self
+            .phases
+            .get(phase)
+            .map_or(&[][..], |p| p.slots.as_slice())
+        {
+            if let Some(c) = self.circuits.get(n) {
+                levels.merge(&c.key_levels());
+            }
+        }
+        levels
+    }
+
+    /// The left rotations every phase's circuits need (the keys a server on a key file holds for the
+    /// whole run), sorted.
+    pub fn resident_rotations(&self) -> Vec<i64> {
+        let mut common = self.phase_rotations(0);
+        for p in 1..self.phases.len() {
+            let theirs = self.phase_rotations(p);
+            common.retain(|k| theirs.binary_search(k).is_ok());
+        }
+        common
+    }
+
+    fn rotations_of(&self, slots: &[usize]) -> Vec<i64> {
+        let mut v: Vec<i64> = slots
+            .iter()
+            .filter_map(|n| self.circuits.get(n))
+            .flat_map(BootstrapCircuit::rotations)
+            .collect();
+        v.sort_unstable();
+        v.dedup();
+        v
+    }
+
+    /// The circuit to build a `Bootstrapper` with. Every bootstrap runs the circuit of its slot count
+    /// through `Bootstrapper::bootstrap_with`, so the bootstrapper's own circuit only sets its
+    /// parameters: a plan with one circuit moves it into the bootstrapper (the full circuit's DFT
+    /// diagonals, ~50 MiB at 2^16, are then held once), a plan with several gives it a copy of the
+    /// smallest (a few MiB; the set keeps every circuit, as each phase's bootstrapper needs them).
+    pub fn bootstrapper_circuit(&mut self) -> Option<BootstrapCircuit> {
+        if self.circuits.len() == 1 {
+            let (&n, _) = self.circuits.iter().next()?;
+            self.moved = Some(n);
+            return self.circuits.remove(&n);
+        }
+        self.smallest().cloned()
+    }
+
+    /// The circuit of the fewest slots.
+    pub fn smallest(&self) -> Option<&BootstrapCircuit> {
+        self.circuits.values().next()
     }
 
     /// The slot counts bootstrapped, ascending.
     pub fn slot_counts(&self) -> Vec<usize> {
-        self.circuits.keys().copied().collect()
+        self.circuits.keys().copied().chain(self.moved).collect()
     }
 
-    /// The circuit of `slots` slots (`None`: the plan's full count).
+    /// The circuit of `slots` slots (`None`: the plan's full count); `None` also after it moved into a
+    /// bootstrapper ([`PlanBootstraps::bootstrapper_circuit`]).
     pub fn circuit(&self, slots: Option<usize>) -> Option<&BootstrapCircuit> {
         self.circuits.get(&slots.unwrap_or(self.full_slots))
     }
 
-    /// The circuit a `Bootstrapper` is built with: the full-slot one when the plan uses it, else the
-    /// largest (every other circuit runs through [`Bootstrapper::bootstrap_with`] on its keys).
+    /// The largest circuit (the full-slot one when the plan uses it): the one whose parameters the
+    /// encapsulation keys are made for (every circuit shares them).
     pub fn primary(&self) -> Option<&BootstrapCircuit> {
         self.circuits.values().next_back()
     }
@@ -111,14 +271,8 @@ impl PlanBootstraps {
     /// The left rotations whose keys the circuits need together, sorted, each once (conjugation
     /// and relinearisation come on top, as for one circuit).
     pub fn rotations(&self) -> Vec<i64> {
-        let mut v: Vec<i64> = self
-            .circuits
-            .values()
-            .flat_map(BootstrapCircuit::rotations)
-            .collect();
-        v.sort_unstable();
-        v.dedup();
-        v
+        let all: Vec<usize> = self.circuits.keys().copied().collect();
+        self.rotations_of(&all)
     }
 
     /// The levels the circuits use their keys at, merged: each key at the highest level any circuit
@@ -142,7 +296,8 @@ impl PlanBootstraps {
         slots: Option<usize>,
     ) -> Result<Ciphertext, ExecError> {
         let n = slots.unwrap_or(self.full_slots);
-        let circuit = self.circuits.get(&n).ok_or(ExecError::Inputs {
+        let own = (self.moved == Some(n)).then(|| boot.circuit());
+        let circuit = self.circuits.get(&n).or(own).ok_or(ExecError::Inputs {
             what: format!(
                 "no bootstrapping circuit for {n} slots was built for this plan (built: {:?})",
                 self.slot_counts()

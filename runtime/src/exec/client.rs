@@ -107,13 +107,28 @@ pub struct CircuitKeyLevels {
 
 /// [`CircuitKeyLevels`] of preset `name`. Builds the circuit's DFT matrices: about 1.5 s at N = 2^16.
 pub fn bootstrap_key_levels(name: &str) -> Result<CircuitKeyLevels, ExecError> {
+    Ok(circuit_key_levels(&bootstrap_circuit(name)?))
+}
+
+/// The full-slot bootstrapping circuit of preset `name`, on the preset's parameters (which a plan for
+/// the preset has; [`crate::exec::bootstraps::PlanBootstraps::with_prebuilt`] takes it).
+pub fn bootstrap_circuit(name: &str) -> Result<BootstrapCircuit, ExecError> {
     let preset = BootstrapPreset::named(name)?;
     let params = Parameters::new(
         &preset.literal,
         fhec_ir::ckks_params::AllowInsecure::YesForTestsOnly,
     )?;
-    let circuit = BootstrapCircuit::new(&params, &preset.boot)?;
-    Ok(circuit_key_levels(&circuit))
+    Ok(BootstrapCircuit::new(&params, &preset.boot)?)
+}
+
+/// [`CircuitKeyLevels`] of every circuit of `set` (one per slot count the plan bootstraps over):
+/// what a compile report merges to count the keys as the plan's keygen makes them.
+pub fn plan_circuit_key_levels(set: &PlanBootstraps) -> Vec<CircuitKeyLevels> {
+    set.slot_counts()
+        .into_iter()
+        .filter_map(|n| set.circuit(Some(n)))
+        .map(circuit_key_levels)
+        .collect()
 }
 
 /// [`CircuitKeyLevels`] of a built circuit.
@@ -183,37 +198,128 @@ struct KeyPlan {
     bytes: u64,
 }
 
-impl KeyPlan {
-    fn new(plan: &Plan, params: &Parameters) -> Result<Self, ExecError> {
+/// The highest level the plan's own instructions use each key at (the bootstrapping circuits' uses
+/// not included).
+#[derive(Clone, Debug, Default)]
+pub(crate) struct PlanKeyLevels {
+    /// By Galois element.
+    pub rotations: BTreeMap<u64, usize>,
+    pub conjugation: Option<usize>,
+    pub relinearization: Option<usize>,
+}
+
+fn raise(slot: &mut Option<usize>, level: usize) {
+    *slot = Some(slot.map_or(level, |l| l.max(level)));
+}
+
+impl PlanKeyLevels {
+    pub fn new(plan: &Plan, params: &Parameters) -> Self {
         let n = params.n();
         let top = params.max_level();
-        // Highest level each kind of key is used at by the plan's instructions.
-        let mut rotation_level: BTreeMap<u64, usize> = BTreeMap::new();
-        let mut conjugation_level: Option<usize> = None;
-        let mut relin_level: Option<usize> = None;
-        let raise = |slot: &mut Option<usize>, level: usize| {
-            *slot = Some(slot.map_or(level, |l| l.max(level)));
-        };
+        let mut levels = Self::default();
         for ins in &plan.instrs {
             let level = (ins.level as usize).min(top);
             match ins.op {
                 CtOp::Rotate { steps, .. } => {
                     let g = galois_element_for_rotation(steps, n);
-                    let l = rotation_level.entry(g).or_insert(level);
+                    let l = levels.rotations.entry(g).or_insert(level);
                     *l = (*l).max(level);
                 }
-                CtOp::Conjugate { .. } => raise(&mut conjugation_level, level),
-                CtOp::Relinearize { .. } | CtOp::MulCt { .. } => raise(&mut relin_level, level),
+                CtOp::Conjugate { .. } => raise(&mut levels.conjugation, level),
+                CtOp::Relinearize { .. } | CtOp::MulCt { .. } => {
+                    raise(&mut levels.relinearization, level)
+                }
                 _ => {}
             }
         }
+        levels
+    }
+}
+
+/// The level a server on a key file holds each key at, when the plan has several circuit phases
+/// (`PlanBootstraps::phases`; otherwise every key stays as keygen made it, which is already each
+/// user's highest level). The file holds each key once, at the highest level of all its users; held
+/// for fewer of them, it is cut to theirs (`files::truncate_key`).
+#[derive(Clone, Debug, Default)]
+pub(crate) struct ServedLevels {
+    /// A window key (a plan rotation some phase's circuits lack): the plan's own level.
+    pub window: std::collections::HashMap<u64, usize>,
+    /// Per phase, the engine's keys (file tags: Galois elements, `RELINEARIZATION_TAG`) at the
+    /// highest level the phase's circuits or the plan use them at.
+    pub phases: Vec<std::collections::HashMap<u64, usize>>,
+}
+
+impl ServedLevels {
+    /// Empty (nothing cut) unless `set` has several phases.
+    pub fn new(plan: &Plan, params: &Parameters, set: Option<&PlanBootstraps>) -> Self {
+        let Some(set) = set.filter(|s| s.phases().len() > 1) else {
+            return Self::default();
+        };
+        let own = PlanKeyLevels::new(plan, params);
+        let conjugation = galois_element_for_conjugation(params.n());
+        let phases = (0..set.phases().len())
+            .map(|p| {
+                let circuits = set.phase_key_levels(p);
+                let mut m: std::collections::HashMap<u64, usize> = circuits
+                    .rotations
+                    .iter()
+                    .map(|(&g, &l)| (g, l.max(own.rotations.get(&g).copied().unwrap_or(0))))
+                    .collect();
+                m.insert(
+                    conjugation,
+                    circuits.conjugation.max(own.conjugation.unwrap_or(0)),
+                );
+                m.insert(
+                    crate::exec::files::RELINEARIZATION_TAG,
+                    circuits
+                        .relinearization
+                        .max(own.relinearization.unwrap_or(0)),
+                );
+                m
+            })
+            .collect();
+        Self {
+            window: own.rotations.into_iter().collect(),
+            phases,
+        }
+    }
+
+    /// The level to hold key `tag` at in `phase` (`None`: as stored).
+    pub fn in_phase(&self, phase: usize, tag: u64) -> Option<usize> {
+        self.phases.get(phase).and_then(|m| m.get(&tag).copied())
+    }
+
+    /// The level to hold window key `g` at (`None`: as stored).
+    pub fn in_window(&self, g: u64) -> Option<usize> {
+        self.window.get(&g).copied()
+    }
+}
+
+impl KeyPlan {
+    fn new(plan: &Plan, params: &Parameters) -> Result<Self, ExecError> {
+        Self::with_circuits(plan, params, PlanBootstraps::new(plan, params)?)
+    }
+
+    /// `circuits`: the plan's bootstrapping circuits (`PlanBootstraps::new(plan, params)`).
+    fn with_circuits(
+        plan: &Plan,
+        params: &Parameters,
+        circuits: Option<PlanBootstraps>,
+    ) -> Result<Self, ExecError> {
+        let n = params.n();
+        let top = params.max_level();
+        // Highest level each kind of key is used at by the plan's instructions.
+        let own = PlanKeyLevels::new(plan, params);
+        let mut rotation_level = own.rotations;
+        let mut conjugation_level = own.conjugation;
+        let mut relin_level = own.relinearization;
         let declared: std::collections::HashSet<u64> = plan
             .rotations
             .iter()
             .map(|&k| galois_element_for_rotation(k, n))
             .collect();
         // Every bootstrapping circuit the plan uses (one per slot count), their keys together.
-        let circuit = PlanBootstraps::new(plan, params)?;
+        let circuit = circuits;
         let mut bootstrap_rotations = 0;
         if let Some(c) = &circuit {
             // The circuits' keys at the levels they use them (or the plan's, if higher): 4.98 ->
@@ -267,11 +373,34 @@ impl KeyPlan {
         (q_len.div_ceil(params.alpha()) * 2 * (q_len + params.p().len()) * params.n() * 8) as u64
     }
 
-    fn rotation_sizes(&self, params: &Parameters) -> std::collections::HashMap<u64, u64> {
+    /// Memory of each rotation key as a server on a key file holds it for the plan: keygen's
+    /// level, or the plan's own when `served` cuts it (a window key of a phased plan).
+    fn rotation_sizes(
+        &self,
+        params: &Parameters,
+        served: &ServedLevels,
+    ) -> std::collections::HashMap<u64, u64> {
         self.rotations
             .iter()
-            .map(|&(g, l)| (g, Self::key_bytes_at(params, l)))
+            .map(|&(g, l)| {
+                let held = served.in_window(g).map_or(l, |w| w.min(l));
+                (g, Self::key_bytes_at(params, held))
+            })
             .collect()
+    }
+
+    /// The level keygen makes the key with file tag `tag` at (`None`: not made).
+    fn level_of(&self, params: &Parameters, tag: u64) -> Option<usize> {
+        if tag == crate::exec::files::RELINEARIZATION_TAG {
+            return self.relinearization;
+        }
+        if tag == galois_element_for_conjugation(params.n()) {
+            return self.conjugation;
+        }
+        self.rotations
+            .iter()
+            .find(|&&(g, _)| g == tag)
+            .map(|&(_, l)| l)
     }
 
     fn counts(&self) -> KeyCounts {
@@ -296,11 +425,13 @@ pub fn held_key_bytes(eval: &EvaluationKeys) -> u64 {
 }
 
 /// What the server holds of the keys while it runs the plan from its key file
-/// ([`crate::exec::PlanExecutor::from_key_file`]): the resident keys (the bootstrapping circuit's
-/// rotations, conjugation, relinearisation, the switch back from the sparse secret) for the whole run,
-/// and each other rotation key from its first to its last use in plan order.
+/// ([`crate::exec::PlanExecutor::from_key_file`]): the resident keys (the bootstrapping circuits'
+/// rotations, conjugation, relinearisation, the switch back from the sparse secret), and each other
+/// rotation key from its first to its last use in plan order.
 #[derive(Clone, Debug, Default, PartialEq, Eq)]
 pub struct KeyMemory {
+    /// The resident keys of the largest circuit phase (`PlanBootstraps::phases`: the server holds one
+    /// phase's circuit keys at a time; with one phase, every circuit's).
     pub resident_bytes: u64,
     /// The most bytes and keys of the plan's own rotation keys alive at once (in plan order; the
     /// parallel schedule holds a subset of that at any time).
@@ -318,18 +449,21 @@ impl KeyMemory {
 
 /// The server's key memory for `plan` (see [`KeyMemory`]).
 pub fn key_memory(plan: &Plan, params: &Parameters) -> Result<KeyMemory, ExecError> {
-    let key_plan = KeyPlan::new(plan, params)?;
+    key_memory_with(plan, params, PlanBootstraps::new(plan, params)?)
+}
+
+/// [`key_memory`] with the plan's circuits already built (`PlanBootstraps::new(plan, params)`).
+pub fn key_memory_with(
+    plan: &Plan,
+    params: &Parameters,
+    circuits: Option<PlanBootstraps>,
+) -> Result<KeyMemory, ExecError> {
+    let key_plan = KeyPlan::with_circuits(plan, params, circuits)?;
     let n = params.n();
-    let resident: std::collections::HashSet<u64> = key_plan
-        .circuit
-        .as_ref()
-        .map(|c| {
-            c.rotations()
-                .into_iter()
-                .map(|k| galois_element_for_rotation(k, n))
-                .collect()
-        })
-        .unwrap_or_default();
+    let circuits = key_plan.circuit.as_ref();
+    let resident = crate::exec::keywindow::resident_elements(params, circuits);
+    let served = ServedLevels::new(plan, params, circuits);
+    let sizes = key_plan.rotation_sizes(params, &served);
     // First and last instruction rotating with each window key; a hoisted rotation uses its key at its
     // group's leader, which computes the whole group (and is where the executor loads it).
     let flow = crate::exec::dataflow::Dataflow::new(plan);
@@ -352,27 +486,41 @@ pub fn key_memory(plan: &Plan, params: &Parameters) -> Result<KeyMemory, ExecErr
         }
     }
     let mut memory = KeyMemory::default();
-    // Size of each key as keygen makes it (level-truncated to its last-use level).
+    // Size of each key as the server holds it (keygen's level-truncated key, or cut to the plan's
+    // level: `ServedLevels`).
     let mut events: Vec<(usize, bool, u64)> = Vec::new();
-    for &(g, level) in &key_plan.rotations {
-        let bytes = KeyPlan::key_bytes_at(params, level);
-        match span.get(&g) {
-            Some(&(first, last)) => {
-                memory.all_window_bytes += bytes;
-                events.push((first, true, bytes));
-                events.push((last, false, bytes));
-            }
-            // Resident (the circuit's), or declared but never used (never loaded).
-            None if resident.contains(&g) => memory.resident_bytes += bytes,
-            None => {}
+    for &(g, _) in &key_plan.rotations {
+        let bytes = sizes.get(&g).copied().unwrap_or(0);
+        // Resident keys (the circuits') and declared ones nothing uses (never loaded) have no span.
+        if let Some(&(first, last)) = span.get(&g) {
+            memory.all_window_bytes += bytes;
+            events.push((first, true, bytes));
+            events.push((last, false, bytes));
         }
     }
-    memory.resident_bytes += key_plan.bytes
-        - key_plan
-            .rotations
-            .iter()
-            .map(|&(_, l)| KeyPlan::key_bytes_at(params, l))
-            .sum::<u64>();
+    // The engine's keys in the largest phase (all circuits' when the plan has one phase): the
+    // circuits' rotations, conjugation and relinearisation, each at the level the server holds it
+    // at, plus the switch back. A window key some phase's circuits hold is counted in both (the
+    // executor then uses the engine's instead of loading it): an upper bound.
+    let phases = circuits.map_or(1, |c| c.phases().len().max(1));
+    let largest_phase = (0..phases)
+        .map(|p| {
+            crate::exec::keywindow::phase_elements(params, circuits, p)
+                .iter()
+                .filter_map(|&tag| {
+                    let made = key_plan.level_of(params, tag)?;
+                    let held = served.in_phase(p, tag).map_or(made, |l| l.min(made));
+                    Some(KeyPlan::key_bytes_at(params, held))
+                })
+                .sum::<u64>()
+        })
+        .max()
+        .unwrap_or(0);
+    let switch_back = key_plan
+        .circuit
+        .as_ref()
+        .map_or(0, |_| KeyPlan::key_bytes_at(params, params.max_level()));
+    memory.resident_bytes = largest_phase + switch_back;
     // Loads before drops at the same instruction (a key used once is alive during it).
     events.sort_by_key(|&(at, load, _)| (at, !load));
     let (mut bytes, mut keys) = (0u64, 0usize);
@@ -415,16 +563,25 @@ pub fn key_window_loads(
     let resident = crate::exec::keywindow::resident_elements(params, key_plan.circuit.as_ref());
     let flow = crate::exec::dataflow::Dataflow::new(plan);
     let window = crate::exec::keywindow::WindowUses::new(plan, params, &flow, &resident);
-    let size = key_plan.rotation_sizes(params);
+    let served = ServedLevels::new(plan, params, key_plan.circuit.as_ref());
+    let size = key_plan.rotation_sizes(params, &served);
     let bytes_of = |g: u64| size.get(&g).copied().unwrap_or(0);
     let mut loaded: std::collections::BTreeSet<u64> = std::collections::BTreeSet::new();
     let mut held = 0u64;
     let mut out = WindowLoads::default();
+    // With several circuit phases, a window key the current phase's circuits hold is not loaded.
+    let phased = key_plan.circuit.as_ref().filter(|c| c.phases().len() > 1);
+    let phase_keys: Vec<std::collections::HashSet<u64>> = phased.map_or_else(Vec::new, |c| {
+        (0..c.phases().len())
+            .map(|p| crate::exec::keywindow::phase_elements(params, Some(c), p))
+            .collect()
+    });
     for (i, need) in window.needs.iter().enumerate() {
+        let engine_keys = phased.and_then(|c| phase_keys.get(c.phase_at(i)));
         let wanted: Vec<u64> = need
             .iter()
             .copied()
-            .filter(|g| !loaded.contains(g))
+            .filter(|g| !loaded.contains(g) && !engine_keys.is_some_and(|h| h.contains(g)))
             .collect();
         if !wanted.is_empty() {
             let incoming: u64 = wanted.iter().map(|&g| bytes_of(g)).sum();
@@ -453,12 +610,14 @@ pub fn key_window_loads(
     Ok(out)
 }
 
-/// Memory of each rotation key as keygen makes it for `plan` (level-truncated), by Galois element.
+/// Memory of each rotation key as a server on a key file holds it for `plan`
+/// ([`KeyPlan::rotation_sizes`]), by Galois element.
 pub(crate) fn rotation_key_sizes(
     plan: &Plan,
     params: &Parameters,
+    served: &ServedLevels,
 ) -> Result<std::collections::HashMap<u64, u64>, ExecError> {
-    Ok(KeyPlan::new(plan, params)?.rotation_sizes(params))
+    Ok(KeyPlan::new(plan, params)?.rotation_sizes(params, served))
 }
 
 /// Every key `generate_keys` makes for `plan`, by kind.

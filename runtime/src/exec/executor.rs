@@ -8,6 +8,7 @@
 //! primes' deviation from their bit sizes, which bounds the per-step check below.
 
 use std::collections::{BTreeSet, HashMap, HashSet};
+use std::sync::RwLock;
 use std::time::Instant;
 
 use fhec_ir::plan::{CtId, CtOp, Instr, Plan, PtId};
@@ -88,6 +89,11 @@ pub struct ExecStats {
     /// Window keys dropped under `ExecOptions::key_window_bytes` before their last use (each is loaded
     /// again, and counted again in `key_loads`).
     pub key_evictions: usize,
+    /// Times an executor on a key file swapped the bootstrapping keys it holds for the next circuit
+    /// phase's (`PlanBootstraps::phases`: dropping the circuits no longer in use, reading those coming
+    /// into use), and the seconds that took. `resident_key_bytes` is then the largest phase's.
+    pub circuit_key_swaps: usize,
+    pub circuit_key_swap_seconds: f64,
 }
 
 impl ExecStats {
@@ -243,7 +249,6 @@ impl Schedule {
 pub struct PlanExecutor<'p> {
     plan: &'p Plan,
     params: Parameters,
-    engine: Engine,
     encoder: Encoder,
     /// Bound of the drift of true scales from nominal ones (log2), see the module notes.
     drift_budget: f64,
@@ -254,9 +259,13 @@ pub struct PlanExecutor<'p> {
     flow: Dataflow,
     /// The keys read from the key file per run, when the executor was opened on one.
     lazy: Option<LazyKeys>,
-    resident_key_bytes: u64,
+    /// The evaluator, and which circuit phase's keys it holds (an executor on a key file with several
+    /// phases swaps them during a run, between batches).
+    engine: RwLock<EngineSlot>,
     /// The plan's bootstrapping circuits by slot count (all on the bootstrapper's keys).
     bootstraps: Option<PlanBootstraps>,
+    /// Whether the engine's keys follow the circuit phases (a key file and more than one phase).
+    phased: bool,
 }
 
 /// What evaluates: an evaluator, or a bootstrapper (which holds the evaluator over the same keys).
@@ -264,6 +273,32 @@ pub struct PlanExecutor<'p> {
 enum Engine {
     Plain(Evaluator),
     Bootstrapping(Box<Bootstrapper>),
+}
+
+impl Engine {
+    fn eval(&self) -> &Evaluator {
+        match self {
+            Engine::Plain(e) => e,
+            Engine::Bootstrapping(b) => b.evaluator(),
+        }
+    }
+}
+
+/// The engine with the circuit phase its keys serve.
+#[derive(Debug)]
+struct EngineSlot {
+    /// `None` only while a phase swap reads the next phase's keys.
+    engine: Option<Engine>,
+    phase: usize,
+    /// Memory of the switching keys the engine holds.
+    key_bytes: u64,
+}
+
+fn poisoned<T>(_: T) -> ExecError {
+    ExecError::Inputs {
+        what: "a run panicked while swapping the bootstrapping keys; build the executor again"
+            .into(),
+    }
 }
 
 /// A plaintext cache key: constant, level, scale bits.
@@ -309,15 +344,21 @@ impl<'p> PlanExecutor<'p> {
     ) -> Result<Self, ExecError> {
         check_params(plan, params)?;
         let set = PlanBootstraps::new(plan, params)?;
-        // Every circuit's keys are held, not only the primary one's.
+        // The keys of the first phase's circuits are held now; the window serves every plan rotation
+        // whose key some phase's circuits lack (`resident_elements`).
         let resident = crate::exec::keywindow::resident_elements(params, set.as_ref());
-        let keys = file.load_set(resident.iter().copied())?;
+        let served = crate::exec::client::ServedLevels::new(plan, params, set.as_ref());
+        let keys = file.load_set_up_to(
+            crate::exec::keywindow::phase_elements(params, set.as_ref(), 0)
+                .into_iter()
+                .map(|t| (t, served.in_phase(0, t))),
+        )?;
         let bootstrap = match set {
             Some(_) => file.load_encapsulation()?,
             None => None,
         };
         let flow = Dataflow::new(plan);
-        let lazy = LazyKeys::new(plan, params, &flow, &resident, file)?;
+        let lazy = LazyKeys::new(plan, params, &flow, &resident, file, served)?;
         Self::build(plan, params, keys, bootstrap, set, Some(lazy))
     }
 
@@ -329,9 +370,12 @@ impl<'p> PlanExecutor<'p> {
         bootstraps: Option<PlanBootstraps>,
         lazy: Option<LazyKeys>,
     ) -> Result<Self, ExecError> {
-        let resident_key_bytes = crate::exec::client::held_key_bytes(&keys);
-        let circuit: Option<BootstrapCircuit> =
-            bootstraps.as_ref().and_then(|s| s.primary().cloned());
+        let key_bytes = crate::exec::client::held_key_bytes(&keys);
+        let phased = lazy.is_some() && bootstraps.as_ref().is_some_and(|s| s.phases().len() > 1);
+        let mut bootstraps = bootstraps;
+        let circuit: Option<BootstrapCircuit> = bootstraps
+            .as_mut()
+            .and_then(PlanBootstraps::bootstrapper_circuit);
         let engine = match (circuit, bootstrap) {
             (None, _) => Engine::Plain(Evaluator::new(params, keys)?),
             (Some(_), None) => {
@@ -359,22 +403,59 @@ impl<'p> PlanExecutor<'p> {
         Ok(Self {
             plan,
             params: params.clone(),
-            engine,
             encoder: Encoder::new(params),
             drift_budget: 64.0 * drift,
             product_scales: exact_product_scales(plan, params),
             flow: Dataflow::new(plan),
             lazy,
-            resident_key_bytes,
+            engine: RwLock::new(EngineSlot {
+                engine: Some(engine),
+                phase: 0,
+                key_bytes,
+            }),
             bootstraps,
+            phased,
         })
     }
 
-    fn eval(&self) -> &Evaluator {
-        match &self.engine {
-            Engine::Plain(e) => e,
-            Engine::Bootstrapping(b) => b.evaluator(),
-        }
+    /// Swaps the engine's bootstrapping keys for circuit phase `phase`'s: the current keys are
+    /// dropped first, then the phase's (its circuits' rotations, conjugation, relinearisation, the
+    /// encapsulation keys) read from the key file, so that one phase's keys are held at a time.
+    /// Returns the bytes of the keys now held.
+    fn swap_phase(&self, phase: usize, stats: &mut ExecStats) -> Result<u64, ExecError> {
+        let (Some(lazy), Some(set)) = (&self.lazy, &self.bootstraps) else {
+            return Err(ExecError::Inputs {
+                what: "circuit phases need an executor on a key file".into(),
+            });
+        };
+        let start = Instant::now();
+        let mut slot = self.engine.write().map_err(poisoned)?;
+        slot.engine = None;
+        let keys = lazy.file.load_set_up_to(
+            crate::exec::keywindow::phase_elements(&self.params, Some(set), phase)
+                .into_iter()
+                .map(|t| (t, lazy.served.in_phase(phase, t))),
+        )?;
+        let key_bytes = crate::exec::client::held_key_bytes(&keys);
+        let extra = lazy
+            .file
+            .load_encapsulation()?
+            .ok_or(ExecError::BootstrapUnsupported {
+                index: first_bootstrap(self.plan).unwrap_or(0),
+                node: ": the key file holds no encapsulation keys".into(),
+            })?;
+        let circuit = set.smallest().cloned().ok_or(ExecError::Inputs {
+            what: "the plan's bootstrapping circuits were not built".into(),
+        })?;
+        slot.engine = Some(Engine::Bootstrapping(Box::new(Bootstrapper::new(
+            circuit,
+            extra.join(keys),
+        )?)));
+        slot.phase = phase;
+        slot.key_bytes = key_bytes;
+        stats.circuit_key_swaps += 1;
+        stats.circuit_key_swap_seconds += start.elapsed().as_secs_f64();
+        Ok(key_bytes)
     }
 
     pub fn params(&self) -> &Parameters {
@@ -506,9 +587,20 @@ impl<'p> PlanExecutor<'p> {
             window: KeyWindow::new(self.lazy.as_ref(), options.key_window_bytes),
         };
         let mut stats = ExecStats::default();
+        let mut resident_peak = self.engine.read().map_err(poisoned)?.key_bytes;
 
         while state.next < plan.instrs.len() {
-            let batch = self.select_batch(&state, width, &limits);
+            if let (true, Some(set)) = (self.phased, &self.bootstraps) {
+                let want = set.phase_at(state.next);
+                if self.engine.read().map_err(poisoned)?.phase != want {
+                    resident_peak = resident_peak.max(self.swap_phase(want, &mut stats)?);
+                }
+            }
+            let slot = self.engine.read().map_err(poisoned)?;
+            let engine = slot.engine.as_ref().ok_or(ExecError::Inputs {
+                what: "the bootstrapping keys were not read back after a phase swap".into(),
+            })?;
+            let batch = self.select_batch(&state, width, &limits, slot.phase, engine.eval());
             self.encode_ahead(&batch, &mut state, &mut stats)?;
             let boots = batch
                 .iter()
@@ -531,20 +623,25 @@ impl<'p> PlanExecutor<'p> {
                 }
             }
             stats.widest_batch = stats.widest_batch.max(compute.len());
-            state
-                .window
-                .load_for(self.lazy.as_ref(), &self.params, &compute, state.next)?;
+            state.window.load_for(
+                self.lazy.as_ref(),
+                &self.params,
+                &compute,
+                state.next,
+                engine.eval(),
+            )?;
             let computed: Vec<Result<Step, ExecError>> = if compute.len() <= 1 {
                 compute
                     .iter()
-                    .map(|&i| self.step(i, &state.values, &state.cache, &state.window))
+                    .map(|&i| self.step(engine, i, &state.values, &state.cache, &state.window))
                     .collect()
             } else {
                 compute
                     .par_iter()
-                    .map(|&i| self.step(i, &state.values, &state.cache, &state.window))
+                    .map(|&i| self.step(engine, i, &state.values, &state.cache, &state.window))
                     .collect()
             };
+            drop(slot);
             for step in computed {
                 steps.push(step?);
             }
@@ -637,7 +734,7 @@ impl<'p> PlanExecutor<'p> {
         stats.instructions = plan.instrs.len();
         stats.sequential_peak_live_ciphertexts = flow.sequential_peak;
         stats.sequential_peak_live_bytes = flow.sequential_peak_bytes;
-        stats.resident_key_bytes = self.resident_key_bytes;
+        stats.resident_key_bytes = resident_peak;
         stats.key_loads = state.window.loads;
         stats.key_load_seconds = state.window.load_seconds;
         stats.peak_window_keys = state.window.peak_keys;
@@ -655,7 +752,14 @@ impl<'p> PlanExecutor<'p> {
     /// plan order within the look-ahead, up to `width` computing instructions and while the live
     /// ciphertexts plus the batch's results stay under the limits (count and bytes). Moves ride along
     /// without counting against the width.
-    fn select_batch(&self, state: &RunState, width: usize, limits: &LiveLimits) -> Vec<usize> {
+    fn select_batch(
+        &self,
+        state: &RunState,
+        width: usize,
+        limits: &LiveLimits,
+        phase: usize,
+        eval: &Evaluator,
+    ) -> Vec<usize> {
         let plan = self.plan;
         let flow = &self.flow;
         let first = state.next;
@@ -678,7 +782,16 @@ impl<'p> PlanExecutor<'p> {
                 continue;
             }
             // Only the oldest instruction loads keys: the window grows in plan order.
-            if !state.window.ready(self.lazy.as_ref(), j) {
+            if !state.window.ready(self.lazy.as_ref(), j, eval) {
+                continue;
+            }
+            // Nor does anything run ahead into the next circuit phase (whose keys come at its start).
+            if self.phased
+                && self
+                    .bootstraps
+                    .as_ref()
+                    .is_some_and(|s| s.phase_at(j) != phase)
+            {
                 continue;
             }
             batch.push(j);
@@ -787,6 +900,7 @@ impl<'p> PlanExecutor<'p> {
     /// can compute at once) and checks the result against the plan.
     fn step(
         &self,
+        engine: &Engine,
         index: usize,
         values: &HashMap<CtId, Ciphertext>,
         cache: &HashMap<PtKey, Plaintext>,
@@ -810,6 +924,7 @@ impl<'p> PlanExecutor<'p> {
         };
         let mut counts = StepCounts::default();
         let mut hoisted = Vec::new();
+        let eval = engine.eval();
         let result: Ciphertext = match ins.op {
             CtOp::Input { .. } => {
                 return Err(ExecError::Malformed {
@@ -833,7 +948,7 @@ impl<'p> PlanExecutor<'p> {
                             ks.push(s);
                         }
                     }
-                    let mut rs = rotate_hoisted_with(self.eval(), window, xv, &ks).map_err(wrap)?;
+                    let mut rs = rotate_hoisted_with(eval, window, xv, &ks).map_err(wrap)?;
                     let first = rs.remove(0);
                     if !members.is_empty() {
                         hoisted = members.iter().copied().zip(rs).collect();
@@ -841,7 +956,7 @@ impl<'p> PlanExecutor<'p> {
                     }
                     first
                 } else if members.is_empty() {
-                    self.eval().rotate(xv, steps).map_err(wrap)?
+                    eval.rotate(xv, steps).map_err(wrap)?
                 } else {
                     let mut ks = vec![steps];
                     for &j in members {
@@ -849,14 +964,14 @@ impl<'p> PlanExecutor<'p> {
                             ks.push(s);
                         }
                     }
-                    let mut rs = self.eval().rotate_hoisted(xv, &ks).map_err(wrap)?;
+                    let mut rs = eval.rotate_hoisted(xv, &ks).map_err(wrap)?;
                     let first = rs.remove(0);
                     hoisted = members.iter().copied().zip(rs).collect();
                     counts.hoisted_rotations += 1;
                     first
                 }
             }
-            CtOp::Conjugate { x } => self.eval().conjugate(get(x)?).map_err(wrap)?,
+            CtOp::Conjugate { x } => eval.conjugate(get(x)?).map_err(wrap)?,
             CtOp::Add { a, b } | CtOp::Sub { a, b } => {
                 let (av, bv) = (get(a)?, get(b)?);
                 let aligned;
@@ -869,19 +984,19 @@ impl<'p> PlanExecutor<'p> {
                         counts.max_alignment_rel = counts.max_alignment_rel.max(rel);
                     }
                     let mut b2 = bv.clone();
-                    self.eval().set_scale(&mut b2, av.scale()).map_err(wrap)?;
+                    eval.set_scale(&mut b2, av.scale()).map_err(wrap)?;
                     aligned = b2;
                     &aligned
                 } else {
                     bv
                 };
                 if matches!(ins.op, CtOp::Add { .. }) {
-                    self.eval().add(av, bv).map_err(wrap)?
+                    eval.add(av, bv).map_err(wrap)?
                 } else {
-                    self.eval().sub(av, bv).map_err(wrap)?
+                    eval.sub(av, bv).map_err(wrap)?
                 }
             }
-            CtOp::Neg { x } => self.eval().neg(get(x)?).map_err(wrap)?,
+            CtOp::Neg { x } => eval.neg(get(x)?).map_err(wrap)?,
             CtOp::AddPlain { x, c } | CtOp::MulPlain { x, c, .. } => {
                 let key =
                     self.plain_key(index, ins, values)
@@ -897,16 +1012,15 @@ impl<'p> PlanExecutor<'p> {
                 })?;
                 let mut r = get(x)?.clone();
                 if matches!(ins.op, CtOp::AddPlain { .. }) {
-                    self.eval().add_plain_assign(&mut r, pt).map_err(wrap)?;
+                    eval.add_plain_assign(&mut r, pt).map_err(wrap)?;
                 } else {
-                    self.eval().mul_plain_assign(&mut r, pt).map_err(wrap)?;
+                    eval.mul_plain_assign(&mut r, pt).map_err(wrap)?;
                 }
                 r
             }
             CtOp::AddConst { x, value } => {
                 let mut r = get(x)?.clone();
-                self.eval()
-                    .add_const_assign(&mut r, Complex64::new(value, 0.0))
+                eval.add_const_assign(&mut r, Complex64::new(value, 0.0))
                     .map_err(wrap)?;
                 r
             }
@@ -917,17 +1031,16 @@ impl<'p> PlanExecutor<'p> {
             } => {
                 let xv = get(x)?;
                 let scale = self.product_scale(index, ins, xv.scale(), pt_log_scale);
-                self.eval()
-                    .mul_const_with_scale(xv, Complex64::new(value, 0.0), scale)
+                eval.mul_const_with_scale(xv, Complex64::new(value, 0.0), scale)
                     .map_err(wrap)?
             }
-            CtOp::MulCt { a, b } => self.eval().mul_no_relin(get(a)?, get(b)?).map_err(wrap)?,
+            CtOp::MulCt { a, b } => eval.mul_no_relin(get(a)?, get(b)?).map_err(wrap)?,
             CtOp::Relinearize { x } => {
                 let mut r = get(x)?.clone();
-                self.eval().relinearize_assign(&mut r).map_err(wrap)?;
+                eval.relinearize_assign(&mut r).map_err(wrap)?;
                 r
             }
-            CtOp::Rescale { x } => self.eval().rescale(get(x)?).map_err(wrap)?,
+            CtOp::Rescale { x } => eval.rescale(get(x)?).map_err(wrap)?,
             CtOp::DropLevel { x, levels } => {
                 let xv = get(x)?;
                 let to = xv.level().checked_sub(levels as usize).ok_or_else(|| {
@@ -937,9 +1050,9 @@ impl<'p> PlanExecutor<'p> {
                         needed: levels as usize,
                     })
                 })?;
-                self.eval().drop_level(xv, to).map_err(wrap)?
+                eval.drop_level(xv, to).map_err(wrap)?
             }
-            CtOp::Bootstrap { x, slots } => match (&self.engine, &self.bootstraps) {
+            CtOp::Bootstrap { x, slots } => match (engine, &self.bootstraps) {
                 (Engine::Bootstrapping(b), Some(set)) => {
                     // Out at the circuit's output level and the default scale, which is what the
                     // compiler states for a bootstrap (and what `exact_product_scales` assumes);

@@ -972,10 +972,29 @@ impl EvalKeyFile {
         })
     }
 
+    /// Reads the switching key with this tag, cut to ciphertext levels <= `level` if it serves
+    /// higher ones (see [`truncate_key`]).
+    pub fn load_up_to(&self, tag: u64, level: Option<usize>) -> Result<SwitchingKey, ExecError> {
+        let key = self.load(tag)?;
+        Ok(match level {
+            Some(l) => truncate_key(&self.params, key, l),
+            None => key,
+        })
+    }
+
     /// Reads the keys with these tags (those the file lacks are skipped) into one key set.
     pub fn load_set(
         &self,
         tags: impl IntoIterator<Item = u64>,
+    ) -> Result<EvaluationKeys, ExecError> {
+        self.load_set_up_to(tags.into_iter().map(|t| (t, None)))
+    }
+
+    /// [`EvalKeyFile::load_set`] with each key cut to its level (`None`: as stored), each right after
+    /// it is read (so that no more than the cut keys and the loads in flight are held).
+    pub fn load_set_up_to(
+        &self,
+        tags: impl IntoIterator<Item = (u64, Option<usize>)>,
     ) -> Result<EvaluationKeys, ExecError> {
         let mut keys = EvaluationKeys {
             fingerprint: self.params.fingerprint(),
@@ -983,10 +1002,11 @@ impl EvalKeyFile {
             galois: BTreeMap::new(),
         };
         // In parallel: expanding each key's seeded half is most of a load.
-        let tags: Vec<u64> = tags.into_iter().filter(|&t| self.has(t)).collect();
+        let tags: Vec<(u64, Option<usize>)> =
+            tags.into_iter().filter(|&(t, _)| self.has(t)).collect();
         let loaded = tags
             .into_par_iter()
-            .map(|tag| Ok((tag, self.load(tag)?)))
+            .map(|(tag, level)| Ok((tag, self.load_up_to(tag, level)?)))
             .collect::<Result<Vec<_>, ExecError>>()?;
         for (tag, k) in loaded {
             if tag == RELINEARIZATION_TAG {
@@ -1011,6 +1031,32 @@ impl EvalKeyFile {
                 EncapsulationKeys::from_bytes(&self.params, &bytes).map_err(ckks_err(&self.name))
             })
             .transpose()
+    }
+}
+
+/// `key` for ciphertexts at levels <= `level` only: the q limbs 0..=level of the first
+/// `digits_at(level)` digits, with every P limb. A key switch at such a level reads nothing else of
+/// the key (each digit is b_d = -a_d s + e_d + P [d's CRT idempotent] s' limb by limb, and the digits
+/// are the same alpha-prime groups at every level), so the cut key gives the same ciphertexts; it is
+/// what keygen makes for that level but for the randomness. A key already at or below `level` is
+/// returned as it is. Why: the file holds each key once, at the highest level any user needs it (a
+/// rotation the plan uses at level 10 and a circuit of another phase at 27), and the server holding
+/// it for the plan alone needs only the plan's limbs.
+pub fn truncate_key(params: &Parameters, key: SwitchingKey, level: usize) -> SwitchingKey {
+    if key.max_level() <= level {
+        return key;
+    }
+    let digits = params.digits_at(level).min(key.digits());
+    let cut = |polys: &[crate::ring::poly::RnsPoly]| -> Vec<crate::ring::poly::RnsPoly> {
+        polys[..digits]
+            .iter()
+            .map(|p| p.q_prefix_with_p(level + 1))
+            .collect()
+    };
+    SwitchingKey {
+        seed: key.seed,
+        b: cut(&key.b),
+        a: cut(&key.a),
     }
 }
 

@@ -20,32 +20,49 @@ use rayon::prelude::*;
 
 use crate::ckks::{Ciphertext, Evaluator, Parameters, SwitchingKey};
 use crate::error::RuntimeError;
+use crate::exec::client::ServedLevels;
 use crate::exec::dataflow::Dataflow;
 use crate::exec::error::ExecError;
 use crate::exec::files::EvalKeyFile;
 use crate::ring::automorphism::{galois_element_for_rotation, ntt_permutation};
 
 /// The keys held for the whole run by an executor on a key file: relinearisation (tag 0),
-/// conjugation, and the rotations of every bootstrapping circuit the plan uses.
+/// conjugation, and the rotations every circuit phase's circuits use (all of the circuits' rotations
+/// when the plan has one phase). A plan rotation by another key is a window key: in a phase whose
+/// circuits hold its key the window uses the engine's instead of loading it.
 pub(crate) fn resident_elements(
     params: &Parameters,
     circuit: Option<&crate::exec::bootstraps::PlanBootstraps>,
 ) -> HashSet<u64> {
+    with_shared(params, circuit.map(|c| c.resident_rotations()))
+}
+
+/// The keys the engine holds in circuit phase `phase`: relinearisation, conjugation and the rotations
+/// of the phase's circuits.
+pub(crate) fn phase_elements(
+    params: &Parameters,
+    circuit: Option<&crate::exec::bootstraps::PlanBootstraps>,
+    phase: usize,
+) -> HashSet<u64> {
+    with_shared(params, circuit.map(|c| c.phase_rotations(phase)))
+}
+
+/// Relinearisation, conjugation and the Galois elements of `rotations`.
+fn with_shared(params: &Parameters, rotations: Option<Vec<i64>>) -> HashSet<u64> {
     let n = params.n();
-    let mut resident: HashSet<u64> = [
+    let mut keys: HashSet<u64> = [
         crate::exec::files::RELINEARIZATION_TAG,
         crate::ring::automorphism::galois_element_for_conjugation(n),
     ]
     .into_iter()
     .collect();
-    if let Some(c) = circuit {
-        resident.extend(
-            c.rotations()
-                .into_iter()
-                .map(|k| galois_element_for_rotation(k, n)),
-        );
-    }
-    resident
+    keys.extend(
+        rotations
+            .unwrap_or_default()
+            .into_iter()
+            .map(|k| galois_element_for_rotation(k, n)),
+    );
+    keys
 }
 
 /// Which instructions need which window keys (the plan's rotation keys that are not resident).
@@ -124,9 +141,11 @@ impl WindowUses {
 pub(crate) struct LazyKeys {
     pub file: EvalKeyFile,
     pub window: WindowUses,
-    /// Per window key, its memory once loaded as keygen makes it (level-truncated; the budget's
-    /// estimate before a load).
+    /// Per window key, its memory once loaded (keygen's level-truncated key, or cut to the plan's
+    /// level: `served`; the budget's estimate before a load).
     pub sizes: HashMap<u64, u64>,
+    /// The levels keys are held at (cut below the file's for a plan with several circuit phases).
+    pub served: ServedLevels,
 }
 
 impl LazyKeys {
@@ -138,6 +157,7 @@ impl LazyKeys {
         flow: &Dataflow,
         resident: &HashSet<u64>,
         file: EvalKeyFile,
+        served: ServedLevels,
     ) -> Result<Self, ExecError> {
         let window = WindowUses::new(plan, params, flow, resident);
         for (index, need) in window.needs.iter().enumerate() {
@@ -151,11 +171,12 @@ impl LazyKeys {
                 });
             }
         }
-        let sizes = crate::exec::client::rotation_key_sizes(plan, params)?;
+        let sizes = crate::exec::client::rotation_key_sizes(plan, params, &served)?;
         Ok(Self {
             file,
             window,
             sizes,
+            served,
         })
     }
 
@@ -219,29 +240,31 @@ impl KeyWindow {
         }
     }
 
-    /// Whether every window key instruction `index` needs is loaded.
-    pub fn ready(&self, lazy: Option<&LazyKeys>, index: usize) -> bool {
+    /// Whether every window key instruction `index` needs is loaded or held by `eval` (a circuit
+    /// key of the current phase).
+    pub fn ready(&self, lazy: Option<&LazyKeys>, index: usize, eval: &Evaluator) -> bool {
         lazy.is_none_or(|l| {
             l.window.needs[index]
                 .iter()
-                .all(|g| self.keys.contains_key(g))
+                .all(|&g| self.keys.contains_key(&g) || eval.galois_key(g).is_some())
         })
     }
 
-    /// Loads the window keys the instructions of a batch need (in parallel: each load reads its item
-    /// and expands the seeded half).
+    /// Loads the window keys the instructions of a batch need that `eval` does not hold (in parallel:
+    /// each load reads its item and expands the seeded half).
     pub fn load_for(
         &mut self,
         lazy: Option<&LazyKeys>,
         params: &Parameters,
         batch: &[usize],
         next: usize,
+        eval: &Evaluator,
     ) -> Result<(), ExecError> {
         let Some(lazy) = lazy else { return Ok(()) };
         let mut wanted: Vec<u64> = batch
             .iter()
             .flat_map(|&i| lazy.window.needs[i].iter().copied())
-            .filter(|g| !self.keys.contains_key(g))
+            .filter(|&g| !self.keys.contains_key(&g) && eval.galois_key(g).is_none())
             .collect();
         if wanted.is_empty() {
             return Ok(());
@@ -254,7 +277,7 @@ impl KeyWindow {
         let loaded = wanted
             .into_par_iter()
             .map(|g| {
-                let key = lazy.file.load(g)?;
+                let key = lazy.file.load_up_to(g, lazy.served.in_window(g))?;
                 let perm = ntt_permutation(params.eval_exponents(), g);
                 Ok((g, WindowKey { key, perm }))
             })

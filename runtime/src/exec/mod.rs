@@ -21,10 +21,11 @@ pub mod progress;
 pub mod synthetic;
 
 pub use client::{
-    bootstrap_declaration, bootstrap_key_levels, bootstrap_preset_of, circuit_key_levels,
-    encrypt_inputs, generate_keys, generate_keys_with, held_key_bytes, key_counts, key_memory,
-    key_window_loads, CircuitKeyLevels, ClientKeys, EncapsulationKeys, KeyCounts, KeyMemory,
-    PlanDecryptor, PlanKeys, WindowLoads,
+    bootstrap_circuit, bootstrap_declaration, bootstrap_key_levels, bootstrap_preset_of,
+    circuit_key_levels, encrypt_inputs, generate_keys, generate_keys_with, held_key_bytes,
+    key_counts, key_memory, key_memory_with, key_window_loads, plan_circuit_key_levels,
+    CircuitKeyLevels, ClientKeys, EncapsulationKeys, KeyCounts, KeyMemory, PlanDecryptor, PlanKeys,
+    WindowLoads,
 };
 pub use error::ExecError;
 pub use executor::{ExecOptions, ExecOutput, ExecStats, PlanExecutor, Schedule};

@@ -29,6 +29,23 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let plan = fhec_ir::plan::binary::read_any(&std::fs::read(&plan_path)?)?;
     let params = Parameters::new(&plan.params, AllowInsecure::YesForTestsOnly)?;
     let memory = key_memory(&plan, &params)?;
+    // The circuit phases (the resident keys are the largest phase's).
+    let phases: Vec<serde_json::Value> =
+        fhec_runtime::exec::bootstraps::PlanBootstraps::new(&plan, &params)?
+            .map(|set| {
+                set.phases()
+                    .iter()
+                    .enumerate()
+                    .map(|(p, phase)| {
+                        json!({
+                            "slots": phase.slots,
+                            "last_bootstrap": phase.last_bootstrap,
+                            "circuit_rotations": set.phase_rotations(p).len(),
+                        })
+                    })
+                    .collect()
+            })
+            .unwrap_or_default();
     let unbounded = key_window_loads(&plan, &params, None)?;
     let mib = |b: u64| b as f64 / f64::from(1u32 << 20);
     let mut rows = Vec::new();
@@ -46,6 +63,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         "{}",
         json!({
             "resident_mib": mib(memory.resident_bytes),
+            "circuit_phases": phases,
             "unbounded": {
                 "loads": unbounded.loads,
                 "peak_mib": mib(unbounded.peak_bytes),
