@@ -1,5 +1,5 @@
 //! `fhec compile` with no parameter options: the bundled (deep) models compile for the bootstrapping
-//! preset BOOT_N16_L10, a shallow model for N16_L30 without bootstrapping (the pair `fhec infer`
+//! preset BOOT_N16_L14, a shallow model for N16_L30 without bootstrapping (the pair `fhec infer`
 //! uses), and an explicit `--params N16_L30` still refuses a circuit deeper than its levels.
 
 use std::path::PathBuf;
@@ -36,7 +36,7 @@ fn the_default_compiles_the_bundled_model_for_the_bootstrapping_preset() {
         "--json",
     ]));
     let r = report(&out);
-    assert_eq!(r["params"], "BOOT_N16_L10", "{out}");
+    assert_eq!(r["params"], "BOOT_N16_L14", "{out}");
     assert_eq!(r["bootstrapping_declared"], true);
     let depth = r["depth_needed"].as_u64().unwrap();
     assert!(

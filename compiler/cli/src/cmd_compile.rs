@@ -152,7 +152,7 @@ pub fn read_plan(path: &Path) -> Result<Plan, CompileCmdError> {
 pub const DEFAULT_PRESET: &str = "N16_L30";
 
 /// The bootstrapping preset of the default (128-bit secure, docs/bootstrapping.md).
-pub const DEFAULT_BOOTSTRAP_PRESET: &str = "BOOT_N16_L10";
+pub const DEFAULT_BOOTSTRAP_PRESET: &str = "BOOT_N16_L14";
 
 /// What one compilation targets: a parameter preset and, for a bootstrapping preset, its name and the
 /// runtime circuit's declaration.

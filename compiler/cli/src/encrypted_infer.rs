@@ -431,7 +431,7 @@ pub const DEFAULT_RELU: &str = "compg";
 
 /// The bootstrapping preset `infer MODEL.onnx` falls back to when the model is deeper than
 /// [`DEFAULT_PRESET`]'s levels (128-bit secure, see docs/bootstrapping.md).
-pub const BOOTSTRAP_PRESET: &str = "BOOT_N16_L10";
+pub const BOOTSTRAP_PRESET: &str = "BOOT_N16_L14";
 
 /// The bundled default of `fhec infer` without a model: the small navigation policy (conv encoder,
 /// actor head, Gym surrogate), its calibration frames and its 16 held-out test frames, embedded in the
