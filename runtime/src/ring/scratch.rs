@@ -25,8 +25,11 @@ static POOL: Mutex<Pool> = Mutex::new(Pool {
 });
 
 impl Pool {
-    /// Drops the smallest kept buffers until `extra` more words fit the budget `max_words`.
-    fn make_room(&mut self, extra: usize, max_words: usize) {
+    /// Removes the smallest kept buffers until `extra` more words fit the budget `max_words`, and returns
+    /// them (the caller frees them after releasing the lock, so that no thread waits on another's free).
+    #[must_use]
+    fn make_room(&mut self, extra: usize, max_words: usize) -> Vec<Vec<u64>> {
+        let mut removed = Vec::new();
         while self.words + extra > max_words {
             let Some(min) = self
                 .buffers
@@ -35,16 +38,19 @@ impl Pool {
                 .min_by_key(|(_, b)| b.capacity())
                 .map(|(i, _)| i)
             else {
-                return;
+                break;
             };
             let dropped = self.buffers.swap_remove(min);
             self.words -= dropped.capacity();
+            removed.push(dropped);
         }
+        removed
     }
 
-    /// The smallest kept buffer of at least `len` words; on a miss, first drops kept buffers (too small
-    /// for this request) that the fresh allocation would take beyond the budget.
-    fn take(&mut self, len: usize, max_words: usize) -> Option<Vec<u64>> {
+    /// The smallest kept buffer of at least `len` words (Ok); on a miss (Err), the kept buffers (too
+    /// small for this request) that the fresh allocation would take beyond the budget, for the caller
+    /// to free.
+    fn take(&mut self, len: usize, max_words: usize) -> Result<Vec<u64>, Vec<Vec<u64>>> {
         // The smallest kept allocation that is large enough (growing a smaller one would copy it: a
         // fresh allocation is cheaper then).
         let best = self
@@ -58,35 +64,32 @@ impl Pool {
             Some(i) => {
                 let v = self.buffers.swap_remove(i);
                 self.words -= v.capacity();
-                Some(v)
+                Ok(v)
             }
-            None => {
-                self.make_room(len, max_words);
-                None
-            }
+            None => Err(self.make_room(len, max_words)),
         }
     }
 
-    /// Keeps `v`, then drops the smallest kept buffers while over the budget.
-    fn give(&mut self, v: Vec<u64>, max_words: usize) {
+    /// Keeps `v`, then removes the smallest kept buffers while over the budget and returns them (or `v`
+    /// itself when it exceeds the budget alone) for the caller to free.
+    #[must_use]
+    fn give(&mut self, v: Vec<u64>, max_words: usize) -> Vec<Vec<u64>> {
         let words = v.capacity();
         if words == 0 || words > max_words {
-            return;
+            return vec![v];
         }
         self.words += words;
         self.buffers.push(v);
-        self.make_room(0, max_words);
+        self.make_room(0, max_words)
     }
 }
 
 /// A buffer of exactly `len` words with unspecified contents (zeros if freshly allocated).
 pub fn take(len: usize) -> Vec<u64> {
-    let found = POOL
-        .lock()
-        .ok()
-        .and_then(|mut pool| pool.take(len, MAX_KEPT_WORDS));
+    // The guard drops when the closure returns: buffers to free are freed after the lock is released.
+    let found = POOL.lock().map(|mut pool| pool.take(len, MAX_KEPT_WORDS));
     match found {
-        Some(mut v) => {
+        Ok(Ok(mut v)) => {
             // Within the capacity: no reallocation; only words beyond the old length are zeroed.
             if v.len() >= len {
                 v.truncate(len);
@@ -95,15 +98,18 @@ pub fn take(len: usize) -> Vec<u64> {
             }
             v
         }
-        None => vec![0; len],
+        Ok(Err(freed)) => {
+            drop(freed);
+            vec![0; len]
+        }
+        Err(_) => vec![0; len],
     }
 }
 
 /// Returns a buffer to the pool (the smallest kept ones are dropped while the pool is over its budget).
 pub fn give(v: Vec<u64>) {
-    if let Ok(mut pool) = POOL.lock() {
-        pool.give(v, MAX_KEPT_WORDS);
-    }
+    let freed = POOL.lock().map(|mut pool| pool.give(v, MAX_KEPT_WORDS));
+    drop(freed);
 }
 
 #[cfg(test)]
@@ -136,24 +142,30 @@ mod tests {
             words: 0,
         };
         for len in [100, 400, 200, 300] {
-            pool.give(Vec::with_capacity(len), budget);
+            assert!(pool.give(Vec::with_capacity(len), budget).is_empty());
         }
         assert_eq!(pool.words, 1000);
         // A fifth buffer pushes the smallest (100) and then the next smallest (200) out.
-        pool.give(Vec::with_capacity(250), budget);
+        let freed: Vec<usize> = pool
+            .give(Vec::with_capacity(250), budget)
+            .iter()
+            .map(Vec::capacity)
+            .collect();
+        assert_eq!(freed, vec![100, 200]);
         let mut kept: Vec<usize> = pool.buffers.iter().map(Vec::capacity).collect();
         kept.sort_unstable();
         assert_eq!(kept, vec![250, 300, 400]);
         assert_eq!(pool.words, 950);
         // The smallest buffer that is large enough serves a request.
-        assert_eq!(pool.take(260, budget).map(|v| v.capacity()), Some(300));
+        assert_eq!(pool.take(260, budget).map(|v| v.capacity()), Ok(300));
         assert_eq!(pool.words, 650);
         // A miss (nothing of 700 words) drops buffers until 700 more words fit: 650 + 700 > 1000, so
         // the 250 goes first, then the 400.
-        assert!(pool.take(700, budget).is_none());
+        let freed = pool.take(700, budget).unwrap_err();
+        assert_eq!(freed.len(), 2);
         assert_eq!(pool.words, 0);
         // A buffer beyond the budget is not kept at all.
-        pool.give(Vec::with_capacity(2000), budget);
+        assert_eq!(pool.give(Vec::with_capacity(2000), budget).len(), 1);
         assert_eq!(pool.words, 0);
     }
 }
