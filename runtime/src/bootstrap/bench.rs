@@ -20,7 +20,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::bootstrap::profile::ProfileEntry;
 use crate::bootstrap::{
-    generate_keys, precision_bits, BootstrapCircuit, BootstrapPreset, Bootstrapper,
+    generate_keys, precision_bits, worst_slot_precision_bits, BootstrapCircuit, BootstrapPreset,
+    Bootstrapper,
 };
 use crate::ckks::sampling::os_seeded_rng;
 use crate::ckks::{Ciphertext, Decryptor, Encoder, Encryptor, KeyGenerator, Parameters};
@@ -52,6 +53,10 @@ pub struct BootstrapRow {
     // Defaults so that rows from other tools (OpenFHE's script) that lack a field still parse.
     #[serde(default)]
     pub precision_bits: f64,
+    /// The worst slot's precision, -log2 of the largest slot error, over every timed and warm-up output
+    /// (`precision_bits` is the mean error's).
+    #[serde(default)]
+    pub min_precision_bits: f64,
     #[serde(default)]
     pub peak_rss_bytes: u64,
     /// Bytes of the bootstrapping keys (rotations, conjugation, relinearisation, encapsulation).
@@ -311,6 +316,7 @@ pub fn bootstrap_one_process(
     for &t in threads {
         let mut times: Vec<(f64, f64, crate::bootstrap::PhaseTimes)> = Vec::new();
         let mut bits = Vec::new();
+        let mut worst = f64::INFINITY;
         pool(t)?.install(|| -> Result<(), RuntimeError> {
             // One warm-up run, then `reps` timed ones (reps = 0: a single timed run).
             let warmups = usize::from(reps > 0);
@@ -322,6 +328,7 @@ pub fn bootstrap_one_process(
                 let cpu_ms = cpu_start.map_or(f64::NAN, |c| c.elapsed().as_secs_f64() * 1e3);
                 let got = encoder.decode_complex(&dec.decrypt(&out)?)?;
                 bits.push(precision_bits(&got, &x));
+                worst = worst.min(worst_slot_precision_bits(&got, &x));
                 if rep >= warmups {
                     times.push((ms, cpu_ms, phases));
                 }
@@ -341,6 +348,7 @@ pub fn bootstrap_one_process(
             openfhe_cpu_ms: None,
             ratio: None,
             precision_bits: bits.iter().sum::<f64>() / bits.len().max(1) as f64,
+            min_precision_bits: worst,
             peak_rss_bytes: peak_rss_bytes(),
             key_bytes,
             keygen_s,
@@ -627,10 +635,12 @@ fn rows_from_report(
     let mut rows = Vec::new();
     for run in &report.runs {
         let mut bits = Vec::new();
+        let mut worst = f64::INFINITY;
         for name in &run.outputs {
             let out = Ciphertext::from_bytes(&client.params, &read_file(&dir.join(name))?)?;
             let got = client.encoder.decode_complex(&client.dec.decrypt(&out)?)?;
             bits.push(precision_bits(&got, &client.x));
+            worst = worst.min(worst_slot_precision_bits(&got, &client.x));
         }
         let mut order: Vec<usize> = (0..run.ms.len()).collect();
         order.sort_by(|&a, &b| run.ms[a].total_cmp(&run.ms[b]));
@@ -646,6 +656,7 @@ fn rows_from_report(
             openfhe_cpu_ms: None,
             ratio: None,
             precision_bits: bits.iter().sum::<f64>() / bits.len().max(1) as f64,
+            min_precision_bits: worst,
             peak_rss_bytes: report.peak_rss_bytes,
             key_bytes: client.key_bytes,
             keygen_s: client.keygen_s,

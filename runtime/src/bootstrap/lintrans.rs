@@ -20,6 +20,7 @@ use crate::bootstrap::profile;
 use crate::bootstrap::subring::{self, SubringNtt};
 use crate::ckks::{Ciphertext, Encoder, Evaluator, Plaintext};
 use crate::error::RuntimeError;
+use crate::ring::RnsPoly;
 
 /// A linear map on `slots` complex slots, as its nonzero diagonals (offset in [0, slots) -> diagonal).
 #[derive(Clone, Debug, PartialEq)]
@@ -417,7 +418,20 @@ impl BsgsPlan {
         ct: &Ciphertext,
         target_scale: f64,
     ) -> Result<Ciphertext, RuntimeError> {
-        let mut out = self.apply_before_rescale(eval, encoder, ct, target_scale)?;
+        self.apply_double_hoisted(eval, encoder, ct, target_scale, true)
+    }
+
+    /// `apply` with one ModDown per rotation (single hoisting: the baby rotations share one
+    /// decomposition, each brought down to Q_l before its products), the evaluation before session 7:
+    /// the reference of the double-hoisted one in tests and benchmarks.
+    pub fn apply_single_hoisted(
+        &self,
+        eval: &Evaluator,
+        encoder: &Encoder,
+        ct: &Ciphertext,
+        target_scale: f64,
+    ) -> Result<Ciphertext, RuntimeError> {
+        let mut out = self.apply_before_rescale_with(eval, encoder, ct, target_scale, true)?;
         eval.rescale_assign(&mut out)?;
         eval.set_scale(&mut out, target_scale)?;
         Ok(out)
@@ -433,10 +447,11 @@ impl BsgsPlan {
         ct: &Ciphertext,
         target_scale: f64,
     ) -> Result<Ciphertext, RuntimeError> {
-        self.apply_before_rescale_with(eval, encoder, ct, target_scale, true)
+        self.apply_double_hoisted(eval, encoder, ct, target_scale, false)
     }
 
-    /// `apply_before_rescale`, with each giant group's products computed limb by limb (`by_limb`, see
+    /// `apply_before_rescale` by single hoisting (see `apply_single_hoisted`), with each giant group's
+    /// products computed limb by limb (`by_limb`, see
     /// `group_product_by_limb`) or from whole encoded plaintexts (the path for coefficients beyond i64,
     /// and the reference in tests: both give the same ciphertext bit for bit).
     pub(crate) fn apply_before_rescale_with(
@@ -447,21 +462,8 @@ impl BsgsPlan {
         target_scale: f64,
         by_limb: bool,
     ) -> Result<Ciphertext, RuntimeError> {
-        if ct.slots != self.slots {
-            return Err(RuntimeError::SlotMismatch {
-                op: "linear transform",
-                left: ct.slots,
-                right: self.slots,
-            });
-        }
+        self.check_input(ct)?;
         let level = ct.level;
-        if level == 0 {
-            return Err(RuntimeError::LevelTooLow {
-                op: "linear transform",
-                level,
-                needed: 1,
-            });
-        }
         let q_top = eval.params().q()[level] as f64;
         let pt_scale = target_scale * q_top / ct.scale;
         let babies = self.baby_rotations();
@@ -623,6 +625,353 @@ impl BsgsPlan {
     }
 }
 
+/// A ciphertext held in the extended basis Q_l P (see `keyswitch::lift_to_extended`): (c_0, c_1).
+type Extended = (RnsPoly, RnsPoly);
+
+impl BsgsPlan {
+    /// The transform of `ct` by double hoisting, at `ct.scale * pt_scale`, still in the extended basis
+    /// Q_l P: the baby rotations share one decomposition and skip their ModDowns, every giant group's
+    /// products are summed over Q_l P, a giant rotation brings only the c_1 of its input down (for its own
+    /// ModUp) and leaves its output in Q_l P, and the caller ends with one ModDown (or ModDown + rescale)
+    /// of the total. None for the zero map.
+    fn apply_extended(
+        &self,
+        eval: &Evaluator,
+        encoder: &Encoder,
+        ct: &Ciphertext,
+        pt_scale: f64,
+    ) -> Result<Option<Extended>, RuntimeError> {
+        use crate::ckks::keyswitch::{
+            check_key_level, decompose, hoisted_image_extended, lift_to_extended, rotate_extended,
+        };
+        use crate::ring::automorphism::galois_element_for_rotation;
+        const OP: &str = "linear transform";
+        if ct.polys.len() != 2 {
+            return Err(RuntimeError::Degree {
+                op: OP,
+                degree: ct.polys.len() - 1,
+            });
+        }
+        let params = eval.params();
+        let ring = params.ring();
+        let n = params.n();
+        let level = ct.level;
+        // The key and NTT permutation of a left rotation by k, None for the identity.
+        let key_of = |k: usize| -> Result<_, RuntimeError> {
+            let g = galois_element_for_rotation(k as i64, n);
+            if g == 1 {
+                return Ok(None);
+            }
+            let (key, perm) = eval
+                .galois_key(g)
+                .ok_or_else(|| RuntimeError::MissingGaloisKey {
+                    op: OP,
+                    what: format!("rotation by {k}"),
+                })?;
+            check_key_level(OP, key, level, || format!("rotation by {k}"))?;
+            Ok(Some((key, perm)))
+        };
+        let babies = self.baby_rotations();
+        let baby_keys = babies
+            .iter()
+            .map(|&i| Ok((i, key_of(i)?)))
+            .collect::<Result<Vec<_>, RuntimeError>>()?;
+        let rotated: Vec<(usize, Extended)> = profile::timed(
+            "baby rotations (double-hoisted: in Q_l P)",
+            level,
+            babies.len(),
+            || {
+                let lifted = (
+                    lift_to_extended(params, &ct.polys[0]),
+                    lift_to_extended(params, &ct.polys[1]),
+                );
+                let dec = (!baby_keys.is_empty()).then(|| decompose(params, &ct.polys[1]));
+                // One after the other, each limb-parallel (as `rotate_hoisted_sequential`).
+                let mut out: Vec<(usize, Extended)> = baby_keys
+                    .iter()
+                    .map(|&(i, key)| {
+                        let image = match (key, dec.as_ref()) {
+                            (Some((key, perm)), Some(dec)) => {
+                                hoisted_image_extended(params, &lifted.0, dec, key, perm)
+                            }
+                            _ => (lifted.0.clone(), lifted.1.clone()),
+                        };
+                        (i, image)
+                    })
+                    .collect();
+                out.push((0, lifted));
+                out
+            },
+        );
+        let baby_of: BTreeMap<usize, &Extended> = rotated.iter().map(|(i, x)| (*i, x)).collect();
+        let inner = |j: i64| -> Result<Option<Extended>, RuntimeError> {
+            let Some(group) = self.groups.get(&j) else {
+                return Ok(None);
+            };
+            let xs = group
+                .iter()
+                .map(|(i, _)| {
+                    baby_of.get(i).copied().ok_or(RuntimeError::Internal {
+                        what: "BSGS baby rotation missing from the hoisted set",
+                    })
+                })
+                .collect::<Result<Vec<&Extended>, RuntimeError>>()?;
+            let c0: Vec<&RnsPoly> = xs.iter().map(|x| &x.0).collect();
+            let c1: Vec<&RnsPoly> = xs.iter().map(|x| &x.1).collect();
+            let p_len = params.p().len();
+            let mut o0 = RnsPoly::pooled_uninit(n, level + 1, p_len, crate::ring::Form::Ntt);
+            let mut o1 = RnsPoly::pooled_uninit(n, level + 1, p_len, crate::ring::Form::Ntt);
+            let rounded = if self.coefficients {
+                group
+                    .par_iter()
+                    .map(|(_, d)| self.round_diagonal(encoder, d, level, pt_scale))
+                    .collect::<Result<Option<Vec<_>>, RuntimeError>>()?
+            } else {
+                None
+            };
+            if let Some(rounded) = rounded {
+                profile::timed(
+                    "diagonal encoding + multiply-add (by limb, Q_l P)",
+                    level,
+                    group.len(),
+                    || {
+                        self.fill_group_by_limb(
+                            eval, encoder, &rounded, &c0, &c1, level, &mut o0, &mut o1,
+                        )
+                    },
+                );
+            } else {
+                // Coefficients beyond i64: whole plaintexts over Q_l P.
+                let pts = group
+                    .par_iter()
+                    .map(|(_, diag)| {
+                        profile::timed("diagonal encoding (Q_l P)", level, 1, || {
+                            if self.coefficients {
+                                encoder.encode_slot_coefficients(diag, level, pt_scale, true)
+                            } else {
+                                let coeffs = encoder.slot_coefficients(diag, self.slots)?;
+                                encoder.encode_slot_coefficients(&coeffs, level, pt_scale, true)
+                            }
+                        })
+                    })
+                    .collect::<Result<Vec<RnsPoly>, RuntimeError>>()?;
+                let pts: Vec<&RnsPoly> = pts.iter().collect();
+                profile::timed("plaintext multiply-add (Q_l P)", level, group.len(), || {
+                    accumulate_pair(eval, &pts, &c0, &c1, level + 1, &mut o0, &mut o1, true)
+                });
+            }
+            Ok(Some((o0, o1)))
+        };
+        let rotate = |x: Extended, k: usize| -> Result<Extended, RuntimeError> {
+            match key_of(k)? {
+                None => Ok(x),
+                Some((key, perm)) => Ok(profile::timed(
+                    "giant rotation (double-hoisted: in Q_l P)",
+                    level,
+                    1,
+                    || rotate_extended(params, x.0, x.1, key, perm),
+                )),
+            }
+        };
+        let add_into = |acc: &mut Option<Extended>, part: Option<Extended>| {
+            let Some(part) = part else { return };
+            match acc.as_mut() {
+                None => *acc = Some(part),
+                Some(a) => {
+                    ring.add_assign(&mut a.0, &part.0);
+                    ring.add_assign(&mut a.1, &part.1);
+                    crate::ring::scratch::give(part.0.into_data());
+                    crate::ring::scratch::give(part.1.into_data());
+                }
+            }
+        };
+        let g = self.giant_step as i64;
+        let mut total: Option<Extended> = None;
+        match self.scheme {
+            GiantSteps::Direct => {
+                let parts = self
+                    .groups
+                    .keys()
+                    .copied()
+                    .collect::<Vec<i64>>()
+                    .into_par_iter()
+                    .map(|j| -> Result<Option<Extended>, RuntimeError> {
+                        let Some(sum) = inner(j)? else {
+                            return Ok(None);
+                        };
+                        rotate(sum, self.left(j * g)).map(Some)
+                    })
+                    .collect::<Result<Vec<_>, RuntimeError>>()?;
+                for part in parts {
+                    add_into(&mut total, part);
+                }
+            }
+            GiantSteps::Horner => {
+                let (lo, hi) = self.giant_range();
+                // As in `apply_before_rescale_with`: two chains acc <- rot(acc) + inner_j and inner_0,
+                // side by side; additions mod q are exact, so the order does not change the result.
+                let chain = |indices: Vec<i64>,
+                             step: usize|
+                 -> Result<Option<Extended>, RuntimeError> {
+                    let mut acc: Option<Extended> = None;
+                    for j in indices {
+                        match acc.take() {
+                            Some(a) => {
+                                let (rotated, part) = rayon::join(|| rotate(a, step), || inner(j));
+                                acc = Some(rotated?);
+                                add_into(&mut acc, part?);
+                            }
+                            None => add_into(&mut acc, inner(j)?),
+                        }
+                    }
+                    acc.map(|a| rotate(a, step)).transpose()
+                };
+                let (positive, (negative, zero)) = rayon::join(
+                    || chain((1..=hi).rev().collect(), self.left(g)),
+                    || rayon::join(|| chain((lo..=-1).collect(), self.left(-g)), || inner(0)),
+                );
+                add_into(&mut total, zero?);
+                add_into(&mut total, positive?);
+                add_into(&mut total, negative?);
+            }
+        }
+        drop(rotated);
+        Ok(total)
+    }
+
+    /// `apply` by double hoisting (`apply_extended`), the final ModDown fused with the rescale.
+    fn apply_double_hoisted(
+        &self,
+        eval: &Evaluator,
+        encoder: &Encoder,
+        ct: &Ciphertext,
+        target_scale: f64,
+        rescale: bool,
+    ) -> Result<Ciphertext, RuntimeError> {
+        use crate::ckks::keyswitch::{mod_down, mod_down_rescale};
+        self.check_input(ct)?;
+        let params = eval.params();
+        let level = ct.level;
+        let pt_scale = target_scale * params.q()[level] as f64 / ct.scale;
+        let Some((x0, x1)) = self.apply_extended(eval, encoder, ct, pt_scale)? else {
+            let zero = eval.mul_const_with_scale(ct, Complex64::new(0.0, 0.0), pt_scale)?;
+            return if rescale {
+                let mut out = eval.rescale(&zero)?;
+                eval.set_scale(&mut out, target_scale)?;
+                Ok(out)
+            } else {
+                Ok(zero)
+            };
+        };
+        let (polys, out_level, scale) = if rescale {
+            let (r0, r1) = profile::timed("ModDown + rescale (Q_l P -> Q_(l-1))", level, 2, || {
+                rayon::join(
+                    || mod_down_rescale(params, x0),
+                    || mod_down_rescale(params, x1),
+                )
+            });
+            let missing = RuntimeError::Internal {
+                what: "no ModDown+rescale tables at this level",
+            };
+            (
+                vec![r0.ok_or(missing.clone())?, r1.ok_or(missing)?],
+                level - 1,
+                target_scale,
+            )
+        } else {
+            let (r0, r1) = profile::timed("ModDown (Q_l P -> Q_l)", level, 2, || {
+                rayon::join(|| mod_down(params, x0), || mod_down(params, x1))
+            });
+            (vec![r0, r1], level, ct.scale * pt_scale)
+        };
+        Ok(Ciphertext {
+            polys,
+            level: out_level,
+            scale,
+            slots: ct.slots,
+            fingerprint: ct.fingerprint,
+        })
+    }
+
+    /// `apply` of `ct` plus the complex conjugate of that, rescaled once to `target_scale`: the
+    /// conjugation runs on the extended-basis sum (its c_1 alone brought down for the key switch), and
+    /// one ModDown + rescale ends both (CoeffsToSlots' and SlotsToCoeffs' last stages with real slots).
+    pub fn apply_plus_conjugate(
+        &self,
+        eval: &Evaluator,
+        encoder: &Encoder,
+        ct: &Ciphertext,
+        target_scale: f64,
+    ) -> Result<Ciphertext, RuntimeError> {
+        use crate::ckks::keyswitch::{check_key_level, image_extended, mod_down_rescale};
+        use crate::ring::automorphism::galois_element_for_conjugation;
+        const OP: &str = "linear transform + conjugate";
+        self.check_input(ct)?;
+        let params = eval.params();
+        let ring = params.ring();
+        let level = ct.level;
+        let g = galois_element_for_conjugation(params.n());
+        let (key, perm) = eval
+            .galois_key(g)
+            .ok_or_else(|| RuntimeError::MissingGaloisKey {
+                op: OP,
+                what: "conjugation".into(),
+            })?;
+        check_key_level(OP, key, level, || "conjugation".into())?;
+        let pt_scale = target_scale * params.q()[level] as f64 / ct.scale;
+        let Some((mut x0, mut x1)) = self.apply_extended(eval, encoder, ct, pt_scale)? else {
+            // The zero map (and its conjugate): the plain path's bookkeeping.
+            return self.apply(eval, encoder, ct, target_scale);
+        };
+        let (c0, c1) = profile::timed("conjugation (double-hoisted: in Q_l P)", level, 1, || {
+            // x1 is kept for the sum: its ModDown works on a (pooled) copy.
+            let mut copy =
+                RnsPoly::pooled_uninit(params.n(), level + 1, params.p().len(), x1.form());
+            copy.data_mut().copy_from_slice(x1.data());
+            image_extended(params, &x0, copy, key, perm)
+        });
+        ring.add_assign(&mut x0, &c0);
+        ring.add_assign(&mut x1, &c1);
+        crate::ring::scratch::give(c0.into_data());
+        crate::ring::scratch::give(c1.into_data());
+        let (r0, r1) = profile::timed("ModDown + rescale (Q_l P -> Q_(l-1))", level, 2, || {
+            rayon::join(
+                || mod_down_rescale(params, x0),
+                || mod_down_rescale(params, x1),
+            )
+        });
+        let missing = RuntimeError::Internal {
+            what: "no ModDown+rescale tables at this level",
+        };
+        Ok(Ciphertext {
+            polys: vec![r0.ok_or(missing.clone())?, r1.ok_or(missing)?],
+            level: level - 1,
+            scale: target_scale,
+            slots: ct.slots,
+            fingerprint: ct.fingerprint,
+        })
+    }
+
+    /// The slot count and level checks of every `apply`.
+    fn check_input(&self, ct: &Ciphertext) -> Result<(), RuntimeError> {
+        if ct.slots != self.slots {
+            return Err(RuntimeError::SlotMismatch {
+                op: "linear transform",
+                left: ct.slots,
+                right: self.slots,
+            });
+        }
+        if ct.level == 0 {
+            return Err(RuntimeError::LevelTooLow {
+                op: "linear transform",
+                level: ct.level,
+                needed: 1,
+            });
+        }
+        Ok(())
+    }
+}
+
 /// sum_t x_t ⊙ pt_t over ciphertexts at one level and scale and plaintexts at one scale: products summed in
 /// u128 and reduced once per coefficient (a full reduction per product cost as much as the product); limbs
 /// of primes below 2^51 (SlotsToCoeffs' 40-bit ones) on the AVX-512 IFMA kernel where the CPU has it.
@@ -697,18 +1046,20 @@ pub(crate) fn multiply_accumulate_with(
     let n = eval.params().n();
     let q_len = first.level + 1;
     if out.polys.len() == 2 {
+        let pts: Vec<&RnsPoly> = terms.iter().map(|(_, pt)| &pt.poly).collect();
+        let c0: Vec<&RnsPoly> = xs.iter().map(|x| &x.polys[0]).collect();
+        let c1: Vec<&RnsPoly> = xs.iter().map(|x| &x.polys[1]).collect();
         let (head, tail) = out.polys.split_at_mut(1);
-        head[0]
-            .data_mut()
-            .par_chunks_mut(n)
-            .zip(tail[0].data_mut().par_chunks_mut(n))
-            .enumerate()
-            .for_each(|(limb, (o0, o1))| {
-                let pts: Vec<&[u64]> = terms.iter().map(|(_, pt)| pt.poly.limb(limb)).collect();
-                let c0: Vec<&[u64]> = xs.iter().map(|x| x.polys[0].limb(limb)).collect();
-                let c1: Vec<&[u64]> = xs.iter().map(|x| x.polys[1].limb(limb)).collect();
-                accumulate_limb(ring.modulus(q_len, limb), &pts, &c0, &c1, o0, o1, simd);
-            });
+        accumulate_pair(
+            eval,
+            &pts,
+            &c0,
+            &c1,
+            q_len,
+            &mut head[0],
+            &mut tail[0],
+            simd,
+        );
     } else {
         for (p, out_poly) in out.polys.iter_mut().enumerate() {
             out_poly
@@ -723,6 +1074,36 @@ pub(crate) fn multiply_accumulate_with(
         }
     }
     Ok(out)
+}
+
+/// (o0, o1) = sum_t pts_t (c0_t, c1_t) over every limb of the outputs (q_0..q_(q_len - 1), then P if the
+/// operands have it), limb-parallel.
+#[expect(
+    clippy::too_many_arguments,
+    reason = "the operands of one degree-1 multiply-accumulate"
+)]
+fn accumulate_pair(
+    eval: &Evaluator,
+    pts: &[&RnsPoly],
+    c0: &[&RnsPoly],
+    c1: &[&RnsPoly],
+    q_len: usize,
+    o0: &mut RnsPoly,
+    o1: &mut RnsPoly,
+    simd: bool,
+) {
+    let n = eval.params().n();
+    let ring = eval.params().ring();
+    o0.data_mut()
+        .par_chunks_mut(n)
+        .zip(o1.data_mut().par_chunks_mut(n))
+        .enumerate()
+        .for_each(|(limb, (o0, o1))| {
+            let p: Vec<&[u64]> = pts.iter().map(|x| x.limb(limb)).collect();
+            let x0: Vec<&[u64]> = c0.iter().map(|x| x.limb(limb)).collect();
+            let x1: Vec<&[u64]> = c1.iter().map(|x| x.limb(limb)).collect();
+            accumulate_limb(ring.modulus(q_len, limb), &p, &x0, &x1, o0, o1, simd);
+        });
 }
 
 /// One limb of a degree-1 multiply-accumulate: o0 = sum_t pts_t c0_t, o1 = sum_t pts_t c1_t mod m, on the
@@ -868,10 +1249,23 @@ impl BsgsPlan {
             .map(RoundedDiagonal::Coefficients))
     }
 
-    fn encode_limb(&self, encoder: &Encoder, d: &RoundedDiagonal, i: usize, limb: &mut [u64]) {
+    /// Limb `i` of the plaintext of `d` over q_0..q_(q_len - 1), then P (limbs i >= q_len: the special
+    /// primes, for products in the extended basis).
+    fn encode_limb(
+        &self,
+        encoder: &Encoder,
+        d: &RoundedDiagonal,
+        q_len: usize,
+        i: usize,
+        limb: &mut [u64],
+    ) {
         match (d, &self.subring) {
-            (RoundedDiagonal::Subring(g), Some(sub)) => sub.limb_into(g, i, limb),
-            (RoundedDiagonal::Coefficients(c), _) => encoder.encode_rounded_limb(c, i, limb),
+            (RoundedDiagonal::Subring(g), Some(sub)) => {
+                sub.limb_into(g, sub.prime_of_limb(q_len, i), limb)
+            }
+            (RoundedDiagonal::Coefficients(c), _) => {
+                encoder.encode_rounded_limb_extended(c, q_len, i, limb)
+            }
             // `round_diagonal` makes a subring diagonal only when the plan has the tables.
             (RoundedDiagonal::Subring(_), None) => limb.fill(0),
         }
@@ -903,13 +1297,46 @@ impl BsgsPlan {
         };
         let xs: Vec<&Ciphertext> = terms.iter().map(|(x, _)| *x).collect();
         let mut out = group_output(eval, &xs, level, pt_scale)?;
+        let c0: Vec<&RnsPoly> = xs.iter().map(|x| &x.polys[0]).collect();
+        let c1: Vec<&RnsPoly> = xs.iter().map(|x| &x.polys[1]).collect();
+        let (head, tail) = out.polys.split_at_mut(1);
+        self.fill_group_by_limb(
+            eval,
+            encoder,
+            &rounded,
+            &c0,
+            &c1,
+            level,
+            &mut head[0],
+            &mut tail[0],
+        );
+        Ok(Some(out))
+    }
+
+    /// (o0, o1) = sum_t (c0_t, c1_t) * encode(rounded_t), limb by limb over every limb of the outputs
+    /// (q_0..q_level, and P when the terms are in the extended basis), each limb's plaintext limbs
+    /// encoded into a per-thread scratch just before their products.
+    #[expect(
+        clippy::too_many_arguments,
+        reason = "one giant group's operands, called from two places"
+    )]
+    fn fill_group_by_limb(
+        &self,
+        eval: &Evaluator,
+        encoder: &Encoder,
+        rounded: &[RoundedDiagonal],
+        c0: &[&RnsPoly],
+        c1: &[&RnsPoly],
+        level: usize,
+        o0: &mut RnsPoly,
+        o1: &mut RnsPoly,
+    ) {
         let n = eval.params().n();
         let ring = eval.params().ring();
-        let (head, tail) = out.polys.split_at_mut(1);
-        head[0]
-            .data_mut()
+        let q_len = level + 1;
+        o0.data_mut()
             .par_chunks_mut(n)
-            .zip(tail[0].data_mut().par_chunks_mut(n))
+            .zip(o1.data_mut().par_chunks_mut(n))
             .enumerate()
             .for_each(|(i, (o0, o1))| {
                 LIMB_SCRATCH.with(|scratch| {
@@ -917,15 +1344,14 @@ impl BsgsPlan {
                     let mut buffer = scratch.borrow_mut();
                     buffer.resize(rounded.len() * n, 0);
                     for (d, limb) in rounded.iter().zip(buffer.chunks_mut(n)) {
-                        self.encode_limb(encoder, d, i, limb);
+                        self.encode_limb(encoder, d, q_len, i, limb);
                     }
                     let pts: Vec<&[u64]> = buffer.chunks(n).collect();
-                    let c0: Vec<&[u64]> = xs.iter().map(|x| x.polys[0].limb(i)).collect();
-                    let c1: Vec<&[u64]> = xs.iter().map(|x| x.polys[1].limb(i)).collect();
-                    accumulate_limb(ring.modulus(level + 1, i), &pts, &c0, &c1, o0, o1, true);
+                    let x0: Vec<&[u64]> = c0.iter().map(|x| x.limb(i)).collect();
+                    let x1: Vec<&[u64]> = c1.iter().map(|x| x.limb(i)).collect();
+                    accumulate_limb(ring.modulus(q_len, i), &pts, &x0, &x1, o0, o1, true);
                 })
             });
-        Ok(Some(out))
     }
 }
 

@@ -240,14 +240,9 @@ impl Bootstrapper {
         x: &Ciphertext,
         target: f64,
     ) -> Result<Ciphertext, RuntimeError> {
-        let mut sum = plan.apply_before_rescale(&self.eval, &self.encoder, x, target)?;
-        let conj = profile::timed("conjugation (key switch)", sum.level, 1, || {
-            self.eval.conjugate(&sum)
-        })?;
-        self.eval.add_assign(&mut sum, &conj)?;
-        self.eval.rescale_assign(&mut sum)?;
-        self.eval.set_scale(&mut sum, target)?;
-        Ok(sum)
+        // In the extended basis (double hoisting): the conjugation's ModDowns and the rescale are one
+        // ModDown + rescale of the sum.
+        plan.apply_plus_conjugate(&self.eval, &self.encoder, x, target)
     }
 
     /// Refreshes `ct` (any level; its slot count must be the circuit's; values |m| <= 1 for the stated
@@ -545,4 +540,15 @@ pub fn precision_bits(got: &[Complex64], want: &[Complex64]) -> f64 {
         .sum::<f64>()
         / n as f64;
     -mean.max(f64::MIN_POSITIVE).log2()
+}
+
+/// -log2 of the largest slot error |got - want| (the worst slot's precision; `precision_bits` is the
+/// mean error's).
+pub fn worst_slot_precision_bits(got: &[Complex64], want: &[Complex64]) -> f64 {
+    let worst = got
+        .iter()
+        .zip(want)
+        .map(|(a, b)| (a - b).norm())
+        .fold(0.0, f64::max);
+    -worst.max(f64::MIN_POSITIVE).log2()
 }

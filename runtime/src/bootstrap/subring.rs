@@ -37,8 +37,11 @@ pub struct SubringNtt {
     params: Parameters,
     /// For each NTT slot j, the odd exponent e_j with slot j holding a(psi^e_j) (the same for every prime).
     exponents: Vec<u32>,
-    /// psi of each q prime: the value at the slot with exponent 1 of the NTT of X.
+    /// psi of each prime, the q primes then the special primes P (the prime index of `limb_into`): the
+    /// value at the slot with exponent 1 of the NTT of X.
     psi: Vec<u64>,
+    /// How many of `psi`'s primes are q primes (a prime index at or above it names P's prime index - it).
+    q_count: usize,
     /// Entry k: the tables for t = 2^k coefficients (k <= log2 `MAX_TERMS`).
     short: Vec<OnceLock<Result<ShortTables, RuntimeError>>>,
 }
@@ -57,6 +60,7 @@ impl SubringNtt {
         let psi = ring
             .q_plans()
             .iter()
+            .chain(ring.p_plans())
             .map(|plan| {
                 let mut x = vec![0u64; n];
                 x[1] = 1;
@@ -68,6 +72,7 @@ impl SubringNtt {
             params: params.clone(),
             exponents,
             psi,
+            q_count: ring.q_plans().len(),
             short: (0..=MAX_TERMS.trailing_zeros())
                 .map(|_| OnceLock::new())
                 .collect(),
@@ -103,10 +108,10 @@ impl SubringNtt {
         };
         let plans = if t >= SMALLEST_PLAN {
             let gap = (n / t) as u64;
-            self.params
-                .ring()
-                .q_plans()
+            let ring = self.params.ring();
+            ring.q_plans()
                 .iter()
+                .chain(ring.p_plans())
                 .zip(&self.psi)
                 .map(|(big, &psi)| -> Result<(NttPlan, Vec<u32>), RuntimeError> {
                     let m = big.modulus();
@@ -180,7 +185,7 @@ impl SubringNtt {
     pub fn rounded(&self, coeffs: &[Complex64], level: usize, scale: f64) -> Option<Vec<i64>> {
         let p = coeffs.len();
         let t = 2 * p;
-        if t > MAX_TERMS || t > self.params.n() || !p.is_power_of_two() || level >= self.psi.len() {
+        if t > MAX_TERMS || t > self.params.n() || !p.is_power_of_two() || level >= self.q_count {
             return None;
         }
         const SMALL: f64 = (1u64 << 62) as f64;
@@ -193,13 +198,27 @@ impl SubringNtt {
             .collect()
     }
 
-    /// Limb `i` (prime q_i) of the NTT form of the subring polynomial `g` (from `rounded`): the t values
+    /// The plan of prime index `prime`: q_prime below the q count, else the special prime p_(prime - count).
+    fn prime_plan(&self, prime: usize) -> &NttPlan {
+        self.params.ring().plan(self.q_count, prime)
+    }
+
+    /// The prime index (of `limb_into`) of limb `i` of a polynomial over q_0..q_(q_len - 1) and P.
+    pub fn prime_of_limb(&self, q_len: usize, i: usize) -> usize {
+        if i < q_len {
+            i
+        } else {
+            self.q_count + (i - q_len)
+        }
+    }
+
+    /// Limb `i` (prime index: q_i, or for i >= the q count the special prime, see `prime_of_limb`) of the NTT form of the subring polynomial `g` (from `rounded`): the t values
     /// g(w^(2i+1)) by tfhe-ntt's t-point negacyclic transform (the scalar twist and cyclic transform
     /// below 16 points, or if the tables cannot be built), then spread over the N slots, t constant
     /// fills where the slot order allows (it does for tfhe-ntt's order).
     pub fn limb_into(&self, g: &[i64], i: usize, limb: &mut [u64]) {
         let t = g.len();
-        let m = self.params.ring().q_plans()[i].modulus();
+        let m = self.prime_plan(i).modulus();
         let Ok(tables) = self.tables(t) else {
             self.limb_into_scalar(g, i, limb);
             return;
@@ -232,7 +251,7 @@ impl SubringNtt {
     fn short_values(&self, g: &[i64], i: usize) -> Vec<u64> {
         let t = g.len();
         let gap = (self.params.n() / t) as u64;
-        let m = self.params.ring().q_plans()[i].modulus();
+        let m = self.prime_plan(i).modulus();
         let w = m.pow(self.psi[i], gap);
         let mut values: Vec<u64> = Vec::with_capacity(t);
         let mut wk = 1u64;
@@ -338,7 +357,7 @@ mod tests {
                             if k % 3 == 0 { -v } else { v }
                         })
                         .collect();
-                    for i in 0..params.q().len() {
+                    for i in 0..params.q().len() + params.p().len() {
                         let (mut got, mut want) = (vec![0u64; n], vec![1u64; n]);
                         sub.limb_into(&g, i, &mut got);
                         sub.limb_into_scalar(&g, i, &mut want);

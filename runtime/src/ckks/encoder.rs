@@ -449,7 +449,19 @@ impl Encoder {
     /// Limb `i` (prime q_i) of the NTT-form plaintext of `round_slot_coefficients`' output: equal to that
     /// limb of `encode_slot_coefficients`.
     pub fn encode_rounded_limb(&self, rounded: &[i64], i: usize, limb: &mut [u64]) {
-        let plan = &self.params.ring().q_plans()[i];
+        self.encode_rounded_limb_extended(rounded, self.params.q().len(), i, limb);
+    }
+
+    /// Limb `i` of the same plaintext over q_0..q_(q_len - 1) and then P: for i >= q_len, the special prime
+    /// p_(i - q_len) (`encode_slot_coefficients` with `with_p`, for products in the extended basis).
+    pub fn encode_rounded_limb_extended(
+        &self,
+        rounded: &[i64],
+        q_len: usize,
+        i: usize,
+        limb: &mut [u64],
+    ) {
+        let plan = self.params.ring().plan(q_len, i);
         crate::ring::limbs::reduce_signed(plan.modulus(), rounded, limb);
         plan.forward(limb);
     }

@@ -468,6 +468,96 @@ pub fn lift_by_p(params: &Parameters, x: &mut RnsPoly, y: &RnsPoly) {
         });
 }
 
+// ---- the extended basis Q_l P (double hoisting) ----
+//
+// A degree-1 ciphertext (c_0, c_1) over Q_l P with c_0 + c_1 s = P x + e stands for the ciphertext of x
+// over Q_l that ModDown would give. Key switching ends in Q_l P anyway, so a sum of key-switched images
+// (a linear transform's rotations times plaintexts) can be formed there and brought down once
+// (Bossuat-Mouchet-Troncoso-Pastoriza-Hubaux, Eurocrypt 2021: "double hoisting"). Each ModDown adds a
+// rounding error of a few units: one per sum instead of one per rotation, and not multiplied by the
+// plaintexts that come after it.
+
+/// P c on the q limbs of `c` (NTT form over q_0..q_l) and 0 on the P limbs: `c` in the extended basis.
+pub fn lift_to_extended(params: &Parameters, c: &RnsPoly) -> RnsPoly {
+    let ring = params.ring();
+    let n = params.n();
+    let q_len = c.q_len();
+    let p_mod_q = params.p_mod_q();
+    let mut out = pooled_uninit(n, q_len, params.p().len(), Form::Ntt);
+    out.data_mut()
+        .par_chunks_mut(n)
+        .enumerate()
+        .for_each(|(i, o)| {
+            if i < q_len {
+                let m = ring.modulus(q_len, i);
+                limbs::mul_const(m, c.limb(i), ShoupConst::new(m, p_mod_q[i]), o);
+            } else {
+                o.fill(0);
+            }
+        });
+    out
+}
+
+/// The automorphic image of the ciphertext (c_0, c_1) over Q_l in the extended basis, from the hoisted
+/// decomposition `dec` of c_1: (P sigma(c_0) + d_0, d_1) with (d_0, d_1) the key inner product of the
+/// permuted digits, no ModDown. `lifted_c0` is `lift_to_extended(c_0)`: P sigma(c_0) = sigma(P c_0), so
+/// the lift is paid once per decomposition, not per image.
+pub fn hoisted_image_extended(
+    params: &Parameters,
+    lifted_c0: &RnsPoly,
+    dec: &Decomposition,
+    key: &SwitchingKey,
+    perm: &[u32],
+) -> (RnsPoly, RnsPoly) {
+    let (mut d0, d1) = key_inner_product(params, dec, key, Some(perm));
+    add_image(params, &mut d0, lifted_c0, perm, dec.level + 1);
+    (d0, d1)
+}
+
+/// x += sigma(y) on the first `limbs` limbs (y and x of the same shape, NTT form).
+fn add_image(params: &Parameters, x: &mut RnsPoly, y: &RnsPoly, perm: &[u32], limbs: usize) {
+    let ring = params.ring();
+    let n = params.n();
+    let q_len = x.q_len();
+    x.data_mut()[..limbs * n]
+        .par_chunks_mut(n)
+        .enumerate()
+        .for_each(|(i, o)| limbs::permute_add(ring.modulus(q_len, i), y.limb(i), perm, o));
+}
+
+/// The automorphic image of an extended-basis ciphertext (x_0, x_1), again in the extended basis: only
+/// x_1 is brought down (its ModDown feeds the key switch's ModUp), then (sigma(x_0) + d_0, d_1) with
+/// (d_0, d_1) the key switch of sigma(ModDown(x_1)) before its ModDown. One ModDown instead of the three
+/// of a ModDown to Q_l followed by a rotation.
+pub fn rotate_extended(
+    params: &Parameters,
+    x0: RnsPoly,
+    x1: RnsPoly,
+    key: &SwitchingKey,
+    perm: &[u32],
+) -> (RnsPoly, RnsPoly) {
+    let image = image_extended(params, &x0, x1, key, perm);
+    scratch::give(x0.into_data());
+    image
+}
+
+/// `rotate_extended` of (x0, x1) with x0 borrowed (x1 is consumed by its ModDown either way).
+pub fn image_extended(
+    params: &Parameters,
+    x0: &RnsPoly,
+    x1: RnsPoly,
+    key: &SwitchingKey,
+    perm: &[u32],
+) -> (RnsPoly, RnsPoly) {
+    let c1 = mod_down(params, x1);
+    let dec = decompose_permuted(params, &c1, perm);
+    scratch::give(c1.into_data());
+    let (mut d0, d1) = key_inner_product(params, &dec, key, None);
+    drop(dec);
+    add_image(params, &mut d0, x0, perm, x0.limbs());
+    (d0, d1)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
