@@ -294,6 +294,18 @@ fn a_key_file_server_holds_one_circuit_phase_of_keys_at_a_time() {
     // The sparse circuit needs keys the full one does not (its trace), and the other way round.
     let (full, sparse) = (set.phase_rotations(0), set.phase_rotations(1));
     assert!(sparse.iter().any(|k| !full.contains(k)) && full.iter().any(|k| !sparse.contains(k)));
+    // Each phase's engine keys: its circuits' rotations, relinearisation and conjugation.
+    let engine_keys = |rotations: &[i64]| -> std::collections::HashSet<u64> {
+        let n = params.n();
+        rotations
+            .iter()
+            .map(|&k| fhec_runtime::ring::automorphism::galois_element_for_rotation(k, n))
+            .chain([0, 2 * n as u64 - 1])
+            .collect()
+    };
+    let (full_keys, sparse_keys) = (engine_keys(&full), engine_keys(&sparse));
+    let shared = full_keys.intersection(&sparse_keys).count();
+    assert!(shared >= 3, "the circuits share {shared} keys");
 
     let keys = generate_keys(&plan, &params, None).unwrap();
     let decryptor = PlanDecryptor::new(&params, keys.secret).unwrap();
@@ -309,6 +321,7 @@ fn a_key_file_server_holds_one_circuit_phase_of_keys_at_a_time() {
     let memory = key_memory(&plan, &params).unwrap();
     let all = PlanExecutor::with_bootstrap(&plan, &params, keys.eval, keys.bootstrap).unwrap();
     let mut swaps = Vec::new();
+    let mut swap_keys = Vec::new();
     for (f, frame) in frames(&[1, 8], 2, 31, 1.0).unwrap().iter().enumerate() {
         let x = frame[0].data.clone();
         let cts = encrypt_inputs(&plan, &params, &keys.public, std::slice::from_ref(&x)).unwrap();
@@ -345,6 +358,7 @@ fn a_key_file_server_holds_one_circuit_phase_of_keys_at_a_time() {
                 assert_eq!(s.peak_window_key_bytes, predicted.peak_bytes, "{s:?}");
             }
             swaps.push(s.circuit_key_swaps);
+            swap_keys.push((s.circuit_keys_kept, s.circuit_keys_read));
         }
         let got = decryptor
             .decrypt_tensor(&plan.outputs[0], &every_key.outputs[0])
@@ -362,4 +376,21 @@ fn a_key_file_server_holds_one_circuit_phase_of_keys_at_a_time() {
     // The first run swaps once (into the sparse phase); every later run swaps back to the full
     // circuit's keys at its start, then into the sparse phase.
     assert_eq!(swaps, vec![1, 2, 2, 2]);
+    // A swap keeps what both phases use and reads only the rest: every incoming key is one or the
+    // other, the new circuit's own keys are read, and at most the shared ones are kept (a shared key
+    // held below the incoming phase's level is read again).
+    let (into_sparse, into_full) = (sparse_keys.len(), full_keys.len());
+    for (run, &(kept, read)) in swap_keys.iter().enumerate() {
+        let incoming = if run == 0 {
+            into_sparse
+        } else {
+            into_sparse + into_full
+        };
+        assert_eq!(kept + read, incoming, "run {run}: kept {kept}, read {read}");
+        let swaps_in = if run == 0 { 1 } else { 2 };
+        assert!(
+            kept >= swaps_in && kept <= swaps_in * shared,
+            "run {run}: kept {kept}"
+        );
+    }
 }

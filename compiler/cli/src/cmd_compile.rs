@@ -75,7 +75,7 @@ pub struct CompileArgs {
     pub relu: String,
     /// CKKS parameter preset, without bootstrapping (unless --bootstrap-level declares it). Default
     /// (neither --params nor --bootstrap-preset): N16_L30 when the circuit fits its 30 levels, else the
-    /// bootstrapping preset BOOT_N16_L10, the same choice as `fhec infer MODEL.onnx`.
+    /// bootstrapping preset BOOT_N16_L14, the same choice as `fhec infer MODEL.onnx`.
     #[arg(long)]
     pub params: Option<String>,
     /// Accept a TEST_INSECURE_* preset (tests only).
@@ -84,8 +84,9 @@ pub struct CompileArgs {
     /// Declare that the parameters provide bootstrapping, refreshing ciphertexts to this level.
     #[arg(long, conflicts_with = "bootstrap_preset")]
     pub bootstrap_level: Option<u32>,
-    /// Compile for a bootstrapping preset (BOOT_N16_L10, TEST_INSECURE_BOOT_N11, ...): its parameters
-    /// replace --params and the plan bootstraps with the runtime's circuit (`fhec run` executes it).
+    /// Compile for a bootstrapping preset (BOOT_N16_L14, BOOT_N16_L10, TEST_INSECURE_BOOT_N11, ...):
+    /// its parameters replace --params and the plan bootstraps with the runtime's circuit (`fhec run`
+    /// executes it).
     #[arg(long, conflicts_with = "params")]
     pub bootstrap_preset: Option<String>,
     /// Widen calibrated ranges by this factor before fitting approximations.
@@ -205,7 +206,8 @@ fn default_choice_note(depth: Option<u32>, chosen: &str, levels: u32) -> String 
 /// Counts a bootstrapping plan's keys in the report as the runtime makes and holds them: every
 /// circuit the plan bootstraps with (one per slot count; `full` is the preset's full-slot one, built
 /// beside the compile), merged as keygen merges them, and in the predicted peak the keys a server on
-/// its key file holds at once (`exec::key_memory`: one circuit phase's keys plus the window).
+/// its key file holds at once (`exec::key_memory`: one circuit phase's keys, plus the widest window
+/// under `fhec run`'s and `infer`'s default `--key-window-mib`, `exec::key_window_loads`).
 fn count_server_keys(
     out: &mut fhec_compiler::CompileOutput,
     full: fhec_runtime::bootstrap::BootstrapCircuit,
@@ -224,9 +226,17 @@ fn count_server_keys(
     let circuits = fhec_runtime::exec::plan_circuit_key_levels(&set);
     out.report
         .count_bootstrap_keys(&out.plan, &crate::encrypted_infer::cost_keys(&circuits));
-    let held =
-        fhec_runtime::exec::key_memory_with(&out.plan, &params, Some(set)).map_err(runtime)?;
-    out.report.count_server_keys(held.peak_bytes());
+    let held = fhec_runtime::exec::key_memory_with(&out.plan, &params, Some(set.clone()))
+        .map_err(runtime)?;
+    let window = fhec_runtime::exec::key_window_loads_with(
+        &out.plan,
+        &params,
+        Some(set),
+        crate::encrypted_infer::mib(Some(crate::encrypted_infer::DEFAULT_KEY_WINDOW_MIB)),
+    )
+    .map_err(runtime)?;
+    out.report
+        .count_server_keys(held.resident_bytes + window.peak_bytes);
     Ok(())
 }
 

@@ -10,7 +10,7 @@ use fhec_ir::{interpret, split_frames, Graph};
 use serde_json::json;
 
 use crate::encrypted_infer::{
-    self, InferSettings, InferTarget, ScheduleArg, DEFAULT_KEY_WINDOW_MIB,
+    self, InferSettings, InferTarget, ScheduleArg, DEFAULT_KEY_WINDOW_MIB, DEFAULT_SCRATCH_POOL_MIB,
 };
 use crate::error::CliError;
 
@@ -51,6 +51,10 @@ pub struct Args {
     /// again when needed. The keys of the running instruction's hoist group are always held.
     #[arg(long, value_name = "MIB", default_value_t = DEFAULT_KEY_WINDOW_MIB)]
     key_window_mib: u64,
+    /// Encrypted inference: most MiB of freed buffers the CKKS kernels keep for reuse between
+    /// bootstraps (each bootstrap runs with the pool's full 768 MiB, which its working set needs).
+    #[arg(long, value_name = "MIB", default_value_t = DEFAULT_SCRATCH_POOL_MIB)]
+    scratch_pool_mib: u64,
     /// Measurement only: run the plan's sparse-slot bootstraps with the full-slot circuit (same plan
     /// and placement, one circuit's keys), to compare the two in one binary.
     #[arg(long, hide = true)]
@@ -137,6 +141,7 @@ fn settings<'a>(args: &Args, frames: Option<&'a std::path::Path>) -> InferSettin
         schedule: args.schedule.schedule(),
         live_bytes_limit: encrypted_infer::mib(args.live_memory_mib),
         key_window_bytes: encrypted_infer::mib(Some(args.key_window_mib)),
+        scratch_pool_bytes: encrypted_infer::mib(Some(args.scratch_pool_mib)),
         full_slot_bootstraps: args.full_slot_bootstraps,
     }
 }

@@ -10,8 +10,8 @@ use fhec_runtime::exec::files::{
 use fhec_runtime::exec::{progress_bar, ExecOptions, PlanExecutor};
 
 use crate::encrypted_infer::{
-    exec_err, key_load_line, mib, peak_rss_bytes, write_atomic, BoundPlan, ScheduleArg,
-    DEFAULT_KEY_WINDOW_MIB,
+    exec_err, key_load_line, mib, op_seconds_line, peak_rss_bytes, write_atomic, BoundPlan,
+    ScheduleArg, DEFAULT_KEY_WINDOW_MIB, DEFAULT_SCRATCH_POOL_MIB,
 };
 use crate::error::CliError;
 
@@ -46,6 +46,11 @@ pub struct Args {
     /// again when needed. The keys of the running instruction's hoist group are always held.
     #[arg(long, value_name = "MIB", default_value_t = DEFAULT_KEY_WINDOW_MIB)]
     key_window_mib: u64,
+    /// Most MiB of freed buffers the CKKS kernels keep for reuse between bootstraps (each bootstrap
+    /// runs with the pool's full 768 MiB, which its working set needs; between them idle buffers
+    /// would count in the server's peak). The ciphertexts do not depend on it.
+    #[arg(long, value_name = "MIB", default_value_t = DEFAULT_SCRATCH_POOL_MIB)]
+    scratch_pool_mib: u64,
 }
 
 pub fn run(args: Args) -> Result<(), CliError> {
@@ -78,6 +83,7 @@ pub fn run(args: Args) -> Result<(), CliError> {
                 schedule: args.schedule.schedule(),
                 live_bytes_limit: mib(args.live_memory_mib),
                 key_window_bytes: mib(Some(args.key_window_mib)),
+                scratch_pool_bytes: mib(Some(args.scratch_pool_mib)),
             },
         )
         .map_err(exec_err)?;
@@ -106,6 +112,10 @@ pub fn run(args: Args) -> Result<(), CliError> {
             "peak_cached_plaintexts": s.peak_cached_plaintexts,
             "circuit_key_swaps": s.circuit_key_swaps,
             "circuit_key_swap_seconds": s.circuit_key_swap_seconds,
+            "circuit_keys_kept": s.circuit_keys_kept,
+            "circuit_keys_read": s.circuit_keys_read,
+            "op_seconds": s.op_seconds,
+            "peak_rss_snapshot": s.peak_rss,
             "schedule": format!("{:?}", args.schedule),
             "peak_rss_bytes": peak_rss_bytes(),
         });
@@ -122,6 +132,7 @@ pub fn run(args: Args) -> Result<(), CliError> {
             bytes.len()
         );
         println!("{}", key_load_line(s));
+        println!("{}", op_seconds_line(&s.op_seconds));
     }
     Ok(())
 }

@@ -15,8 +15,8 @@ use fhec_runtime::ckks::Parameters;
 use fhec_runtime::exec::files::{temporary_path, EvalKeyFile, EvalKeysWriter, KeySetId};
 use fhec_runtime::exec::{
     bootstrap_declaration, encrypt_inputs, generate_keys_with, key_counts, key_memory,
-    progress_bar, ClientKeys, ExecError, ExecOptions, ExecStats, KeyCounts, KeyMemory,
-    PlanDecryptor, PlanExecutor, ProgressBar, Schedule,
+    progress_bar, ClientKeys, ExecError, ExecOptions, ExecStats, KeyCounts, KeyMemory, OpSeconds,
+    PeakSnapshot, PlanDecryptor, PlanExecutor, ProgressBar, Schedule,
 };
 use serde::Serialize;
 
@@ -219,6 +219,65 @@ pub fn key_load_line(stats: &ExecStats) -> String {
     )
 }
 
+/// The one-line summary of where a run's time went (seconds by kind of work).
+pub fn op_seconds_line(o: &OpSeconds) -> String {
+    format!(
+        "server time by kind: bootstraps {:.1} s, rotations {:.1} s, ct-pt mults {:.1} s, ct-ct mults \
+         {:.1} s, rescales {:.1} s, additions {:.1} s, key reads {:.1} s, key swaps {:.1} s, encodes \
+         {:.1} s, other {:.1} s",
+        o.bootstraps,
+        o.rotations,
+        o.ct_pt_mults,
+        o.ct_ct_mults,
+        o.rescales,
+        o.additions,
+        o.key_reads,
+        o.key_swaps,
+        o.encodes,
+        o.other
+    )
+}
+
+/// `OpSeconds` summed over frames.
+#[derive(Debug, Default)]
+struct OpSecondsSum(OpSeconds);
+
+impl OpSecondsSum {
+    fn add(&mut self, o: &OpSeconds) {
+        let s = &mut self.0;
+        s.rotations += o.rotations;
+        s.ct_ct_mults += o.ct_ct_mults;
+        s.ct_pt_mults += o.ct_pt_mults;
+        s.rescales += o.rescales;
+        s.additions += o.additions;
+        s.bootstraps += o.bootstraps;
+        s.key_reads += o.key_reads;
+        s.key_swaps += o.key_swaps;
+        s.encodes += o.encodes;
+        s.other += o.other;
+    }
+    /// The per-frame mean over `frames` frames.
+    fn mean(&self, frames: f64) -> OpSeconds {
+        let s = &self.0;
+        OpSeconds {
+            rotations: s.rotations / frames,
+            ct_ct_mults: s.ct_ct_mults / frames,
+            ct_pt_mults: s.ct_pt_mults / frames,
+            rescales: s.rescales / frames,
+            additions: s.additions / frames,
+            bootstraps: s.bootstraps / frames,
+            key_reads: s.key_reads / frames,
+            key_swaps: s.key_swaps / frames,
+            encodes: s.encodes / frames,
+            other: s.other / frames,
+        }
+    }
+}
+
+/// The default of `--scratch-pool-mib` on `run` and `infer`: what the CKKS kernels' buffer pool
+/// keeps between bootstraps (measured in docs/runtime.md, session 7).
+pub const DEFAULT_SCRATCH_POOL_MIB: u64 = 256;
+
 /// A directory removed (with what is in it) when dropped: infer's eval.keys between its client and
 /// server sides.
 struct ScratchDir(PathBuf);
@@ -389,6 +448,9 @@ struct InferReport {
     /// Server-side execution time per frame, averaged.
     run_seconds_per_frame: f64,
     peak_rss_bytes: Option<u64>,
+    /// Server time per frame (averaged) by kind of work: rotations, ct-ct and ct-pt products,
+    /// rescales, additions, bootstraps, key reads, key swaps, encodes, other (adds up to the run).
+    op_seconds: OpSeconds,
     blocks: Vec<BlockReport>,
     params: ParamsReport,
     /// Executor counters of the last frame.
@@ -424,6 +486,12 @@ struct RunReport {
     /// refreshes) and their seconds; `resident_key_bytes` is the largest phase's.
     circuit_key_swaps: usize,
     circuit_key_swap_seconds: f64,
+    /// Over the swaps: circuit keys kept from the outgoing phase, and read from the key file.
+    circuit_keys_kept: usize,
+    circuit_keys_read: usize,
+    /// What the server held right after the batch in which the peak resident memory last grew
+    /// (over all frames).
+    peak_rss_snapshot: Option<PeakSnapshot>,
 }
 
 /// The ReLU approximation of `fhec compile`'s default (`--relu`), which `infer MODEL.onnx` uses too.
@@ -466,20 +534,21 @@ pub struct InferSettings<'a> {
     pub live_bytes_limit: Option<u64>,
     /// Most bytes of the plan's own rotation keys held at once (`--key-window-mib`).
     pub key_window_bytes: Option<u64>,
+    /// Most bytes the scratch pool keeps between bootstraps (`--scratch-pool-mib`).
+    pub scratch_pool_bytes: Option<u64>,
     /// Run every sparse-slot bootstrap with the full-slot circuit (the hidden
     /// `--full-slot-bootstraps`: the same plan and placement without the sparse circuits, for
     /// measuring what they change).
     pub full_slot_bootstraps: bool,
 }
 
-/// The default of `--key-window-mib` on `run` and `infer`. Rule: the issue's 8 GiB server target
-/// minus what the bundled model's server holds besides the window (4.65 GiB of resident keys, 1.36 GiB
-/// of live ciphertexts in order, ~1.4 GiB of plaintexts, the bootstrap's working set and the process)
-/// leaves about 0.6 GiB; the model's largest hoist group needs 0.76 GiB (23 keys) at once, which the
-/// window holds regardless, so any budget up to that gives the same peak. 768 MiB: predicted +45 key
-/// reads on the bundled model (159 -> 204, `key_window` in bench/navigation/exec_bench), against
-/// 2.12 GiB held unbounded.
-pub const DEFAULT_KEY_WINDOW_MIB: u64 = 768;
+/// The default of `--key-window-mib` on `run` and `infer`. The window never holds less than the
+/// running instruction's hoist group; at BOOT_N16_L14 the bundled models' largest needs 23 keys,
+/// 698 / 690 MiB (small / full model) at once, so every budget up to 512 MiB gives that peak and
+/// larger ones more (768: 758 / 768 MiB). 512 is the smallest peak for the fewest reads: 212 / 225
+/// a frame (768: 202 / 218; 384: 218 / 230; `key_window` in bench/navigation/exec_bench on the
+/// plans of `fhec compile`, session 7).
+pub const DEFAULT_KEY_WINDOW_MIB: u64 = 512;
 
 /// `--live-memory-mib` (or `--key-window-mib`) in bytes.
 pub fn mib(v: Option<u64>) -> Option<u64> {
@@ -718,6 +787,7 @@ pub fn run(target: InferTarget<'_>, settings: &InferSettings<'_>) -> Result<(), 
     let mut run_seconds = 0.0;
     let mut bootstraps = 0;
     let mut run_report = RunReport::default();
+    let mut op_seconds = OpSecondsSum::default();
     for (k, frame) in frames.iter().enumerate() {
         let cts = encrypt_inputs(&plan, &params, &public, std::slice::from_ref(&frame.data))
             .map_err(exec_err)?;
@@ -735,6 +805,7 @@ pub fn run(target: InferTarget<'_>, settings: &InferSettings<'_>) -> Result<(), 
                     schedule: settings.schedule,
                     live_bytes_limit: settings.live_bytes_limit,
                     key_window_bytes: settings.key_window_bytes,
+                    scratch_pool_bytes: settings.scratch_pool_bytes,
                 },
             )
             .map_err(exec_err)?;
@@ -749,6 +820,7 @@ pub fn run(target: InferTarget<'_>, settings: &InferSettings<'_>) -> Result<(), 
             key_load_line(&out.stats)
         ));
         run_seconds += out.stats.seconds;
+        op_seconds.add(&out.stats.op_seconds);
         bootstraps = out.stats.bootstraps;
         let st = &out.stats;
         run_report = RunReport {
@@ -763,6 +835,9 @@ pub fn run(target: InferTarget<'_>, settings: &InferSettings<'_>) -> Result<(), 
             peak_cached_plaintexts: st.peak_cached_plaintexts,
             circuit_key_swaps: st.circuit_key_swaps,
             circuit_key_swap_seconds: st.circuit_key_swap_seconds,
+            circuit_keys_kept: st.circuit_keys_kept,
+            circuit_keys_read: st.circuit_keys_read,
+            peak_rss_snapshot: st.peak_rss.clone().or(run_report.peak_rss_snapshot.take()),
             instructions: st.instructions,
             rotations: st.rotations,
             hoisted_rotations: st.hoisted_rotations,
@@ -825,6 +900,7 @@ pub fn run(target: InferTarget<'_>, settings: &InferSettings<'_>) -> Result<(), 
         keygen_seconds,
         run_seconds_per_frame: run_seconds / n_frames,
         peak_rss_bytes: peak_rss_bytes(),
+        op_seconds: op_seconds.mean(n_frames),
         blocks: plan
             .blocks
             .iter()
@@ -900,6 +976,8 @@ fn human_report(r: &InferReport) -> String {
             f(want)
         ));
     }
+    s.push_str(&op_seconds_line(&r.op_seconds));
+    s.push('\n');
     s.push_str(&format!(
         "max abs error {:.3e}, R^2 {}, keygen {:.2} s, run {:.2} s/frame, total {:.2} s, peak RSS {}\n",
         r.max_abs_error,

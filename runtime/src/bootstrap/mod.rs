@@ -227,6 +227,16 @@ impl Bootstrapper {
         &self.circuit
     }
 
+    /// The keys back (the evaluator's and the two encapsulation keys), for a server that keeps some
+    /// of them in its next bootstrapper (see `Evaluator::into_keys`).
+    pub fn into_keys(self) -> BootstrappingKeys {
+        BootstrappingKeys {
+            eval: self.eval.into_keys(),
+            to_sparse: self.to_sparse,
+            from_sparse: self.from_sparse,
+        }
+    }
+
     /// The evaluator over the same keys, for the computation between bootstraps.
     pub fn evaluator(&self) -> &Evaluator {
         &self.eval

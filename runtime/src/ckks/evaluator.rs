@@ -72,6 +72,12 @@ impl Evaluator {
         &self.params
     }
 
+    /// The keys back, for a server that keeps some of them in its next evaluator (a circuit phase
+    /// swap keeps the keys both phases use instead of reading them again).
+    pub fn into_keys(self) -> EvaluationKeys {
+        self.keys
+    }
+
     fn check_ct(&self, op: &'static str, ct: &Ciphertext) -> Result<(), RuntimeError> {
         if ct.fingerprint != self.params.fingerprint() {
             return Err(RuntimeError::ForeignOperand {

@@ -25,7 +25,12 @@ const MAGIC: &[u8; 8] = b"FHECKKS\0";
 ///
 /// Version 2: switching keys carry their max level (level-truncated keys). Ciphertexts, public and secret
 /// keys are laid out as in version 1.
-pub const FORMAT_VERSION: u16 = 2;
+/// Version 3: the same layout, but the seeded uniform halves of public, switching and encapsulation
+/// keys expand with ChaCha12, one stream per limb (`sampling::uniform_poly_from_seed`), where versions
+/// 1-2 drew them from ChaCha20, one stream per polynomial: an older key's seed would expand to another
+/// polynomial, so those kinds are refused below version 3. Ciphertexts and secret keys carry no seed and
+/// still load from version 1.
+pub const FORMAT_VERSION: u16 = 3;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 #[repr(u8)]
@@ -50,8 +55,22 @@ impl Kind {
     /// The oldest format version whose layout of this kind this build still reads.
     fn first_readable_version(self) -> u16 {
         match self {
-            Kind::Ciphertext | Kind::PublicKey | Kind::SecretKey => 1,
-            Kind::EvaluationKeys | Kind::EncapsulationKeys => 2,
+            Kind::Ciphertext | Kind::SecretKey => 1,
+            Kind::PublicKey | Kind::EvaluationKeys | Kind::EncapsulationKeys => 3,
+        }
+    }
+
+    /// Why a file of this kind at `version` (below `first_readable_version`) cannot be read.
+    fn unreadable_because(self, version: u16) -> &'static str {
+        match version {
+            1 => {
+                "predates level-truncated switching keys (version 2) and expands its seeded halves \
+                  with ChaCha20 (version 3 uses ChaCha12 per limb)"
+            }
+            _ => {
+                "expands its seeded uniform halves with ChaCha20 per polynomial (version 3 uses \
+                  ChaCha12 per limb, so its seeds would give other keys)"
+            }
         }
     }
     fn from_u8(b: u8) -> Option<Self> {
@@ -177,8 +196,9 @@ impl<'a> Reader<'a> {
                 kind: name,
                 offset: 8,
                 what: format!(
-                    "format version {version} predates level-truncated switching keys (version {}); \
-                     regenerate the keys (`fhec keygen`)",
+                    "format version {version} {}; this fhec reads {name} files of version {} and \
+                     later: regenerate the keys (`fhec keygen`)",
+                    kind.unreadable_because(version),
                     kind.first_readable_version()
                 ),
             });
@@ -257,6 +277,18 @@ impl<'a> Reader<'a> {
         q_len: usize,
         p_len: usize,
     ) -> Result<RnsPoly, RuntimeError> {
+        self.poly_prefix(ring, q_len, p_len, q_len)
+    }
+    /// As `poly_in` for a polynomial stored with `q_len` q limbs, keeping only the first `keep_q` of
+    /// them (and every P limb): the limbs are parsed and checked in parallel, the others skipped (the
+    /// file's checksum covers them).
+    fn poly_prefix(
+        &mut self,
+        ring: &RingContext,
+        q_len: usize,
+        p_len: usize,
+        keep_q: usize,
+    ) -> Result<RnsPoly, RuntimeError> {
         let (ql, pl) = (self.u32()? as usize, self.u32()? as usize);
         if ql != q_len || pl != p_len {
             return Err(self.corrupt(format!(
@@ -269,23 +301,52 @@ impl<'a> Reader<'a> {
             f => return Err(self.corrupt(format!("unknown polynomial form {f}"))),
         };
         let n = ring.n();
+        let start = self.offset;
         let raw = self.take(n * (q_len + p_len) * 8)?;
-        let mut data = Vec::with_capacity(n * (q_len + p_len));
-        for (limb, chunk) in raw.chunks_exact(n * 8).enumerate() {
-            let q = ring.modulus(q_len, limb).value();
-            for w in chunk.chunks_exact(8) {
-                let mut b = [0u8; 8];
-                b.copy_from_slice(w);
-                let x = u64::from_le_bytes(b);
-                if x >= q {
-                    return Err(self.corrupt(format!(
-                        "residue {x} is not below its prime {q} (limb {limb})"
-                    )));
+        let keep_q = keep_q.min(q_len);
+        // Every limb is written below (or the polynomial is dropped with the error).
+        let mut poly = RnsPoly::pooled_uninit(n, keep_q, p_len, form);
+        use rayon::prelude::*;
+        let bad = poly
+            .data_mut()
+            .par_chunks_mut(n)
+            .enumerate()
+            .filter_map(|(i, out)| {
+                // Limb i of the kept polynomial is stored limb `limb` (the P limbs follow all q ones).
+                let limb = if i < keep_q { i } else { q_len + i - keep_q };
+                let q = ring.modulus(q_len, limb).value();
+                let chunk = &raw[limb * n * 8..(limb + 1) * n * 8];
+                for (k, (x, w)) in out.iter_mut().zip(chunk.chunks_exact(8)).enumerate() {
+                    let mut b = [0u8; 8];
+                    b.copy_from_slice(w);
+                    *x = u64::from_le_bytes(b);
+                    if *x >= q {
+                        return Some((limb, k, *x, q));
+                    }
                 }
-                data.push(x);
-            }
+                None
+            })
+            .min();
+        if let Some((limb, k, x, q)) = bad {
+            self.offset = start + (limb * n + k) * 8;
+            return Err(self.corrupt(format!(
+                "residue {x} is not below its prime {q} (limb {limb})"
+            )));
         }
-        RnsPoly::from_limbs(n, q_len, p_len, form, data)
+        Ok(poly)
+    }
+    /// Skips a polynomial of `q_len` + `p_len` limbs (header checked, residues not: the caller drops
+    /// it, and the file's checksum covers it).
+    fn skip_poly(&mut self, n: usize, q_len: usize, p_len: usize) -> Result<(), RuntimeError> {
+        let (ql, pl) = (self.u32()? as usize, self.u32()? as usize);
+        if ql != q_len || pl != p_len {
+            return Err(self.corrupt(format!(
+                "polynomial has {ql}+{pl} limbs, expected {q_len}+{p_len}"
+            )));
+        }
+        self.u8()?;
+        self.take(n * (q_len + p_len) * 8)?;
+        Ok(())
     }
     fn end(&self) -> Result<(), RuntimeError> {
         if self.offset != self.bytes.len() {
@@ -388,6 +449,19 @@ fn read_switching_key(
     r: &mut Reader<'_>,
     params: &Parameters,
 ) -> Result<SwitchingKey, RuntimeError> {
+    read_switching_key_up_to(r, params, None)
+}
+
+/// A switching key, cut to ciphertext levels <= `cut` when it is stored for higher ones: only the
+/// first `digits_at(cut)` digits and their q limbs 0..=cut (with every P limb) are parsed and expanded
+/// (`ckks::sampling`: a limb's stream is named by its place in the chain, so the cut key's uniform
+/// half is the stored key's, limb for limb). The same key as reading it whole and cutting it after
+/// (`exec::files::truncate_key`), for less work.
+fn read_switching_key_up_to(
+    r: &mut Reader<'_>,
+    params: &Parameters,
+    cut: Option<usize>,
+) -> Result<SwitchingKey, RuntimeError> {
     let seed = r.seed()?;
     let level = r.u32()? as usize;
     if level > params.max_level() {
@@ -404,12 +478,23 @@ fn read_switching_key(
         )));
     }
     let (q_len, p_len) = (level + 1, params.p().len());
-    let b = (0..digits)
-        .map(|_| r.poly(params, q_len, p_len))
-        .collect::<Result<Vec<_>, _>>()?;
-    let a = (0..digits)
-        .map(|d| uniform_poly_from_seed(params.ring(), &seed, d as u64, q_len, p_len))
-        .collect();
+    let kept_level = cut.map_or(level, |c| c.min(level));
+    let kept_digits = params.digits_at(kept_level).min(digits);
+    let mut b = Vec::with_capacity(kept_digits);
+    for d in 0..digits {
+        if d < kept_digits {
+            b.push(r.poly_prefix(params.ring(), q_len, p_len, kept_level + 1)?);
+        } else {
+            r.skip_poly(params.n(), q_len, p_len)?;
+        }
+    }
+    let a = crate::ckks::sampling::uniform_polys_from_seed(
+        params.ring(),
+        &seed,
+        kept_digits,
+        kept_level + 1,
+        p_len,
+    );
     Ok(SwitchingKey { seed, b, a })
 }
 
@@ -439,10 +524,20 @@ impl EvaluationKeys {
     }
 
     pub fn from_bytes(params: &Parameters, bytes: &[u8]) -> Result<Self, RuntimeError> {
+        Self::from_bytes_up_to(params, bytes, None)
+    }
+
+    /// As `from_bytes`, with every key cut to ciphertext levels <= `cut` (`None`: as stored) as it is
+    /// read: the limbs and digits beyond are neither parsed nor expanded.
+    pub fn from_bytes_up_to(
+        params: &Parameters,
+        bytes: &[u8],
+        cut: Option<usize>,
+    ) -> Result<Self, RuntimeError> {
         let mut r = Reader::open(bytes, Kind::EvaluationKeys, params)?;
         let relin = match r.u8()? {
             0 => None,
-            1 => Some(read_switching_key(&mut r, params)?),
+            1 => Some(read_switching_key_up_to(&mut r, params, cut)?),
             f => return Err(r.corrupt(format!("relinearisation flag {f} is neither 0 nor 1"))),
         };
         let count = r.u32()? as usize;
@@ -453,7 +548,7 @@ impl EvaluationKeys {
             if g % 2 == 0 || g >= two_n {
                 return Err(r.corrupt(format!("Galois element {g} is not odd and below 2N")));
             }
-            galois.insert(g, read_switching_key(&mut r, params)?);
+            galois.insert(g, read_switching_key_up_to(&mut r, params, cut)?);
         }
         r.end()?;
         Ok(EvaluationKeys {
@@ -674,19 +769,30 @@ mod tests {
         out
     }
 
+    /// Keys of versions 1 and 2 (seeded halves from ChaCha20 per polynomial) are refused with a
+    /// message naming the version, the reason and the fix; seedless kinds still load.
     #[test]
-    fn version_1_keys_ask_for_regeneration_and_other_kinds_still_load() {
+    fn old_keys_ask_for_regeneration_and_other_kinds_still_load() {
         let (params, mut kg) = setup();
         let keys = kg.evaluation_keys(&[1], false).to_bytes();
-        let err = EvaluationKeys::from_bytes(&params, &with_version(&keys, 1)).unwrap_err();
-        assert!(
-            matches!(&err, RuntimeError::Corrupt { what, .. } if what.contains("regenerate the keys")),
-            "{err}"
-        );
-        // Version 1 ciphertexts and public keys have today's layout.
-        let pk = kg.public_key();
-        let pk1 = PublicKey::from_bytes(&params, &with_version(&pk.to_bytes(), 1)).unwrap();
-        assert_eq!(pk1, pk);
+        let pk = kg.public_key().to_bytes();
+        for version in [1u16, 2] {
+            let err =
+                EvaluationKeys::from_bytes(&params, &with_version(&keys, version)).unwrap_err();
+            assert!(
+                matches!(&err, RuntimeError::Corrupt { what, .. }
+                    if what.contains(&format!("format version {version} "))
+                        && what.contains("ChaCha20")
+                        && what.contains("regenerate the keys (`fhec keygen`)")),
+                "{err}"
+            );
+            let err = PublicKey::from_bytes(&params, &with_version(&pk, version)).unwrap_err();
+            assert!(
+                matches!(&err, RuntimeError::Corrupt { what, .. } if what.contains("regenerate")),
+                "{err}"
+            );
+        }
+        // Version 1 ciphertexts and secret keys have today's layout and no seed.
         let sk = kg.secret_key().to_bytes();
         assert!(SecretKey::from_bytes(&params, &with_version(&sk, 1)).is_ok());
         assert!(matches!(
@@ -705,6 +811,18 @@ mod tests {
         assert!(back.galois.values().all(|k| k.max_level() == 1));
         // Much smaller than the full keys' file: (2 q + 2 p limbs) x 1 digit against (5 + 2) x 3.
         assert!(bytes.len() < kg.evaluation_keys(&[1, 2], true).to_bytes().len() / 2);
+        // Cut as they are read: the same keys as read whole and cut after, for every level.
+        let full = kg.evaluation_keys(&[1, 2], true);
+        let full_bytes = full.to_bytes();
+        for level in 0..=params.max_level() + 1 {
+            let cut = EvaluationKeys::from_bytes_up_to(&params, &full_bytes, Some(level)).unwrap();
+            let want =
+                |k: &SwitchingKey| crate::exec::files::truncate_key(&params, k.clone(), level);
+            assert_eq!(cut.relin, full.relin.as_ref().map(want), "level {level}");
+            for (g, k) in &full.galois {
+                assert_eq!(cut.galois[g], want(k), "level {level}, element {g}");
+            }
+        }
         // A level above the chain, or a digit count that does not match the level, is corrupt.
         let mut w = Writer::new(Kind::EvaluationKeys, params.fingerprint(), 0);
         w.u8(1);

@@ -42,7 +42,7 @@ pub fn slot_counts_of(plan: &Plan) -> Vec<usize> {
 }
 
 /// Every bootstrapping circuit one plan uses, by slot count.
-#[derive(Debug)]
+#[derive(Clone, Debug)]
 pub struct PlanBootstraps {
     /// The plan's slot count (a bootstrap naming no slot count uses it).
     full_slots: usize,

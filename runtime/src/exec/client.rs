@@ -73,6 +73,66 @@ impl EncapsulationKeys {
             from_sparse: self.from_sparse,
         }
     }
+
+    /// The inverse of [`EncapsulationKeys::join`].
+    pub(crate) fn split(keys: BootstrappingKeys) -> (EvaluationKeys, Self) {
+        let BootstrappingKeys {
+            eval,
+            to_sparse,
+            from_sparse,
+        } = keys;
+        (
+            eval,
+            Self {
+                to_sparse,
+                from_sparse,
+            },
+        )
+    }
+}
+
+/// Switching keys by file tag (`files::RELINEARIZATION_TAG` or a Galois element), as a server moves
+/// them between key sets.
+pub(crate) mod key_set {
+    use std::collections::BTreeMap;
+
+    use crate::ckks::{EvaluationKeys, Parameters, SwitchingKey};
+    use crate::exec::files::RELINEARIZATION_TAG;
+
+    /// No keys, under `params`.
+    pub fn empty(params: &Parameters) -> EvaluationKeys {
+        EvaluationKeys {
+            fingerprint: params.fingerprint(),
+            relin: None,
+            galois: BTreeMap::new(),
+        }
+    }
+
+    /// Removes and returns the key with this tag.
+    pub fn take(keys: &mut EvaluationKeys, tag: u64) -> Option<SwitchingKey> {
+        if tag == RELINEARIZATION_TAG {
+            keys.relin.take()
+        } else {
+            keys.galois.remove(&tag)
+        }
+    }
+
+    /// Adds (or replaces) the key with this tag.
+    pub fn insert(keys: &mut EvaluationKeys, tag: u64, key: SwitchingKey) {
+        if tag == RELINEARIZATION_TAG {
+            keys.relin = Some(key);
+        } else {
+            keys.galois.insert(tag, key);
+        }
+    }
+
+    /// Moves every key of `from` into `keys`.
+    pub fn extend(keys: &mut EvaluationKeys, from: EvaluationKeys) {
+        if let Some(r) = from.relin {
+            keys.relin = Some(r);
+        }
+        keys.galois.extend(from.galois);
+    }
 }
 
 /// The bootstrapping preset whose CKKS literal is `literal`: a plan names its preset by its parameters
@@ -559,7 +619,17 @@ pub fn key_window_loads(
     params: &Parameters,
     budget: Option<u64>,
 ) -> Result<WindowLoads, ExecError> {
-    let key_plan = KeyPlan::new(plan, params)?;
+    key_window_loads_with(plan, params, PlanBootstraps::new(plan, params)?, budget)
+}
+
+/// [`key_window_loads`] with the plan's circuits already built (`PlanBootstraps::new(plan, params)`).
+pub fn key_window_loads_with(
+    plan: &Plan,
+    params: &Parameters,
+    circuits: Option<PlanBootstraps>,
+    budget: Option<u64>,
+) -> Result<WindowLoads, ExecError> {
+    let key_plan = KeyPlan::with_circuits(plan, params, circuits)?;
     let resident = crate::exec::keywindow::resident_elements(params, key_plan.circuit.as_ref());
     let flow = crate::exec::dataflow::Dataflow::new(plan);
     let window = crate::exec::keywindow::WindowUses::new(plan, params, &flow, &resident);

@@ -20,7 +20,7 @@ use crate::bootstrap::{BootstrapCircuit, Bootstrapper};
 use crate::ckks::{Ciphertext, Encoder, EvaluationKeys, Evaluator, Parameters, Plaintext};
 use crate::error::RuntimeError;
 use crate::exec::bootstraps::PlanBootstraps;
-use crate::exec::client::EncapsulationKeys;
+use crate::exec::client::{key_set, EncapsulationKeys};
 use crate::exec::dataflow::Dataflow;
 use crate::exec::error::ExecError;
 use crate::exec::files::EvalKeyFile;
@@ -94,6 +94,91 @@ pub struct ExecStats {
     /// into use), and the seconds that took. `resident_key_bytes` is then the largest phase's.
     pub circuit_key_swaps: usize,
     pub circuit_key_swap_seconds: f64,
+    /// Over the swaps: circuit keys the outgoing phase held and the incoming one kept (cut to its
+    /// level), and those read from the key file.
+    pub circuit_keys_kept: usize,
+    pub circuit_keys_read: usize,
+    /// Where the run's wall time went, by kind of work (see [`OpSeconds`]).
+    pub op_seconds: OpSeconds,
+    /// What was held when the process's peak resident memory (VmHWM) last grew during the run (None
+    /// where /proc is not readable, or if the run never raised it).
+    pub peak_rss: Option<PeakSnapshot>,
+}
+
+/// The run's wall time by kind of work. A parallel batch's compute time is split among its
+/// instructions in proportion to their own durations, so the fields add up to the run's wall time
+/// (`other`: scheduling, storing and freeing values, the step checks).
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize)]
+pub struct OpSeconds {
+    /// Rotations and conjugations (key switches), hoisted groups included.
+    pub rotations: f64,
+    /// Ciphertext-ciphertext products and relinearisations.
+    pub ct_ct_mults: f64,
+    /// Products with a plaintext or a constant.
+    pub ct_pt_mults: f64,
+    /// Rescales and level drops.
+    pub rescales: f64,
+    /// Additions, subtractions, negations (with ciphertexts, plaintexts or constants).
+    pub additions: f64,
+    pub bootstraps: f64,
+    /// Reading window keys from the key file (`key_load_seconds`).
+    pub key_reads: f64,
+    /// Circuit phase swaps (`circuit_key_swap_seconds`).
+    pub key_swaps: f64,
+    /// Encoding plaintexts and constants.
+    pub encodes: f64,
+    pub other: f64,
+}
+
+impl OpSeconds {
+    /// The field an instruction's compute time goes to.
+    fn slot(&mut self, op: &CtOp) -> &mut f64 {
+        match op {
+            CtOp::Rotate { .. } | CtOp::Conjugate { .. } => &mut self.rotations,
+            CtOp::MulCt { .. } | CtOp::Relinearize { .. } => &mut self.ct_ct_mults,
+            CtOp::MulPlain { .. } | CtOp::MulConst { .. } => &mut self.ct_pt_mults,
+            CtOp::Rescale { .. } | CtOp::DropLevel { .. } => &mut self.rescales,
+            CtOp::Bootstrap { .. } => &mut self.bootstraps,
+            CtOp::Add { .. }
+            | CtOp::Sub { .. }
+            | CtOp::Neg { .. }
+            | CtOp::AddPlain { .. }
+            | CtOp::AddConst { .. } => &mut self.additions,
+            CtOp::Input { .. } => &mut self.other,
+        }
+    }
+
+    /// Sum of the fields (the run's wall time once `other` is set).
+    pub fn total(&self) -> f64 {
+        self.rotations
+            + self.ct_ct_mults
+            + self.ct_pt_mults
+            + self.rescales
+            + self.additions
+            + self.bootstraps
+            + self.key_reads
+            + self.key_swaps
+            + self.encodes
+            + self.other
+    }
+}
+
+/// What the server held right after the batch during which the process's peak resident memory
+/// last grew (read after every batch: a peak inside a batch is attributed to that batch).
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize)]
+pub struct PeakSnapshot {
+    /// The oldest instruction of that batch, and its op.
+    pub instruction: usize,
+    pub op: String,
+    /// VmHWM after the batch.
+    pub rss_bytes: u64,
+    /// The engine's keys (bootstrapping circuit keys, conjugation, relinearisation).
+    pub engine_key_bytes: u64,
+    pub window_key_bytes: u64,
+    pub live_ciphertext_bytes: u64,
+    /// Buffers idle in the scratch pool (`ring::scratch::kept_bytes`).
+    pub scratch_pool_bytes: u64,
+    pub cached_plaintexts: usize,
 }
 
 impl ExecStats {
@@ -120,6 +205,8 @@ struct StepCounts {
 #[derive(Debug)]
 struct Step {
     index: usize,
+    /// Seconds the instruction's computation took (0 for moves).
+    seconds: f64,
     result: Ciphertext,
     /// Results of the hoist group's later rotations, by instruction.
     hoisted: Vec<(usize, Ciphertext)>,
@@ -221,6 +308,11 @@ pub struct ExecOptions {
     /// reading its key file (`from_key_file`); keys beyond it are dropped, the one used furthest in
     /// the future first, and read again when needed. None: every key from its first to its last use.
     pub key_window_bytes: Option<u64>,
+    /// Most bytes the scratch pool (`ring::scratch`) keeps between bootstraps: the run sets this
+    /// bound (freeing what is kept beyond it), restores the pool's default around each batch that
+    /// bootstraps (the pool is sized for a bootstrap's working set) and the previous bound at its
+    /// end. The ciphertexts do not depend on it. None: the pool's bound is left alone.
+    pub scratch_pool_bytes: Option<u64>,
 }
 
 /// Which instructions run at the same time. The CKKS kernels use rayon over RNS limbs either way.
@@ -292,6 +384,32 @@ struct EngineSlot {
     phase: usize,
     /// Memory of the switching keys the engine holds.
     key_bytes: u64,
+}
+
+/// The scratch pool's bound during a run (`ExecOptions::scratch_pool_bytes`): `narrow` between
+/// bootstraps, `widen` (the pool's default) while one runs; dropped, the bound from before the run.
+struct PoolBound {
+    narrow: usize,
+    before: usize,
+}
+
+impl PoolBound {
+    fn set(narrow: usize) -> Self {
+        let before = crate::ring::scratch::set_max_kept_bytes(Some(narrow));
+        Self { narrow, before }
+    }
+    fn widen(&self) {
+        crate::ring::scratch::set_max_kept_bytes(None);
+    }
+    fn narrow(&self) {
+        crate::ring::scratch::set_max_kept_bytes(Some(self.narrow));
+    }
+}
+
+impl Drop for PoolBound {
+    fn drop(&mut self) {
+        crate::ring::scratch::set_max_kept_bytes(Some(self.before));
+    }
 }
 
 fn poisoned<T>(_: T) -> ExecError {
@@ -418,10 +536,11 @@ impl<'p> PlanExecutor<'p> {
         })
     }
 
-    /// Swaps the engine's bootstrapping keys for circuit phase `phase`'s: the current keys are
-    /// dropped first, then the phase's (its circuits' rotations, conjugation, relinearisation, the
-    /// encapsulation keys) read from the key file, so that one phase's keys are held at a time.
-    /// Returns the bytes of the keys now held.
+    /// Swaps the engine's bootstrapping keys for circuit phase `phase`'s: the keys both phases use
+    /// are kept (cut to the new phase's level where it needs less), the others dropped first, then
+    /// the missing ones (the new circuits' own rotations, a shared key the new phase needs at a higher
+    /// level than it was held) read from the key file, so that one phase's keys are held at a time.
+    /// The encapsulation keys stay. Returns the bytes of the keys now held.
     fn swap_phase(&self, phase: usize, stats: &mut ExecStats) -> Result<u64, ExecError> {
         let (Some(lazy), Some(set)) = (&self.lazy, &self.bootstraps) else {
             return Err(ExecError::Inputs {
@@ -430,20 +549,54 @@ impl<'p> PlanExecutor<'p> {
         };
         let start = Instant::now();
         let mut slot = self.engine.write().map_err(poisoned)?;
-        slot.engine = None;
-        let keys = lazy.file.load_set_up_to(
+        let wanted: Vec<(u64, Option<usize>)> =
             crate::exec::keywindow::phase_elements(&self.params, Some(set), phase)
                 .into_iter()
-                .map(|t| (t, lazy.served.in_phase(phase, t))),
-        )?;
+                .map(|t| (t, lazy.served.in_phase(phase, t)))
+                .collect();
+        let (mut kept, extra) = match slot.engine.take() {
+            Some(Engine::Bootstrapping(b)) => {
+                let (eval, extra) = EncapsulationKeys::split(b.into_keys());
+                (eval, Some(extra))
+            }
+            Some(Engine::Plain(e)) => (e.into_keys(), None),
+            None => (key_set::empty(&self.params), None),
+        };
+        let mut keys = key_set::empty(&self.params);
+        let mut missing = Vec::new();
+        for &(tag, level) in &wanted {
+            let held = key_set::take(&mut kept, tag);
+            match (held, level) {
+                (Some(k), Some(l)) if k.max_level() >= l => {
+                    key_set::insert(
+                        &mut keys,
+                        tag,
+                        crate::exec::files::truncate_key(&self.params, k, l),
+                    );
+                    stats.circuit_keys_kept += 1;
+                }
+                (other, _) => {
+                    drop(other);
+                    missing.push((tag, level));
+                }
+            }
+        }
+        // What the new phase does not use goes before anything is read.
+        drop(kept);
+        let read = lazy.file.load_set_up_to(missing.iter().copied())?;
+        stats.circuit_keys_read += missing.iter().filter(|(t, _)| lazy.file.has(*t)).count();
+        key_set::extend(&mut keys, read);
         let key_bytes = crate::exec::client::held_key_bytes(&keys);
-        let extra = lazy
-            .file
-            .load_encapsulation()?
-            .ok_or(ExecError::BootstrapUnsupported {
-                index: first_bootstrap(self.plan).unwrap_or(0),
-                node: ": the key file holds no encapsulation keys".into(),
-            })?;
+        let extra = match extra {
+            Some(e) => e,
+            None => lazy
+                .file
+                .load_encapsulation()?
+                .ok_or(ExecError::BootstrapUnsupported {
+                    index: first_bootstrap(self.plan).unwrap_or(0),
+                    node: ": the key file holds no encapsulation keys".into(),
+                })?,
+        };
         let circuit = set.smallest().cloned().ok_or(ExecError::Inputs {
             what: "the plan's bootstrapping circuits were not built".into(),
         })?;
@@ -588,6 +741,11 @@ impl<'p> PlanExecutor<'p> {
         };
         let mut stats = ExecStats::default();
         let mut resident_peak = self.engine.read().map_err(poisoned)?.key_bytes;
+        // The pool's bound between bootstraps, restored when the run ends (also on an error).
+        let pool = options
+            .scratch_pool_bytes
+            .map(|b| PoolBound::set(usize::try_from(b).unwrap_or(usize::MAX)));
+        let mut rss_high = crate::exec::memory::peak_rss_bytes().unwrap_or(0);
 
         while state.next < plan.instrs.len() {
             if let (true, Some(set)) = (self.phased, &self.bootstraps) {
@@ -601,7 +759,9 @@ impl<'p> PlanExecutor<'p> {
                 what: "the bootstrapping keys were not read back after a phase swap".into(),
             })?;
             let batch = self.select_batch(&state, width, &limits, slot.phase, engine.eval());
+            let encode_start = Instant::now();
             self.encode_ahead(&batch, &mut state, &mut stats)?;
+            stats.op_seconds.encodes += encode_start.elapsed().as_secs_f64();
             let boots = batch
                 .iter()
                 .filter(|&&i| matches!(plan.instrs[i].op, CtOp::Bootstrap { .. }))
@@ -630,6 +790,10 @@ impl<'p> PlanExecutor<'p> {
                 state.next,
                 engine.eval(),
             )?;
+            if let (Some(p), true) = (&pool, boots > 0) {
+                p.widen();
+            }
+            let compute_start = Instant::now();
             let computed: Vec<Result<Step, ExecError>> = if compute.len() <= 1 {
                 compute
                     .iter()
@@ -641,11 +805,22 @@ impl<'p> PlanExecutor<'p> {
                     .map(|&i| self.step(engine, i, &state.values, &state.cache, &state.window))
                     .collect()
             };
+            let compute_seconds = compute_start.elapsed().as_secs_f64();
             drop(slot);
+            if let (Some(p), true) = (&pool, boots > 0) {
+                p.narrow();
+            }
             for step in computed {
                 steps.push(step?);
             }
             steps.sort_by_key(|s| s.index);
+            let busy: f64 = steps.iter().map(|s| s.seconds).sum();
+            for step in &steps {
+                if busy > 0.0 {
+                    *stats.op_seconds.slot(&plan.instrs[step.index].op) +=
+                        compute_seconds * step.seconds / busy;
+                }
+            }
             if boots > 0 {
                 if let Some(pb) = &options.progress {
                     pb.set_message("");
@@ -683,7 +858,24 @@ impl<'p> PlanExecutor<'p> {
                 }
             }
             stats.peak_cached_plaintexts = stats.peak_cached_plaintexts.max(state.cache.len());
+            if let Some(rss) = crate::exec::memory::peak_rss_bytes() {
+                if rss > rss_high {
+                    rss_high = rss;
+                    let first = batch.first().copied().unwrap_or(0);
+                    stats.peak_rss = Some(PeakSnapshot {
+                        instruction: first,
+                        op: plan.instrs[first].op.name().to_string(),
+                        rss_bytes: rss,
+                        engine_key_bytes: self.engine.read().map_err(poisoned)?.key_bytes,
+                        window_key_bytes: state.window.bytes(),
+                        live_ciphertext_bytes: state.live_bytes,
+                        scratch_pool_bytes: crate::ring::scratch::kept_bytes() as u64,
+                        cached_plaintexts: state.cache.len(),
+                    });
+                }
+            }
         }
+        drop(pool);
 
         let values = &state.values;
         let take = |what: String, value: CtId| {
@@ -741,6 +933,9 @@ impl<'p> PlanExecutor<'p> {
         stats.peak_window_key_bytes = state.window.peak_bytes;
         stats.key_evictions = state.window.evictions;
         stats.seconds = start.elapsed().as_secs_f64();
+        stats.op_seconds.key_reads = stats.key_load_seconds;
+        stats.op_seconds.key_swaps = stats.circuit_key_swap_seconds;
+        stats.op_seconds.other = (stats.seconds - stats.op_seconds.total()).max(0.0);
         Ok(ExecOutput {
             outputs,
             blocks,
@@ -890,6 +1085,7 @@ impl<'p> PlanExecutor<'p> {
         self.check(index, ins, &result)?;
         Ok(Step {
             index,
+            seconds: 0.0,
             result,
             hoisted: Vec::new(),
             counts,
@@ -906,6 +1102,7 @@ impl<'p> PlanExecutor<'p> {
         cache: &HashMap<PtKey, Plaintext>,
         window: &KeyWindow,
     ) -> Result<Step, ExecError> {
+        let started = Instant::now();
         let plan = self.plan;
         let ins = &plan.instrs[index];
         let op = ins.op.name();
@@ -1076,6 +1273,7 @@ impl<'p> PlanExecutor<'p> {
         self.check(index, ins, &result)?;
         Ok(Step {
             index,
+            seconds: started.elapsed().as_secs_f64(),
             result,
             hoisted,
             counts,

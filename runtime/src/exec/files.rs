@@ -941,6 +941,14 @@ impl EvalKeyFile {
 
     /// Reads the switching key with this tag.
     pub fn load(&self, tag: u64) -> Result<SwitchingKey, ExecError> {
+        self.load_up_to(tag, None)
+    }
+
+    /// Reads the switching key with this tag, cut to ciphertext levels <= `level` if it serves
+    /// higher ones (the same key as [`truncate_key`] of the whole one; the limbs beyond are neither
+    /// parsed nor expanded). The item is checked once, by the CKKS file's own checksum over the same
+    /// bytes (the container's item checksum, checked for every item at open, would read them again).
+    pub fn load_up_to(&self, tag: u64, level: Option<usize>) -> Result<SwitchingKey, ExecError> {
         let entry = self.keys.get(&tag).ok_or_else(|| {
             bad(
                 &self.name,
@@ -954,9 +962,12 @@ impl EvalKeyFile {
                 ),
             )
         })?;
-        let bytes = read_item(&self.src, entry, &self.name)?;
-        let mut one =
-            EvaluationKeys::from_bytes(&self.params, &bytes).map_err(ckks_err(&self.name))?;
+        let bytes = self
+            .src
+            .read_vec(entry.offset, entry.len)
+            .map_err(io_err(&self.name))?;
+        let mut one = EvaluationKeys::from_bytes_up_to(&self.params, &bytes, level)
+            .map_err(ckks_err(&self.name))?;
         let key = if tag == RELINEARIZATION_TAG {
             one.galois.is_empty().then_some(one.relin.take()).flatten()
         } else {
@@ -969,16 +980,6 @@ impl EvalKeyFile {
                 &self.name,
                 format!("item {tag} does not hold exactly the key its index names"),
             )
-        })
-    }
-
-    /// Reads the switching key with this tag, cut to ciphertext levels <= `level` if it serves
-    /// higher ones (see [`truncate_key`]).
-    pub fn load_up_to(&self, tag: u64, level: Option<usize>) -> Result<SwitchingKey, ExecError> {
-        let key = self.load(tag)?;
-        Ok(match level {
-            Some(l) => truncate_key(&self.params, key, l),
-            None => key,
         })
     }
 

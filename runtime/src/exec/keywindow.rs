@@ -308,6 +308,11 @@ impl KeyWindow {
         }
     }
 
+    /// Bytes of the keys loaded now.
+    pub fn bytes(&self) -> u64 {
+        self.bytes
+    }
+
     fn get(&self, g: u64) -> Option<(&SwitchingKey, &[u32])> {
         self.keys.get(&g).map(|k| (&k.key, k.perm.as_slice()))
     }

@@ -26,6 +26,15 @@ pub fn disable_transparent_huge_pages() -> bool {
     }
 }
 
+/// The process's peak resident memory so far (VmHWM of /proc/self/status, in bytes; None where it
+/// cannot be read).
+pub fn peak_rss_bytes() -> Option<u64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kib: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kib * 1024)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -37,5 +46,17 @@ mod tests {
     fn transparent_huge_pages_are_off_after_the_call() {
         assert!(disable_transparent_huge_pages());
         assert!(rustix::thread::transparent_huge_pages_are_disabled().unwrap_or(false));
+    }
+
+    /// The peak never falls and covers a buffer just touched (64 MiB, written so it is resident).
+    #[test]
+    #[cfg(target_os = "linux")]
+    fn the_peak_covers_what_is_resident() {
+        let before = peak_rss_bytes().unwrap();
+        let buffer = vec![1u8; 64 << 20];
+        let after = peak_rss_bytes().unwrap();
+        assert!(after >= before);
+        assert!(after >= buffer.len() as u64, "{after}");
+        drop(buffer);
     }
 }

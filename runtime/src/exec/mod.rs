@@ -23,10 +23,12 @@ pub mod synthetic;
 pub use client::{
     bootstrap_circuit, bootstrap_declaration, bootstrap_key_levels, bootstrap_preset_of,
     circuit_key_levels, encrypt_inputs, generate_keys, generate_keys_with, held_key_bytes,
-    key_counts, key_memory, key_memory_with, key_window_loads, plan_circuit_key_levels,
-    CircuitKeyLevels, ClientKeys, EncapsulationKeys, KeyCounts, KeyMemory, PlanDecryptor, PlanKeys,
-    WindowLoads,
+    key_counts, key_memory, key_memory_with, key_window_loads, key_window_loads_with,
+    plan_circuit_key_levels, CircuitKeyLevels, ClientKeys, EncapsulationKeys, KeyCounts, KeyMemory,
+    PlanDecryptor, PlanKeys, WindowLoads,
 };
 pub use error::ExecError;
-pub use executor::{ExecOptions, ExecOutput, ExecStats, PlanExecutor, Schedule};
+pub use executor::{
+    ExecOptions, ExecOutput, ExecStats, OpSeconds, PeakSnapshot, PlanExecutor, Schedule,
+};
 pub use progress::{progress_bar, ProgressBar};

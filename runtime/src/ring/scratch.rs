@@ -3,6 +3,7 @@
 //! a page fault and kernel zeroing each (22 s of system time in one benchmark run). Buffers come back
 //! with stale contents: `take` is only for buffers the caller overwrites entirely.
 
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Mutex;
 
 /// Words kept at most, summed over the kept buffers (an upper bound on what the pool holds beyond the
@@ -12,6 +13,32 @@ use std::sync::Mutex;
 /// page faults and zeroing again (10.9% of a one-thread bootstrap's samples in `clear_page_erms`).
 /// 96 Mi words = 768 MiB: a bootstrap's working set at 2^16 (0.6-0.65 GiB) fits.
 const MAX_KEPT_WORDS: usize = 96 << 20;
+
+/// The bound in force (words): `MAX_KEPT_WORDS` unless a caller set another with
+/// [`set_max_kept_bytes`].
+static MAX_KEPT: AtomicUsize = AtomicUsize::new(MAX_KEPT_WORDS);
+
+fn max_kept_words() -> usize {
+    MAX_KEPT.load(Ordering::Relaxed)
+}
+
+/// Sets the most bytes the pool keeps (rounded down to words; `None`: the default, 768 MiB) and
+/// frees, before returning, the kept buffers beyond the new bound (smallest first). Returns the bound
+/// in force before, in bytes. Why a caller sets it: the pool is sized for a bootstrap's working set;
+/// a plan executor between bootstraps holds keys and ciphertexts instead, and buffers idle in the
+/// pool there count in its peak. Results never depend on the bound (pooled buffers are overwritten).
+pub fn set_max_kept_bytes(bytes: Option<usize>) -> usize {
+    let words = bytes.map_or(MAX_KEPT_WORDS, |b| b / 8);
+    let before = MAX_KEPT.swap(words, Ordering::Relaxed);
+    let freed = POOL.lock().map(|mut pool| pool.make_room(0, words));
+    drop(freed);
+    before * 8
+}
+
+/// Bytes of the buffers the pool keeps now (their capacities).
+pub fn kept_bytes() -> usize {
+    POOL.lock().map_or(0, |pool| pool.words * 8)
+}
 
 struct Pool {
     buffers: Vec<Vec<u64>>,
@@ -87,7 +114,7 @@ impl Pool {
 /// A buffer of exactly `len` words with unspecified contents (zeros if freshly allocated).
 pub fn take(len: usize) -> Vec<u64> {
     // The guard drops when the closure returns: buffers to free are freed after the lock is released.
-    let found = POOL.lock().map(|mut pool| pool.take(len, MAX_KEPT_WORDS));
+    let found = POOL.lock().map(|mut pool| pool.take(len, max_kept_words()));
     match found {
         Ok(Ok(mut v)) => {
             // Within the capacity: no reallocation; only words beyond the old length are zeroed.
@@ -108,7 +135,7 @@ pub fn take(len: usize) -> Vec<u64> {
 
 /// Returns a buffer to the pool (the smallest kept ones are dropped while the pool is over its budget).
 pub fn give(v: Vec<u64>) {
-    let freed = POOL.lock().map(|mut pool| pool.give(v, MAX_KEPT_WORDS));
+    let freed = POOL.lock().map(|mut pool| pool.give(v, max_kept_words()));
     drop(freed);
 }
 
