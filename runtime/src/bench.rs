@@ -161,11 +161,16 @@ pub fn ckks_ours(config: &BenchConfig) -> Result<Vec<BenchRow>, RuntimeError> {
 /// through its allocating form (what callers pay, copies included). `ntt` is an INTT and an NTT of one
 /// polynomial at the level, `drop_level` drops one prime. `rotate_hoisted4` is four hoisted rotations
 /// with their key switches side by side, `rotate_hoisted4_seq` the same one after the other.
-pub const LEVEL_OPS: [&str; 13] = [
+/// `rotate_mul_sum8` is sum_t rot_t(x) * pt_t over the rotations 1..8 by `Evaluator::rotate_mul_plain_sum`
+/// (double hoisting: one ModDown pair for the sum), `rotate_mul_sum8_single` the same sum from the eight
+/// hoisted rotations (one ModDown pair each), eight plaintext products and seven additions.
+pub const LEVEL_OPS: [&str; 15] = [
     "mul_relin_rescale",
     "rotate",
     "rotate_hoisted4",
     "rotate_hoisted4_seq",
+    "rotate_mul_sum8",
+    "rotate_mul_sum8_single",
     "conjugate",
     "tensor",
     "rescale",
@@ -242,8 +247,11 @@ pub fn level_ops(config: &LevelBenchConfig) -> Result<Vec<LevelRow>, RuntimeErro
     let mut kg = KeyGenerator::new(&params)?;
     let pk = kg.public_key();
     let hoisted: Vec<i64> = vec![1, 2, 3, 4];
+    let summed: Vec<i64> = (1..=8).collect();
     let keys = kg.evaluation_keys(
-        if wanted("rotate_hoisted4") || wanted("rotate_hoisted4_seq") {
+        if wanted("rotate_mul_sum8") || wanted("rotate_mul_sum8_single") {
+            &summed
+        } else if wanted("rotate_hoisted4") || wanted("rotate_hoisted4_seq") {
             &hoisted
         } else {
             &hoisted[..1]
@@ -281,6 +289,15 @@ pub fn level_ops(config: &LevelBenchConfig) -> Result<Vec<LevelRow>, RuntimeErro
         let pt = encoder.encode_complex(&values, slots, level, scale)?;
         let ct = encryptor.encrypt(&pt)?;
         let plain = encoder.encode_complex(&values, slots, level, params.q()[level] as f64)?;
+        let sum_plains = if wanted("rotate_mul_sum8") {
+            (0..summed.len())
+                .map(|_| encoder.encode_extended(&values, slots, level, params.q()[level] as f64))
+                .collect::<Result<Vec<_>, _>>()?
+        } else {
+            Vec::new()
+        };
+        let sum_terms: Vec<(i64, &crate::ckks::Plaintext)> =
+            summed.iter().copied().zip(&sum_plains).collect();
         let mut poly = ct.polys[0].clone();
         let top_prime_bits = 64 - params.q()[level].leading_zeros();
         let wide_primes = params.q()[..=level]
@@ -298,6 +315,15 @@ pub fn level_ops(config: &LevelBenchConfig) -> Result<Vec<LevelRow>, RuntimeErro
                     "rotate_hoisted4" => eval.rotate_hoisted(&ct, &hoisted).map(drop),
                     "rotate_hoisted4_seq" => {
                         eval.rotate_hoisted_sequential(&ct, &hoisted).map(drop)
+                    }
+                    "rotate_mul_sum8" => eval.rotate_mul_plain_sum(&ct, &sum_terms).map(drop),
+                    "rotate_mul_sum8_single" => {
+                        let rotated = eval.rotate_hoisted_sequential(&ct, &summed)?;
+                        let mut sum = eval.mul_plain(&rotated[0], &plain)?;
+                        for r in &rotated[1..] {
+                            eval.add_assign(&mut sum, &eval.mul_plain(r, &plain)?)?;
+                        }
+                        Ok(())
                     }
                     "conjugate" => eval.conjugate(&ct).map(drop),
                     "tensor" => eval.mul_no_relin(&ct, &ct).map(drop),

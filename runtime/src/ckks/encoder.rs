@@ -237,6 +237,25 @@ impl Encoder {
         self.encode_slot_coefficients_into(coeffs, level, scale, with_p, Vec::new())
     }
 
+    /// The plaintext of `values` on `slots` slots at `level` and `scale` over Q_l P (the special primes
+    /// too): for products in the extended basis (`Evaluator::rotate_mul_plain_sum`). Over q_0..q_level
+    /// it equals `encode_complex`'s.
+    pub fn encode_extended(
+        &self,
+        values: &[Complex64],
+        slots: usize,
+        level: usize,
+        scale: f64,
+    ) -> Result<Plaintext, RuntimeError> {
+        let coeffs = self.slot_coefficients(values, slots)?;
+        Ok(Plaintext {
+            poly: self.encode_slot_coefficients(&coeffs, level, scale, true)?,
+            level,
+            scale,
+            slots,
+        })
+    }
+
     /// `encode_slot_coefficients` into `buffer` (any contents, resized as needed; every word is
     /// written), so that a caller encoding many plaintexts of one size reuses their memory: a fresh
     /// 13 MB buffer at N = 2^16 costs a page fault per 4 KiB, as much as the NTTs.

@@ -558,6 +558,169 @@ pub fn image_extended(
     (d0, d1)
 }
 
+/// Images multiplied and summed per batch in `Evaluator::rotate_mul_plain_sum`: bounds the extended
+/// copies held at once (each 2 (l + 1 + |P|) limbs: 2 x 34 x 512 KiB = 34 MiB at the top of the 2^16
+/// bootstrap chain) while keeping the products' one-reduction-per-batch sums.
+const SUM_BATCH: usize = 8;
+
+impl crate::ckks::Evaluator {
+    /// sum_t rot_{k_t}(a) * pt_t, hoisted twice: one decomposition of a's c_1 serves every rotation
+    /// (hoisting), the rotated copies stay in the extended basis Q_l P where they are multiplied by the
+    /// plaintexts and summed, and one ModDown brings the sum down (double hoisting): two ModDowns in all
+    /// instead of two per rotation, and their rounding is not multiplied by a plaintext. The plaintexts
+    /// must be over Q_l P at a's level and all at one scale (`Encoder::encode_extended`); k = 0 is `a`
+    /// itself. The result is at a's level with scale a.scale * pt.scale, not rescaled.
+    pub fn rotate_mul_plain_sum(
+        &self,
+        a: &crate::ckks::Ciphertext,
+        terms: &[(i64, &crate::ckks::Plaintext)],
+    ) -> Result<crate::ckks::Ciphertext, RuntimeError> {
+        self.rotate_mul_plain_sum_with(a, terms, |g| self.galois_key(g))
+    }
+
+    /// `rotate_mul_plain_sum` with the keys looked up by Galois element in `key_of` (for callers that
+    /// hold keys the evaluator does not own, as the executor's key window).
+    pub fn rotate_mul_plain_sum_with<'k>(
+        &self,
+        a: &crate::ckks::Ciphertext,
+        terms: &[(i64, &crate::ckks::Plaintext)],
+        key_of: impl Fn(u64) -> Option<(&'k SwitchingKey, &'k [u32])>,
+    ) -> Result<crate::ckks::Ciphertext, RuntimeError> {
+        use crate::ring::accumulate::accumulate_pair;
+        use crate::ring::automorphism::galois_element_for_rotation;
+        const OP: &str = "rotate, multiply and sum";
+        let params = self.params();
+        let n = params.n();
+        let level = a.level;
+        let p_len = params.p().len();
+        if a.polys.len() != 2 {
+            return Err(RuntimeError::Degree {
+                op: OP,
+                degree: a.polys.len().saturating_sub(1),
+            });
+        }
+        if a.fingerprint != params.fingerprint()
+            || a.polys.iter().any(|p| p.q_len() != level + 1 || p.n() != n)
+        {
+            return Err(RuntimeError::ForeignOperand {
+                expected: params.fingerprint(),
+                found: a.fingerprint,
+            });
+        }
+        let Some((_, first)) = terms.first() else {
+            return Err(RuntimeError::Internal {
+                what: "rotate, multiply and sum of no terms",
+            });
+        };
+        for (_, pt) in terms {
+            if pt.level != level {
+                return Err(RuntimeError::LevelMismatch {
+                    op: OP,
+                    left: level,
+                    right: pt.level,
+                });
+            }
+            if pt.scale != first.scale {
+                return Err(RuntimeError::ScaleMismatch {
+                    op: OP,
+                    left_log2: first.scale.log2(),
+                    right_log2: pt.scale.log2(),
+                });
+            }
+            if pt.slots != a.slots {
+                return Err(RuntimeError::SlotMismatch {
+                    op: OP,
+                    left: a.slots,
+                    right: pt.slots,
+                });
+            }
+            if pt.poly.q_len() != level + 1
+                || pt.poly.p_len() != p_len
+                || pt.poly.form() != Form::Ntt
+            {
+                return Err(RuntimeError::Internal {
+                    what: "rotate, multiply and sum needs plaintexts over Q_l P \
+                           (Encoder::encode_extended) at the ciphertext's level",
+                });
+            }
+        }
+        let keys = terms
+            .iter()
+            .map(|&(k, _)| {
+                let g = galois_element_for_rotation(k, n);
+                if g == 1 {
+                    return Ok(None);
+                }
+                let (key, perm) = key_of(g).ok_or_else(|| RuntimeError::MissingGaloisKey {
+                    op: OP,
+                    what: format!("rotation by {k}"),
+                })?;
+                check_key_level(OP, key, level, || format!("rotation by {k}"))?;
+                Ok(Some((key, perm)))
+            })
+            .collect::<Result<Vec<_>, RuntimeError>>()?;
+        let lifted = (
+            lift_to_extended(params, &a.polys[0]),
+            lift_to_extended(params, &a.polys[1]),
+        );
+        let dec = keys
+            .iter()
+            .any(Option::is_some)
+            .then(|| decompose(params, &a.polys[1]));
+        let ring = params.ring();
+        let mut total: Option<(RnsPoly, RnsPoly)> = None;
+        for (batch, batch_keys) in terms.chunks(SUM_BATCH).zip(keys.chunks(SUM_BATCH)) {
+            // The identity terms read the lifted input itself; the others their image.
+            let images: Vec<Option<(RnsPoly, RnsPoly)>> = batch_keys
+                .iter()
+                .map(|key| match (key, dec.as_ref()) {
+                    (Some((key, perm)), Some(dec)) => {
+                        Some(hoisted_image_extended(params, &lifted.0, dec, key, perm))
+                    }
+                    _ => None,
+                })
+                .collect();
+            let xs: Vec<&(RnsPoly, RnsPoly)> = images
+                .iter()
+                .map(|x| x.as_ref().unwrap_or(&lifted))
+                .collect();
+            let pts: Vec<&RnsPoly> = batch.iter().map(|(_, pt)| &pt.poly).collect();
+            let c0: Vec<&RnsPoly> = xs.iter().map(|x| &x.0).collect();
+            let c1: Vec<&RnsPoly> = xs.iter().map(|x| &x.1).collect();
+            let mut o0 = pooled_uninit(n, level + 1, p_len, Form::Ntt);
+            let mut o1 = pooled_uninit(n, level + 1, p_len, Form::Ntt);
+            accumulate_pair(ring, &pts, &c0, &c1, level + 1, &mut o0, &mut o1, true);
+            for (x0, x1) in images.into_iter().flatten() {
+                scratch::give(x0.into_data());
+                scratch::give(x1.into_data());
+            }
+            match total.as_mut() {
+                None => total = Some((o0, o1)),
+                Some((t0, t1)) => {
+                    ring.add_assign(t0, &o0);
+                    ring.add_assign(t1, &o1);
+                    scratch::give(o0.into_data());
+                    scratch::give(o1.into_data());
+                }
+            }
+        }
+        drop(dec);
+        scratch::give(lifted.0.into_data());
+        scratch::give(lifted.1.into_data());
+        let (x0, x1) = total.ok_or(RuntimeError::Internal {
+            what: "rotate, multiply and sum of no terms",
+        })?;
+        let (c0, c1) = rayon::join(|| mod_down(params, x0), || mod_down(params, x1));
+        Ok(crate::ckks::Ciphertext {
+            polys: vec![c0, c1],
+            level,
+            scale: a.scale * first.scale,
+            slots: a.slots,
+            fingerprint: a.fingerprint,
+        })
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -674,3 +674,76 @@ fn chunked_ops_match_limb_wise_arithmetic() {
         .collect();
     assert!(bits(&got, &shifted) > 18.0);
 }
+
+/// The double-hoisted linear combination sum_t rot_{k_t}(a) * pt_t against the f64 product, and against
+/// the same sum from single rotations, plaintext products and additions, at N = 2^11 on 50-bit special
+/// primes, at the top level and a lower one, with more terms than one batch and a repeated rotation.
+#[test]
+fn rotate_mul_plain_sum_matches_rotations_times_plaintexts() {
+    let shifts: Vec<i64> = vec![0, 1, 3, -1, 2, 4, 8, 1, 3, -1];
+    let mut k = kit("TEST_INSECURE_N11_L6", &[1, -1, 3, 2, 4, 8]);
+    let slots = k.params.slots();
+    let a = values(slots, 21);
+    let diags: Vec<Vec<Complex64>> = (0..shifts.len())
+        .map(|t| values(slots, 100 + t as u64))
+        .collect();
+    let want: Vec<Complex64> = (0..slots)
+        .map(|j| {
+            shifts
+                .iter()
+                .zip(&diags)
+                .map(|(&r, d)| d[j] * a[(j as i64 + r).rem_euclid(slots as i64) as usize])
+                .sum()
+        })
+        .collect();
+    let scale = k.params.default_scale();
+    for level in [k.params.max_level(), 2] {
+        let ca = k.encrypt(&a);
+        let ca = k.eval.drop_level(&ca, level).unwrap();
+        let pts: Vec<Plaintext> = diags
+            .iter()
+            .map(|d| k.encoder.encode_extended(d, slots, level, scale).unwrap())
+            .collect();
+        let terms: Vec<(i64, &Plaintext)> = shifts.iter().copied().zip(&pts).collect();
+        let got = k.eval.rotate_mul_plain_sum(&ca, &terms).unwrap();
+        assert_eq!((got.level(), got.scale()), (level, ca.scale() * scale));
+        // The reference: each rotation brought down on its own, times a Q_l plaintext.
+        let mut reference: Option<Ciphertext> = None;
+        for (&r, d) in shifts.iter().zip(&diags) {
+            let pt = k.encoder.encode_complex(d, slots, level, scale).unwrap();
+            let rotated = k.eval.rotate(&ca, r).unwrap();
+            let term = k.eval.mul_plain(&rotated, &pt).unwrap();
+            match reference.as_mut() {
+                None => reference = Some(term),
+                Some(s) => k.eval.add_assign(s, &term).unwrap(),
+            }
+        }
+        let reference = reference.unwrap();
+        let (got, reference) = (
+            k.eval.rescale(&got).unwrap(),
+            k.eval.rescale(&reference).unwrap(),
+        );
+        let (bits_got, bits_ref) = (
+            bits(&k.decrypt(&got), &want),
+            bits(&k.decrypt(&reference), &want),
+        );
+        // 10 terms of |d| <= 1 on fresh public-key noise ~2^-25 each (module docs): ~2^-21 in the worst
+        // slot, 18 bits with margin; a wrong rotation, key or P limb gives errors of order 1. Double
+        // hoisting only drops the per-rotation ModDown roundings, so it may not be worse than the
+        // reference by more than the spread of one decryption (0.5 bits).
+        assert!(
+            bits_got > 18.0 && bits_got > bits_ref - 0.5,
+            "level {level}: {bits_got:.2} bits, single rotations {bits_ref:.2}"
+        );
+    }
+    // Plaintexts over Q_l only are refused with a clear error.
+    let ca = k.encrypt(&a);
+    let pt = k
+        .encoder
+        .encode_complex(&diags[0], slots, ca.level(), scale)
+        .unwrap();
+    assert!(matches!(
+        k.eval.rotate_mul_plain_sum(&ca, &[(1, &pt)]),
+        Err(RuntimeError::Internal { .. })
+    ));
+}

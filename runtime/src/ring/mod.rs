@@ -1,6 +1,7 @@
 //! The ring layer: Z_Q[X]/(X^N + 1) in RNS form. Moduli, primes, the NTT, RNS polynomials and their
 //! arithmetic, basis conversion and automorphisms. Knows nothing of CKKS.
 
+pub mod accumulate;
 #[cfg(feature = "fast-alloc")]
 mod allocator;
 pub mod automorphism;
