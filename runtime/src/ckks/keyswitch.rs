@@ -527,8 +527,8 @@ fn add_image(params: &Parameters, x: &mut RnsPoly, y: &RnsPoly, perm: &[u32], li
 
 /// The automorphic image of an extended-basis ciphertext (x_0, x_1), again in the extended basis: only
 /// x_1 is brought down (its ModDown feeds the key switch's ModUp), then (sigma(x_0) + d_0, d_1) with
-/// (d_0, d_1) the key switch of sigma(ModDown(x_1)) before its ModDown. One ModDown instead of the three
-/// of a ModDown to Q_l followed by a rotation.
+/// (d_0, d_1) the key switch of sigma(ModDown(x_1)) before its ModDown. One ModDown instead of the four
+/// of a ModDown of both halves to Q_l followed by a rotation.
 pub fn rotate_extended(
     params: &Parameters,
     x0: RnsPoly,
