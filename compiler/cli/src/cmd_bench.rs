@@ -272,7 +272,7 @@ fn run_bootstrap(args: BootstrapArgs) -> Result<(), CliError> {
         print_json(&rows)
     } else {
         println!(
-            "{:<10} {:>5} {:>6} {:>7} {:>12} {:>12} {:>8} {:>9} {:>10}  memory_scope",
+            "{:<10} {:>5} {:>6} {:>7} {:>12} {:>12} {:>8} {:>9} {:>9} {:>10}  memory_scope",
             "op",
             "log_n",
             "levels",
@@ -281,11 +281,12 @@ fn run_bootstrap(args: BootstrapArgs) -> Result<(), CliError> {
             "openfhe_ms",
             "ratio",
             "bits",
+            "min_bits",
             "peak_GiB"
         );
         for r in &rows {
             println!(
-                "{:<10} {:>5} {:>6} {:>7} {:>12} {:>12} {:>8} {:>9.2} {:>10.2}  {}",
+                "{:<10} {:>5} {:>6} {:>7} {:>12} {:>12} {:>8} {:>9.2} {:>9.2} {:>10.2}  {}",
                 r.op,
                 r.log_n,
                 r.levels,
@@ -294,6 +295,7 @@ fn run_bootstrap(args: BootstrapArgs) -> Result<(), CliError> {
                 opt(r.openfhe_ms, 1),
                 opt(r.ratio, 3),
                 r.precision_bits,
+                r.min_precision_bits,
                 r.peak_rss_bytes as f64 / f64::from(1u32 << 30),
                 r.memory_scope
             );
