@@ -450,3 +450,248 @@ fn gapped_multi_ciphertext_plan_runs_encrypted() {
         );
     }
 }
+
+/// A Dense over a sparse gapped layout (a stride-3 convolution's output) uses shifted copies of its
+/// input (`lower_dense_layout`'s copies): fewer diagonals than output rows, and still the exact
+/// product against direct convolution and a dense f64 matvec. Rows 40 (not a power of two), on the
+/// 512-slot ring; a second case with a 2-row output (no copies possible beyond 2).
+#[test]
+fn dense_over_sparse_layout_uses_input_copies_and_stays_exact() {
+    for rows in [40usize, 2] {
+        let geom = ConvGeometry {
+            in_c: 1,
+            in_h: 12,
+            in_w: 12,
+            out_c: 2,
+            k_h: 3,
+            k_w: 3,
+            stride: [3, 3],
+            pads: [0; 4],
+            dilation: [1, 1],
+        };
+        let w = Tensor::new(vec![2, 1, 3, 3], pseudo_random(5, 18)).unwrap();
+        let bias = pseudo_random(6, 2);
+        let mut g = Graph::new();
+        let x = g.add_input("x", vec![1, 1, 12, 12]);
+        let op = Op::Conv {
+            weight: w.clone(),
+            bias: bias.clone(),
+            strides: geom.stride,
+            pads: geom.pads,
+            dilations: geom.dilation,
+        };
+        let v = g.add_node("conv", op, &[x]).unwrap();
+        let flat_n = 2 * geom.out_h() * geom.out_w();
+        let f = g
+            .add_node(
+                "flat",
+                Op::Reshape {
+                    shape: vec![1, flat_n],
+                },
+                &[v],
+            )
+            .unwrap();
+        let wd = pseudo_random(70 + rows as u64, rows * flat_n);
+        let bd = pseudo_random(71, rows);
+        let y = g
+            .add_node(
+                "fc",
+                Op::Dense {
+                    weight: Tensor::new(vec![rows, flat_n], wd.clone()).unwrap(),
+                    bias: bd.clone(),
+                },
+                &[f],
+            )
+            .unwrap();
+        g.add_output("y", y).unwrap();
+        let out = compile_graph(&g, &[1, 1, 12, 12]);
+        let diagonals = out
+            .plan
+            .constants
+            .iter()
+            .filter(|c| c.label.starts_with("fc.d0."))
+            .count();
+        let d_out = rows.next_power_of_two();
+        if rows > 2 {
+            assert!(
+                diagonals < d_out,
+                "{diagonals} diagonals for {d_out} output slots: the input copies were not used"
+            );
+        }
+        for seed in 0..3 {
+            let xv = pseudo_random(300 + seed, 144);
+            let c = conv_direct(&geom, &w, &bias, &xv);
+            let want: Vec<f64> = (0..rows)
+                .map(|o| bd[o] + (0..flat_n).map(|i| wd[o * flat_n + i] * c[i]).sum::<f64>())
+                .collect();
+            let got = simulate(&out.plan, &[xv]).unwrap().outputs.remove(0);
+            assert_eq!(got.len(), rows);
+            for (a, b) in got.iter().zip(&want) {
+                assert!((a - b).abs() < EXACT, "rows {rows}: {a} vs {b}");
+            }
+        }
+    }
+}
+
+/// The small navigation model's convolution chain (50 x 150 frame, 8x8 stride 4, 4x4 stride 2,
+/// 3x3 stride 1; fewer channels) and a Dense, on the 32768-slot ring of the real parameters, linear
+/// only: exact against direct convolution and an f64 matvec. The last convolution's input is
+/// sparse, so it runs on shifted copies of its input (fewer products than rotations of its
+/// diagonals, `lower::conv::copies_plan`); the first's input fills its period, so it does not.
+#[test]
+fn navigation_shaped_conv_chain_with_input_copies_is_exact() {
+    use fhec_compiler::lower::conv::{conv_diagonals, copies_plan};
+    use fhec_compiler::lower::layout::GridLayout;
+    let slots = 32768;
+    let geoms = [
+        ConvGeometry {
+            in_c: 1,
+            in_h: 50,
+            in_w: 150,
+            out_c: 8,
+            k_h: 8,
+            k_w: 8,
+            stride: [4, 4],
+            pads: [0; 4],
+            dilation: [1, 1],
+        },
+        ConvGeometry {
+            in_c: 8,
+            in_h: 11,
+            in_w: 36,
+            out_c: 16,
+            k_h: 4,
+            k_w: 4,
+            stride: [2, 2],
+            pads: [0; 4],
+            dilation: [1, 1],
+        },
+        ConvGeometry {
+            in_c: 16,
+            in_h: 4,
+            in_w: 17,
+            out_c: 16,
+            k_h: 3,
+            k_w: 3,
+            stride: [1, 1],
+            pads: [0; 4],
+            dilation: [1, 1],
+        },
+    ];
+    let mut g = Graph::new();
+    let x = g.add_input("x", vec![1, 1, 50, 150]);
+    let mut v = x;
+    let mut weights = Vec::new();
+    for (k, geom) in geoms.iter().enumerate() {
+        let w = Tensor::new(
+            vec![geom.out_c, geom.in_c, geom.k_h, geom.k_w],
+            pseudo_random(140 + k as u64, geom.out_c * geom.in_c * geom.k_h * geom.k_w),
+        )
+        .unwrap();
+        let bias = pseudo_random(150 + k as u64, geom.out_c);
+        let op = Op::Conv {
+            weight: w.clone(),
+            bias: bias.clone(),
+            strides: geom.stride,
+            pads: geom.pads,
+            dilations: geom.dilation,
+        };
+        v = g.add_node(&format!("c{k}"), op, &[v]).unwrap();
+        weights.push((w, bias));
+    }
+    let flat_n = 16 * 2 * 15;
+    let f = g
+        .add_node(
+            "flat",
+            Op::Reshape {
+                shape: vec![1, flat_n],
+            },
+            &[v],
+        )
+        .unwrap();
+    let rows = 24;
+    let wd = pseudo_random(160, rows * flat_n);
+    let bd = pseudo_random(161, rows);
+    let y = g
+        .add_node(
+            "fc",
+            Op::Dense {
+                weight: Tensor::new(vec![rows, flat_n], wd.clone()).unwrap(),
+                bias: bd.clone(),
+            },
+            &[f],
+        )
+        .unwrap();
+    g.add_output("y", y).unwrap();
+    let cal = frames(&[1, 1, 50, 150], 2, 5, 1.0).unwrap();
+    let out = compile(g.clone(), options("N16_L30", 8).unwrap(), cal, None, false).unwrap();
+
+    // Which layers take the copies: the layouts the lowering sees, from the encryptor's packing.
+    let mut layout = GridLayout::contiguous(1, 50, 150, slots).unwrap();
+    let mut uses_copies = Vec::new();
+    for (geom, (w, _)) in geoms.iter().zip(&weights) {
+        let o = layout.conv_output(geom, slots).unwrap();
+        let diags = conv_diagonals(geom, w, 1.0, &layout, &o);
+        let plan = copies_plan(&layout, &o, &diags, slots);
+        uses_copies.push((plan.is_some(), diags.len()));
+        layout = match plan {
+            Some(p) => GridLayout {
+                replica_period: o.replica_period / p.regions(),
+                ..o
+            },
+            None => o,
+        };
+        layout.validate(slots).unwrap();
+    }
+    // The first layer's input fills its period (7500 of 8192 slots): no room for copies.
+    assert!(
+        !uses_copies[0].0 && uses_copies[2].0,
+        "copies: {uses_copies:?}"
+    );
+    for (layer, (copies, rotations)) in uses_copies.iter().enumerate() {
+        let node = out
+            .plan
+            .nodes
+            .iter()
+            .position(|n| *n == format!("c{layer}"))
+            .unwrap() as u32;
+        let products = out
+            .plan
+            .instrs
+            .iter()
+            .filter(|i| {
+                i.node == Some(node) && matches!(i.op, fhec_ir::plan::CtOp::MulPlain { .. })
+            })
+            .count();
+        // Without copies every distinct rotation is one product; the copies share them.
+        if *copies {
+            assert!(
+                products < *rotations,
+                "c{layer}: {products} products, {uses_copies:?}"
+            );
+        } else {
+            assert_eq!(products, *rotations, "c{layer}");
+        }
+    }
+
+    for seed in 0..2 {
+        let xv = pseudo_random(400 + seed, 7500);
+        let mut want = xv.clone();
+        for (geom, (w, b)) in geoms.iter().zip(&weights) {
+            want = conv_direct(geom, w, b, &want);
+        }
+        let want: Vec<f64> = (0..rows)
+            .map(|o| {
+                bd[o]
+                    + (0..flat_n)
+                        .map(|i| wd[o * flat_n + i] * want[i])
+                        .sum::<f64>()
+            })
+            .collect();
+        let got = simulate(&out.plan, &[xv]).unwrap().outputs.remove(0);
+        for (a, b) in got.iter().zip(&want) {
+            // Sums of ~10^4 products of values of a few units: f64 rounding ~1e-11.
+            assert!((a - b).abs() < 1e-8, "{a} vs {b}");
+        }
+    }
+}

@@ -199,11 +199,70 @@ pub fn lower_matvec(
     })
 }
 
+/// The BSGS decomposition `d = g * bs + s` of a signed rotation, `0 <= s < bs`: (baby s, giant g).
+fn split(d: i64, bs: usize) -> (usize, i64) {
+    let bs = bs.max(1) as i64;
+    (d.rem_euclid(bs) as usize, d.div_euclid(bs))
+}
+
+/// Rotations of the BSGS split with baby step `bs` over diagonal keys (output ct, input ct,
+/// rotation): the distinct nonzero babies `(i, s)` plus the distinct nonzero giants `(j, g)`.
+pub fn split_rotations(keys: &[(usize, usize, i64)], bs: usize) -> usize {
+    let mut babies: Vec<(usize, usize)> = keys
+        .iter()
+        .map(|&(_, i, d)| (i, split(d, bs).0))
+        .filter(|k| k.1 != 0)
+        .collect();
+    let mut giants: Vec<(usize, i64)> = keys
+        .iter()
+        .map(|&(j, _, d)| (j, split(d, bs).1))
+        .filter(|k| k.1 != 0)
+        .collect();
+    babies.sort_unstable();
+    babies.dedup();
+    giants.sort_unstable();
+    giants.dedup();
+    babies.len() + giants.len()
+}
+
+/// Largest baby step tried exhaustively by [`best_split`]; above it only powers of two.
+const EXHAUSTIVE_BABY_STEPS: usize = 2048;
+
+/// The baby step minimising [`split_rotations`] (ties: the smaller step). Every step up to
+/// [`EXHAUSTIVE_BABY_STEPS`] is tried, not only powers of two: a convolution's rotations form a 2-D
+/// box `row * R + C` (R and C signed ranges of a few tens), which a step of one image row splits
+/// into the column offsets as babies and the row offsets as giants, about `|R| + |C|` rotations
+/// where a power of two needs up to twice as many.
+pub fn best_split(keys: &[(usize, usize, i64)]) -> usize {
+    let max_delta = keys
+        .iter()
+        .map(|k| k.2.unsigned_abs() as usize)
+        .max()
+        .unwrap_or(0);
+    let mut best = (split_rotations(keys, 1), 1);
+    let mut consider = |bs: usize| {
+        let r = split_rotations(keys, bs);
+        if r < best.0 {
+            best = (r, bs);
+        }
+    };
+    for bs in 2..=max_delta.min(EXHAUSTIVE_BABY_STEPS) + 1 {
+        consider(bs);
+    }
+    let mut bs = EXHAUSTIVE_BABY_STEPS.next_power_of_two();
+    while bs <= max_delta {
+        bs *= 2;
+        consider(bs);
+    }
+    best.1
+}
+
 /// Emits `out_j = sum over (j, i, d) of diag_(j,i,d) * rot(inputs[i], d)` for j < `n_out`: the
-/// multi-ciphertext diagonal method with BSGS. Rotations d = g*bs + s; the baby rotations rot(x_i, s)
-/// of each input form one hoisting group shared by every output; each output rotates once per giant
-/// step g, after summing over the inputs (diagonals pre-shifted by g*bs). `bs` minimises the rotation
-/// count. Diagonals have period `len`; an output without diagonals is an encrypted zero.
+/// multi-ciphertext diagonal method with BSGS. Rotations d = g*bs + s (d signed, 0 <= s < bs); the
+/// baby rotations rot(x_i, s) of each input form one hoisting group shared by every output; each
+/// output rotates once per giant step g, after summing over the inputs (diagonals pre-shifted by
+/// g*bs). `bs` minimises the rotation count ([`best_split`]). Diagonals have period `len`; an output
+/// without diagonals is an encrypted zero.
 pub fn emit_diagonal_sum(
     b: &mut CircuitBuilder,
     inputs: &[CtId],
@@ -216,32 +275,11 @@ pub fn emit_diagonal_sum(
         what: format!("linear map {label}"),
         message: "no input ciphertext".into(),
     })?;
-    let max_delta = diags.keys().map(|k| k.2).max().unwrap_or(0);
-    let rotations_for = |bs: usize| -> usize {
-        let babies: BTreeSet<(usize, usize)> = diags
-            .keys()
-            .map(|&(_, i, d)| (i, d % bs))
-            .filter(|k| k.1 != 0)
-            .collect();
-        let giants: BTreeSet<(usize, usize)> = diags
-            .keys()
-            .map(|&(j, _, d)| (j, d / bs))
-            .filter(|k| k.1 != 0)
-            .collect();
-        babies.len() + giants.len()
-    };
-    let mut bs = 1;
-    let mut best = (rotations_for(1), 1);
-    while bs <= max_delta {
-        bs *= 2;
-        let r = rotations_for(bs);
-        if r < best.0 {
-            best = (r, bs);
-        }
-    }
-    let bs = best.1;
+    let keys: Vec<(usize, usize, i64)> = diags.keys().copied().collect();
+    let bs = best_split(&keys);
     let mut baby: BTreeMap<(usize, usize), CtId> = BTreeMap::new();
-    let needed: BTreeSet<(usize, usize)> = diags.keys().map(|&(_, i, d)| (i, d % bs)).collect();
+    let needed: BTreeSet<(usize, usize)> =
+        diags.keys().map(|&(_, i, d)| (i, split(d, bs).0)).collect();
     let mut group = None;
     let mut group_input = usize::MAX;
     for &(i, s) in &needed {
@@ -256,20 +294,24 @@ pub fn emit_diagonal_sum(
         baby.insert((i, s), b.rotate(x, s as i64, group));
     }
     // (output ct, giant step) -> (input ct, rotation, diagonal) of its members.
-    type Member = (usize, usize, Vec<ConstRun>);
-    let mut by_giant: BTreeMap<(usize, usize), Vec<Member>> = BTreeMap::new();
+    type Member = (usize, i64, Vec<ConstRun>);
+    let mut by_giant: BTreeMap<(usize, i64), Vec<Member>> = BTreeMap::new();
     for ((j, i, d), runs) in diags {
-        by_giant.entry((j, d / bs)).or_default().push((i, d, runs));
+        by_giant
+            .entry((j, split(d, bs).1))
+            .or_default()
+            .push((i, d, runs));
     }
     let mut per_out: Vec<Vec<CtId>> = vec![Vec::new(); n_out];
+    let period = len.max(1) as i64;
     for ((j, g), members) in by_giant {
-        let shift = g * bs;
+        let shift = g * bs as i64;
         let mut terms = Vec::with_capacity(members.len());
         for (i, d, runs) in members {
             let shifted = runs
                 .into_iter()
                 .map(|mut r| {
-                    r.start = (r.start + shift) % len;
+                    r.start = (r.start as i64 + shift).rem_euclid(period) as usize;
                     r
                 })
                 .collect();
@@ -277,10 +319,10 @@ pub fn emit_diagonal_sum(
                 format!("{label}.d{j}.{i}.{d}"),
                 ConstData::Runs { len, runs: shifted },
             );
-            terms.push(b.mul_plain(baby[&(i, d % bs)], c));
+            terms.push(b.mul_plain(baby[&(i, split(d, bs).0)], c));
         }
         if let (Some(inner), Some(out)) = (b.sum(terms), per_out.get_mut(j)) {
-            out.push(b.rotate(inner, shift as i64, None));
+            out.push(b.rotate(inner, shift, None));
         }
     }
     let mut outs = Vec::with_capacity(n_out);
@@ -329,30 +371,55 @@ pub fn lower_dense_layout(
         });
     }
     let mut diags: RunDiagonals = BTreeMap::new();
+    // With the input's data sparse in its period, `copies` shifted copies of it (made by
+    // rotate-and-add) let each product serve `copies` rows per slot: diagonal d < d_out / copies of
+    // copy r covers rows `s - r * d_out / copies - d` (see `dense_copies`).
+    let (copies, copy_shift) = if period >= d_out {
+        dense_copies(x, d_out)
+    } else {
+        (1, 0)
+    };
+    let mut inputs = x.cts.clone();
+    if copies > 1 {
+        for ct in &mut inputs {
+            let mut step = 1;
+            while step < copies {
+                let r = b.rotate(*ct, step as i64 * copy_shift, None);
+                *ct = b.add(*ct, r);
+                step *= 2;
+            }
+        }
+    }
     if period >= d_out {
+        let window = d_out / copies;
         for (k, _) in x.cts.iter().enumerate() {
-            for run in x.runs_of(k) {
-                for d in 0..d_out {
-                    let values: Vec<f64> = (0..run.count)
-                        .map(|q| {
-                            let s = run.slot_start + q * run.slot_step;
-                            let r = (s + d_out - d % d_out) % d_out;
-                            if r < rows {
-                                weight(r, run.element_start + q * run.element_step)
-                            } else {
-                                0.0
-                            }
-                        })
-                        .collect();
-                    if values.iter().all(|v| *v == 0.0) {
-                        continue;
+            for copy in 0..copies {
+                // Copy `copy` holds the element of slot s at slot s - copy * copy_shift.
+                let moved = (-(copy as i64) * copy_shift).rem_euclid(period as i64) as usize;
+                for run in x.runs_of(k) {
+                    let start = (run.slot_start + moved) % period;
+                    for d in 0..window {
+                        let values: Vec<f64> = (0..run.count)
+                            .map(|q| {
+                                let s = start + q * run.slot_step;
+                                let r = (s + d_out - d % d_out) % d_out;
+                                if r < rows {
+                                    weight(r, run.element_start + q * run.element_step)
+                                } else {
+                                    0.0
+                                }
+                            })
+                            .collect();
+                        if values.iter().all(|v| *v == 0.0) {
+                            continue;
+                        }
+                        diags.entry((0, k, d as i64)).or_default().push(ConstRun {
+                            start: (start + period - d) % period,
+                            step: run.slot_step,
+                            count: run.count,
+                            values,
+                        });
                     }
-                    diags.entry((0, k, d)).or_default().push(ConstRun {
-                        start: (run.slot_start + period - d) % period,
-                        step: run.slot_step,
-                        count: run.count,
-                        values,
-                    });
                 }
             }
         }
@@ -372,7 +439,7 @@ pub fn lower_dense_layout(
                     .map(|r| at_slot[(r + d) % period].map_or(0.0, |e| weight(r, e)))
                     .collect();
                 if values.iter().any(|v| *v != 0.0) {
-                    diags.entry((0, k, d)).or_default().push(ConstRun {
+                    diags.entry((0, k, d as i64)).or_default().push(ConstRun {
                         start: 0,
                         step: 1,
                         count: rows,
@@ -382,7 +449,7 @@ pub fn lower_dense_layout(
             }
         }
     }
-    let mut y = emit_diagonal_sum(b, &x.cts, 1, diags, len, label)?
+    let mut y = emit_diagonal_sum(b, &inputs, 1, diags, len, label)?
         .pop()
         .ok_or_else(|| CompileError::Invalid {
             what: format!("matvec {label}"),
@@ -394,6 +461,52 @@ pub fn lower_dense_layout(
         period: d_out,
         numel: rows,
     })
+}
+
+/// Most copies of a Dense input worth making: 8 cut a 512-row layer's diagonals from 512 to 64 for
+/// 3 rotate-and-adds.
+const MAX_DENSE_COPIES: usize = 8;
+
+/// How many shifted copies of the input `x` (period P, data at its layout's slots) a Dense with
+/// output period `d_out <= P` can use, and the shift t between consecutive copies: copy r holds the
+/// element of slot s at slot `s - r t` (mod P), `t = w - P / R` with `w = d_out / R`, so copy r sits
+/// `r (P / R - w)` slots above the data and its rows are offset by `r w` (P / R is a multiple of
+/// `d_out`). The largest R (a power of two, at most [`MAX_DENSE_COPIES`]) whose copies share no
+/// slot in any ciphertext; (1, 0) when none fits. Each doubling of R costs one rotate-and-add per
+/// ciphertext and halves the diagonals (and the BSGS rotations by about 1/sqrt 2).
+fn dense_copies(x: &GridLayout, d_out: usize) -> (usize, i64) {
+    let period = x.replica_period;
+    let mut copies = MAX_DENSE_COPIES.min(d_out);
+    while copies > 1 {
+        let zone = period / copies;
+        let shift = (d_out / copies) as i64 - zone as i64;
+        if zone.is_multiple_of(d_out) && copies_disjoint(x, copies, shift) {
+            return (copies, shift);
+        }
+        copies /= 2;
+    }
+    (1, 0)
+}
+
+/// Whether `copies` copies of every ciphertext of `x`, copy r moved by `-r * shift` slots modulo
+/// the period, occupy pairwise different slots.
+fn copies_disjoint(x: &GridLayout, copies: usize, shift: i64) -> bool {
+    let period = x.replica_period as i64;
+    for k in 0..x.cts.len() {
+        let mut used = vec![false; x.replica_period];
+        for run in x.runs_of(k) {
+            for q in 0..run.count {
+                let s = (run.slot_start + q * run.slot_step) as i64;
+                for r in 0..copies as i64 {
+                    let at = (s - r * shift).rem_euclid(period) as usize;
+                    if std::mem::replace(&mut used[at], true) {
+                        return false;
+                    }
+                }
+            }
+        }
+    }
+    true
 }
 
 /// Folds a diagonal sum whose products repeat every `period` slots down to period `d_out` by
