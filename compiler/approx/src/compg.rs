@@ -80,22 +80,32 @@ pub fn composition_cost(n: u32) -> Result<CompositionCost> {
     })
 }
 
-/// The composite sign approximation `f_n^(df) o g_n^(dg)`.
+/// The composite sign approximation `f_nf^(df) o g_n^(dg)`: the paper's uses one `n` for both
+/// (`nf = n`); a different `nf` gives stages of other depths (`f_1` 2 levels, `f_4` 4), which the
+/// ReLU budget uses to fill the levels between refreshes.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub struct CompG {
     pub n: u32,
     pub dg: u32,
     pub df: u32,
+    /// The `n` of the `f` stages.
+    pub nf: u32,
 }
 
 impl CompG {
     pub fn new(n: u32, dg: u32, df: u32) -> Result<Self> {
+        Self::mixed(n, dg, n, df)
+    }
+
+    /// `f_nf^(df) o g_n^(dg)`.
+    pub fn mixed(n: u32, dg: u32, nf: u32, df: u32) -> Result<Self> {
         check_n(n)?;
-        Ok(Self { n, dg, df })
+        check_n(nf)?;
+        Ok(Self { n, dg, df, nf })
     }
 
     fn polys(&self) -> Result<(OddPoly, OddPoly)> {
-        Ok((f_poly(self.n)?, g_poly(self.n)?))
+        Ok((f_poly(self.nf)?, g_poly(self.n)?))
     }
 
     /// The approximation of `sign(u)` in f64.
@@ -106,15 +116,26 @@ impl CompG {
 
     /// Levels and ciphertext products of the whole composition.
     pub fn cost(&self) -> Result<CompositionCost> {
-        let c = composition_cost(self.n)?;
-        let k = self.dg + self.df;
+        let (g, f) = (composition_cost(self.n)?, composition_cost(self.nf)?);
         Ok(CompositionCost {
-            depth: c.depth * k,
-            ct_mults: c.ct_mults * k,
+            depth: g.depth * self.dg + f.depth * self.df,
+            ct_mults: g.ct_mults * self.dg + f.ct_mults * self.df,
         })
     }
 
-    /// The evaluation plan: `dg` copies of the plan of `g_n`, then `df` of `f_n`.
+    /// The levels of each stage, in order (`dg` of `g_n`, then `df` of `f_n`): where a refresh may
+    /// come between them.
+    pub fn stage_depths(&self) -> Result<Vec<u32>> {
+        let (g, f) = (
+            composition_cost(self.n)?.depth,
+            composition_cost(self.nf)?.depth,
+        );
+        let mut stages = vec![g; self.dg as usize];
+        stages.extend(std::iter::repeat_n(f, self.df as usize));
+        Ok(stages)
+    }
+
+    /// The evaluation plan: `dg` copies of the plan of `g_n`, then `df` of `f_nf`.
     pub fn plan(&self) -> Result<EvalPlan> {
         let (f, g) = self.polys()?;
         let gs = EvalPlan::repeated(&EvalPlan::odd_poly(&g)?, self.dg)?;
@@ -212,7 +233,11 @@ pub fn choose_with_limit(alpha_bits: f64, eps: f64, max_compositions: u32) -> Re
                 }
                 if (1.0 - r.0).abs().max((1.0 - r.1).abs()) <= target {
                     let k = dg + df;
-                    candidates.push((cost.depth * k, cost.ct_mults * k, CompG { n, dg, df }));
+                    candidates.push((
+                        cost.depth * k,
+                        cost.ct_mults * k,
+                        CompG { n, dg, df, nf: n },
+                    ));
                     break;
                 }
             }
@@ -291,7 +316,7 @@ fn relu_candidates() -> &'static [ReluCandidate] {
         let u = residual_grid();
         let mut out = Vec::new();
         for n in 1..=MAX_N {
-            let (Ok(f), Ok(g), Ok(cost)) = (f_poly(n), g_poly(n), composition_cost(n)) else {
+            let (Ok(g), Ok(g_cost)) = (g_poly(n), composition_cost(n)) else {
                 continue;
             };
             let mut after_g = u.clone();
@@ -299,18 +324,26 @@ fn relu_candidates() -> &'static [ReluCandidate] {
                 if dg > 0 {
                     after_g.iter_mut().for_each(|v| *v = g.eval(*v));
                 }
-                let mut p = after_g.clone();
-                for df in 0..=RELU_MAX_COMPOSITIONS {
-                    if df > 0 {
-                        p.iter_mut().for_each(|v| *v = f.eval(*v));
+                for nf in 1..=MAX_N {
+                    let (Ok(f), Ok(f_cost)) = (f_poly(nf), composition_cost(nf)) else {
+                        continue;
+                    };
+                    // Without g stages the f stages alone are the uniform composition of nf.
+                    if dg == 0 && nf != n {
+                        continue;
                     }
-                    let k = dg + df;
-                    out.push(ReluCandidate {
-                        sign: CompG { n, dg, df },
-                        depth: cost.depth * k,
-                        ct_mults: cost.ct_mults * k,
-                        residual: residual_of(&u, &p),
-                    });
+                    let mut p = after_g.clone();
+                    for df in 0..=RELU_MAX_COMPOSITIONS {
+                        if df > 0 {
+                            p.iter_mut().for_each(|v| *v = f.eval(*v));
+                        }
+                        out.push(ReluCandidate {
+                            sign: CompG { n, dg, df, nf },
+                            depth: g_cost.depth * dg + f_cost.depth * df,
+                            ct_mults: g_cost.ct_mults * dg + f_cost.ct_mults * df,
+                            residual: residual_of(&u, &p),
+                        });
+                    }
                 }
             }
         }
@@ -358,7 +391,7 @@ pub fn choose_for_relu(max_residual: f64) -> Result<CompG> {
     table
         .iter()
         .filter(|c| c.residual <= max_residual)
-        .min_by_key(|c| (c.depth, c.ct_mults, c.sign.n, c.sign.dg))
+        .min_by_key(|c| (c.depth, c.ct_mults, c.sign.n, c.sign.nf, c.sign.dg))
         .map(|c| c.sign)
         .ok_or(ApproxError::ReluResidualUnreachable {
             max_residual,
@@ -529,6 +562,26 @@ mod tests {
             let chosen = choose_for_relu(c.residual).unwrap();
             assert_eq!(chosen.cost().unwrap().depth, c.depth);
         }
+    }
+
+    #[test]
+    fn mixed_composition_applies_g_of_n_then_f_of_nf() {
+        let c = CompG::mixed(3, 2, 4, 1).unwrap();
+        assert_eq!(c.stage_depths().unwrap(), vec![3, 3, 4]);
+        assert_eq!(c.cost().unwrap().depth, 10);
+        let (f4, g3) = (f_poly(4).unwrap(), g_poly(3).unwrap());
+        let plan = c.plan().unwrap();
+        assert_eq!(plan.depth, 10);
+        for u in [-0.9, -0.3, -0.01, 0.02, 0.4, 1.0] {
+            let want = f4.eval(g3.eval(g3.eval(u)));
+            // Same polynomials, other evaluation order: f64 rounding only.
+            assert!((c.eval(u).unwrap() - want).abs() < 1e-12);
+            assert!((plan.execute(u).unwrap() - want).abs() < 1e-9);
+        }
+        // The ladder holds mixed rungs (depths that are no multiple of 3) beating the shallower ones.
+        let ladder = relu_ladder();
+        assert!(ladder.iter().any(|r| r.sign.nf != r.sign.n));
+        assert!(ladder.windows(2).all(|w| w[1].residual < w[0].residual));
     }
 
     #[test]

@@ -79,7 +79,7 @@ impl CompgRelu {
 
     /// [`Self::eval`] on many inputs (the polynomials are built once).
     pub fn eval_slice(&self, ys: &[f64]) -> Result<Vec<f64>> {
-        let (f, g) = (compg::f_poly(self.sign.n)?, compg::g_poly(self.sign.n)?);
+        let (f, g) = (compg::f_poly(self.sign.nf)?, compg::g_poly(self.sign.n)?);
         Ok(ys
             .iter()
             .map(|&y| {
@@ -102,7 +102,7 @@ impl CompgRelu {
     /// than [`Self::error_bound`] in the gap, where `p` already approaches 1; a prediction for the compiler's
     /// error report, not a proof.
     pub fn predicted_error(&self) -> Result<f64> {
-        let (f, g) = (compg::f_poly(self.sign.n)?, compg::g_poly(self.sign.n)?);
+        let (f, g) = (compg::f_poly(self.sign.nf)?, compg::g_poly(self.sign.n)?);
         let sign = |u: f64| compg::eval_composite(&f, &g, self.sign.dg, self.sign.df, u);
         Ok(predicted_relu_error(sign, self.bound, self.eps))
     }
@@ -248,7 +248,7 @@ fn split_last_stage(sign: &CompG) -> Result<(CompG, crate::poly::OddPoly)> {
                 df: sign.df - 1,
                 ..*sign
             },
-            compg::f_poly(sign.n)?,
+            compg::f_poly(sign.nf)?,
         )),
         (1.., 0) => Ok((
             CompG {

@@ -189,10 +189,8 @@ pub fn lower_relu(
             let bound = r.error_bound().map_err(approx_err(node))?;
             (
                 format!(
-                    "relu: CompG n={} dg={} df={} eps 2^{:.0} M {m:.4}",
-                    r.sign.n,
-                    r.sign.dg,
-                    r.sign.df,
+                    "relu: CompG {} eps 2^{:.0} M {m:.4}",
+                    compg_name(&r.sign),
                     eps.log2()
                 ),
                 raw_or_scaled(r.plan(), r.plan_raw())?,
@@ -205,8 +203,9 @@ pub fn lower_relu(
             let bound = r.residual_error().map_err(approx_err(node))?;
             (
                 format!(
-                    "relu: CompG n={} dg={} df={} for max error {:.0e} M {m:.4}",
-                    r.sign.n, r.sign.dg, r.sign.df, s.budget.relu
+                    "relu: CompG {} for max error {:.0e} M {m:.4}",
+                    compg_name(&r.sign),
+                    s.budget.relu
                 ),
                 raw_or_scaled(r.plan(), r.plan_raw())?,
                 bound,
@@ -261,6 +260,15 @@ pub fn lower_relu(
     })
 }
 
+/// `n=3 dg=5 df=2`, with `nf=` when the f stages use another n.
+fn compg_name(sign: &fhec_approx::CompG) -> String {
+    if sign.nf == sign.n {
+        format!("n={} dg={} df={}", sign.n, sign.dg, sign.df)
+    } else {
+        format!("n={} dg={} nf={} df={}", sign.n, sign.dg, sign.nf, sign.df)
+    }
+}
+
 /// Sign depth limit for the composite minimax ReLU under the error budget.
 const MINIMAX_MAX_DEPTH: u32 = 40;
 
@@ -298,18 +306,7 @@ pub fn lower_odd_fn(
         Some(bits) => 2f64.powi(-(bits as i32)),
         None => s.budget.odd,
     };
-    let fit = match fhec_approx::remez::odd_minimax_for_error(f, bound, target, MAX_ODD_DEGREE) {
-        Ok(fit) => fit,
-        Err(_) => {
-            fhec_approx::remez::odd_minimax(f, bound, MAX_ODD_DEGREE).map_err(approx_err(node))?
-        }
-    };
-    let plan = if prescaled.is_some() {
-        fit.plan_unit()
-    } else {
-        fit.plan()
-    }
-    .map_err(approx_err(node))?;
+    let (fit, plan) = odd_fit(f, bound, target, prescaled.is_some()).map_err(approx_err(node))?;
     let (out, checkpoints) = emit_per_ct(b, x, &plan, node, offset)?;
     let (lo, hi) = if prescaled.is_some() {
         (-1.0, 1.0)
@@ -333,6 +330,22 @@ pub fn lower_odd_fn(
         checkpoints,
         variants: Vec::new(),
     })
+}
+
+/// The odd minimax fit of lowest degree within `target` on `[-bound, bound]` (the highest degree if
+/// none is) and its plan: on `x / bound` if `unit` (the producer was divided by the bound), else on x.
+fn odd_fit(
+    f: impl Fn(f64) -> f64 + Copy,
+    bound: f64,
+    target: f64,
+    unit: bool,
+) -> Result<(fhec_approx::remez::OddMinimax, EvalPlan), fhec_approx::ApproxError> {
+    let fit = match fhec_approx::remez::odd_minimax_for_error(f, bound, target, MAX_ODD_DEGREE) {
+        Ok(fit) => fit,
+        Err(_) => fhec_approx::remez::odd_minimax(f, bound, MAX_ODD_DEGREE)?,
+    };
+    let plan = if unit { fit.plan_unit() } else { fit.plan() }?;
+    Ok((fit, plan))
 }
 
 /// clip(x, lo, hi) = x - ReLU(x - hi) + ReLU(lo - x); an infinite bound drops its ReLU.
@@ -443,6 +456,8 @@ pub struct ReluTarget {
 /// One rung of a ReLU's options under the budget, with its measured effect once measured.
 struct Rung {
     depth: u32,
+    /// Levels of each stage (where refreshes may come between them).
+    stages: Vec<u32>,
     /// Worst-case error on `|y| <= M`.
     error: f64,
     sign: fhec_approx::CompG,
@@ -580,6 +595,23 @@ pub fn plan_relu_budget(
     margin: f64,
     slots: usize,
 ) -> Result<BTreeMap<NodeId, ReluTarget>, CompileError> {
+    plan_relu_budget_priced(graph, ranges, frames, margin, slots, None)
+}
+
+/// [`plan_relu_budget`], and with bootstrapping (`levels`) the choice then re-priced by refreshes:
+/// the level-greedy ends where the targets first hold, which is not where the fewest refreshes are
+/// (a rung 3 levels deeper costs a refresh or nothing, depending on where the stages meet the
+/// refresh boundaries). From there a local search over one- and two-ReLU rung changes keeps the
+/// targets and minimises the refreshes the greedy placement rule would make ([`RefreshModel`]),
+/// each priced at its ciphertexts and circuit, plus a small price per level.
+pub fn plan_relu_budget_priced(
+    graph: &Graph,
+    ranges: &BTreeMap<ValueId, Range>,
+    frames: &[Vec<Tensor>],
+    margin: f64,
+    slots: usize,
+    levels: Option<LevelModel>,
+) -> Result<BTreeMap<NodeId, ReluTarget>, CompileError> {
     let order = graph.topo_order()?;
     let probes: Vec<ValueId> = order
         .iter()
@@ -614,6 +646,7 @@ pub fn plan_relu_budget(
             .iter()
             .map(|c| Rung {
                 depth: c.depth,
+                stages: c.sign.stage_depths().unwrap_or_else(|_| vec![c.depth]),
                 error: bound * c.residual / 2.0,
                 sign: c.sign,
                 effect: None,
@@ -692,6 +725,17 @@ pub fn plan_relu_budget(
             None => break,
         }
     }
+    if let Some(model) = levels {
+        if excess(&relus, &pick) <= 0.0 {
+            let chain = RefreshModel::new(graph, &order, ranges, &relus, margin, model)?;
+            pick = chain.search(
+                &mut relus,
+                pick,
+                |relus: &mut Vec<BudgetedRelu>, k, i| measure(relus, k, i),
+                |relus: &[BudgetedRelu], pick: &[usize]| excess(relus, pick),
+            )?;
+        }
+    }
     Ok(relus
         .iter()
         .zip(&pick)
@@ -708,4 +752,334 @@ pub fn plan_relu_budget(
             )
         })
         .collect())
+}
+
+/// Where a bootstrapping compilation's inputs start and what a refresh gives: what the ReLU budget
+/// prices its choices by ([`plan_relu_budget_priced`]).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct LevelModel {
+    /// Level of the encrypted inputs.
+    pub input_level: u32,
+    /// Level a refresh returns.
+    pub refresh_level: u32,
+    /// Lowest level a refresh takes.
+    pub min_input_level: u32,
+    pub log_n: u32,
+    pub slots: usize,
+}
+
+impl LevelModel {
+    /// The model of a compilation with bootstrapping (`None` without: the budget then only counts
+    /// levels).
+    pub fn of_options(o: &crate::state::CompileOptions) -> Option<Self> {
+        let spec = o.bootstrap.as_ref()?;
+        Some(Self {
+            input_level: crate::passes::manage_scales::bootstrapping_input_level(&o.params),
+            refresh_level: spec.output_level,
+            min_input_level: spec.min_input_level,
+            log_n: o.params.log_n,
+            slots: 1usize << o.params.log_slots,
+        })
+    }
+}
+
+/// Price of one level of one ciphertext, in full-slot bootstraps: on the bundled model at 2^16 a
+/// bootstrap takes ~7 s of a ~140 s run in which the other ~80 s go to ~130 levels of ReLU stages,
+/// Tanh fits and linear layers (0.6 s a level, docs/compiler.md).
+const LEVEL_PRICE: f64 = 0.08;
+
+/// Rung changes the search tries per ReLU, in each direction.
+const SEARCH_STEPS: i64 = 3;
+
+/// What one node does to the levels in [`RefreshModel`]'s walk.
+#[derive(Clone, Debug)]
+enum Walk {
+    /// A fresh ciphertext at the input level.
+    Input,
+    /// A plaintext (no level constraint).
+    Plain,
+    /// No level (additions, reshapes): the operands' lowest.
+    Free,
+    /// One segment of this many levels (a linear layer, a Tanh or Sigmoid fit, a product).
+    Levels(u32),
+    /// Budgeted ReLU `k` at its picked rung; `raw` when its input is not prescaled (one level more).
+    Relu { k: usize, raw: bool },
+    /// A ReLU the budget does not tune (inside Clip): fixed stages on a raw input.
+    Stages(Vec<u32>),
+}
+
+/// The refreshes a choice of ReLU rungs costs, by the rule the greedy placement follows
+/// (`manage-scales`): every node or stage whose input has fewer levels left than it needs is
+/// preceded by a refresh of that input to the refresh level. A walk over the graph in topological
+/// order, each refresh priced at the ciphertexts of the value refreshed times its circuit's fraction
+/// of a full bootstrap (`bootstrap_cost::sparse_fraction` for flat values, the dense layers'), and
+/// each level at [`LEVEL_PRICE`] per ciphertext. The placement search of `manage-scales` may do
+/// better where widths change; this is the baseline it starts from. Convolutions are taken at the
+/// packed lowering's one level.
+struct RefreshModel {
+    model: LevelModel,
+    steps: Vec<(NodeId, Vec<ValueId>, Walk)>,
+    /// Ciphertexts x circuit fraction of refreshing each value.
+    price: BTreeMap<ValueId, f64>,
+}
+
+impl RefreshModel {
+    fn new(
+        graph: &Graph,
+        order: &[NodeId],
+        ranges: &BTreeMap<ValueId, Range>,
+        relus: &[BudgetedRelu],
+        margin: f64,
+        model: LevelModel,
+    ) -> Result<Self, CompileError> {
+        let mut steps = Vec::with_capacity(order.len());
+        let mut price = BTreeMap::new();
+        // Whether a value is flat (a dense layer's output and what follows it elementwise).
+        let mut flat: BTreeMap<ValueId, bool> = BTreeMap::new();
+        let odd = ErrorBudget::default().odd;
+        for &id in order {
+            let op = graph.op(id)?;
+            let operands = graph.operands(id)?;
+            let v = ValueId::of(id);
+            // A linear output read only by one activation is divided by its bound (lower.rs).
+            let prescaled = |x: &ValueId| {
+                let users = graph.users(*x);
+                let is_output = graph.outputs().iter().any(|o| o.value == *x);
+                users.len() == 1
+                    && !is_output
+                    && matches!(graph.op(x.node), Ok(Op::Conv { .. } | Op::Dense { .. }))
+            };
+            let first = operands.first();
+            let walk = match op {
+                Op::Input { .. } => Walk::Input,
+                Op::Constant { .. } => Walk::Plain,
+                Op::Conv { .. } | Op::Dense { .. } | Op::BatchNorm { .. } => Walk::Levels(1),
+                Op::Binary { kind } | Op::BinaryConst { kind, .. } => match kind {
+                    fhec_ir::BinaryKind::Mul | fhec_ir::BinaryKind::Div => Walk::Levels(1),
+                    _ => Walk::Free,
+                },
+                Op::Reshape { .. } => Walk::Free,
+                Op::Relu => match relus.iter().position(|r| r.node == id) {
+                    Some(k) => Walk::Relu {
+                        k,
+                        raw: !first.is_some_and(prescaled),
+                    },
+                    None => Walk::Free,
+                },
+                Op::Tanh | Op::Sigmoid => {
+                    let range = first.and_then(|x| ranges.get(x));
+                    match range {
+                        Some(r) => {
+                            let f: fn(f64) -> f64 = if matches!(op, Op::Tanh) {
+                                f64::tanh
+                            } else {
+                                |x| 1.0 / (1.0 + (-x).exp()) - 0.5
+                            };
+                            let unit = first.is_some_and(prescaled);
+                            let (_, plan) = odd_fit(f, odd_bound(*r, margin), odd, unit)
+                                .map_err(approx_err("error budget"))?;
+                            Walk::Levels(plan.depth)
+                        }
+                        None => Walk::Free,
+                    }
+                }
+                Op::Clip { .. } => match first.and_then(|x| ranges.get(x)) {
+                    Some(r) => {
+                        let relu = CompgRelu::for_max_error(
+                            relu_bound(*r, margin),
+                            ErrorBudget::default().relu,
+                        )
+                        .map_err(approx_err("error budget"))?;
+                        let mut stages = relu
+                            .sign
+                            .stage_depths()
+                            .map_err(approx_err("error budget"))?;
+                        if let Some(s) = stages.first_mut() {
+                            *s += 1;
+                        }
+                        Walk::Stages(stages)
+                    }
+                    None => Walk::Free,
+                },
+                #[allow(
+                    unreachable_patterns,
+                    reason = "the IR's op set grows; an op unknown here takes no level"
+                )]
+                _ => Walk::Free,
+            };
+            let is_flat = match op {
+                Op::Input { .. } | Op::Dense { .. } => true,
+                Op::Conv { .. } => false,
+                _ => first.and_then(|x| flat.get(x)).copied().unwrap_or(false),
+            };
+            flat.insert(v, is_flat);
+            let numel: usize = graph.shape(v)?.iter().product();
+            let cts = numel.div_ceil(model.slots.max(1)).max(1);
+            let fraction = if is_flat && crate::bootstrap_cost::RUNTIME_RUNS_SPARSE {
+                let period = numel.max(1).next_power_of_two().min(model.slots);
+                crate::bootstrap_cost::choose_slots(period, model.slots, model.log_n)
+                    .map_or(1.0, |n| {
+                        crate::bootstrap_cost::sparse_fraction(model.log_n, n.trailing_zeros())
+                    })
+            } else {
+                1.0
+            };
+            price.insert(v, cts as f64 * fraction);
+            steps.push((id, operands, walk));
+        }
+        Ok(Self {
+            model,
+            steps,
+            price,
+        })
+    }
+
+    /// The price of `pick` (refreshes plus levels, in full bootstraps).
+    fn cost(&self, relus: &[BudgetedRelu], pick: &[usize]) -> f64 {
+        let r = i64::from(self.model.refresh_level);
+        let lo = i64::from(self.model.min_input_level);
+        let mut level: BTreeMap<ValueId, i64> = BTreeMap::new();
+        let mut total = 0.0;
+        for (id, operands, walk) in &self.steps {
+            let input = operands.iter().filter_map(|v| level.get(v)).copied().min();
+            let price = operands
+                .first()
+                .and_then(|v| self.price.get(v))
+                .copied()
+                .unwrap_or(1.0);
+            // One segment of `d` levels from level `l`: a refresh first when it does not fit.
+            let segment = |l: i64, d: i64, total: &mut f64| -> i64 {
+                *total += price * LEVEL_PRICE * d as f64;
+                if l < d + lo && d < r {
+                    *total += price;
+                    r - d
+                } else {
+                    l - d
+                }
+            };
+            let out = match (walk, input) {
+                (Walk::Input, _) => Some(i64::from(self.model.input_level)),
+                (Walk::Plain, _) | (_, None) => None,
+                (Walk::Free, Some(l)) => Some(l),
+                (Walk::Levels(d), Some(l)) => Some(segment(l, i64::from(*d), &mut total)),
+                (Walk::Relu { k, raw }, Some(l)) => {
+                    let stages = relus
+                        .get(*k)
+                        .and_then(|rl| rl.rungs.get(pick.get(*k).copied().unwrap_or(0)))
+                        .map(|rung| rung.stages.clone())
+                        .unwrap_or_default();
+                    Some(self.relu_walk(l, &stages, *raw, price, &mut total))
+                }
+                (Walk::Stages(stages), Some(l)) => {
+                    Some(self.relu_walk(l, stages, false, price, &mut total))
+                }
+            };
+            if let Some(o) = out {
+                level.insert(ValueId::of(*id), o);
+            }
+        }
+        total
+    }
+
+    /// The level after a CompG ReLU with these stages from level `l` (its input's); adds its price.
+    /// The last stage is fused with the product by `(M/2) u` when that ends higher
+    /// (`manage-scales`: fused `min(L_u - 1, L_x) - d`, unfused `min(L_u - 1, L_x - d) - 1`); when
+    /// even that is below the lowest level a refresh takes, `u` is refreshed too.
+    fn relu_walk(&self, l: i64, stages: &[u32], raw: bool, price: f64, total: &mut f64) -> i64 {
+        let r = i64::from(self.model.refresh_level);
+        let lo = i64::from(self.model.min_input_level);
+        let (mut x, mut lu) = (l, l);
+        let (mut last_input, mut last_depth) = (l, 0);
+        let count = stages.len();
+        for (i, &d) in stages.iter().enumerate() {
+            let d = i64::from(d) + i64::from(raw && i == 0);
+            *total += price * LEVEL_PRICE * d as f64;
+            if x < d + lo {
+                *total += price;
+                x = r;
+                if i == 0 {
+                    lu = r;
+                }
+            }
+            (last_input, last_depth) = (x, d);
+            x = if i + 1 < count {
+                x - d
+            } else if count == 1 {
+                x - d - 1
+            } else {
+                let fused = (lu - 1).min(x) - d;
+                let unfused = (lu - 1).min(x - d) - 1;
+                fused.max(unfused)
+            };
+        }
+        if x < lo {
+            // The final products' operand `u` is refreshed as well.
+            *total += price;
+            x = (r - 1).min(last_input) - last_depth;
+        }
+        x
+    }
+
+    /// From `start` (meeting the targets), moves of one ReLU by up to [`SEARCH_STEPS`] rungs, or of
+    /// one looser and another tighter, taking the cheapest move that keeps the targets until none is
+    /// cheaper. A rung's effect is measured only when a move to it would be cheaper.
+    fn search(
+        &self,
+        relus: &mut Vec<BudgetedRelu>,
+        start: Vec<usize>,
+        mut measure: impl FnMut(&mut Vec<BudgetedRelu>, usize, usize) -> Result<(), CompileError>,
+        excess: impl Fn(&[BudgetedRelu], &[usize]) -> f64,
+    ) -> Result<Vec<usize>, CompileError> {
+        let mut pick = start;
+        let mut now = self.cost(relus, &pick);
+        loop {
+            let n = relus.len();
+            let mut moves: Vec<Vec<(usize, i64)>> = Vec::new();
+            let steps = || (-SEARCH_STEPS..=SEARCH_STEPS).filter(|&a| a != 0);
+            for k in 0..n {
+                for a in steps() {
+                    moves.push(vec![(k, a)]);
+                    for j in k + 1..n {
+                        for b in steps() {
+                            moves.push(vec![(k, a), (j, b)]);
+                        }
+                    }
+                }
+            }
+            let mut candidates: Vec<(f64, Vec<usize>)> = moves
+                .iter()
+                .filter_map(|mv| {
+                    let mut next = pick.clone();
+                    for &(k, a) in mv {
+                        let i = i64::try_from(next[k]).ok()? + a;
+                        let i = usize::try_from(i).ok()?;
+                        if i >= relus[k].rungs.len() {
+                            return None;
+                        }
+                        next[k] = i;
+                    }
+                    let c = self.cost(relus, &next);
+                    (c < now - 1e-9).then_some((c, next))
+                })
+                .collect();
+            candidates.sort_by(|a, b| a.0.total_cmp(&b.0));
+            let mut taken = None;
+            for (c, next) in candidates {
+                for (k, &i) in next.iter().enumerate() {
+                    measure(relus, k, i)?;
+                }
+                if excess(relus, &next) <= 0.0 {
+                    taken = Some((c, next));
+                    break;
+                }
+            }
+            match taken {
+                Some((c, next)) => {
+                    now = c;
+                    pick = next;
+                }
+                None => return Ok(pick),
+            }
+        }
+    }
 }

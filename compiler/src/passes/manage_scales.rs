@@ -509,6 +509,17 @@ impl<'a> Schedule<'a> {
     }
 }
 
+/// The level inputs start at with bootstrapping: as high as the chain's primes match the waterline.
+/// Above that a bootstrapping chain holds the bootstrap's own (larger) primes, and a rescale by one of
+/// them would leave a product below the waterline.
+pub fn bootstrapping_input_level(params: &fhec_ir::ckks_params::CkksParamsLiteral) -> u32 {
+    let available = u32::try_from(params.max_level()).unwrap_or(u32::MAX);
+    (1..=available)
+        .take_while(|&l| params.log_q.get(l as usize) == Some(&params.log_default_scale))
+        .last()
+        .unwrap_or(available)
+}
+
 /// Sweeps of the placement search (each tries every group once; the bundled models settle in 2).
 const PLACEMENT_SWEEPS: usize = 3;
 
@@ -659,13 +670,7 @@ impl Pass for ManageScales {
         }
         let instrs = std::mem::take(&mut plan.instrs);
         let input_level = if plan.bootstrap.is_some() {
-            // Inputs start as high as the chain's primes match the waterline: above that a bootstrapping
-            // chain holds the bootstrap's own (larger) primes, and a rescale by one of them would leave
-            // a product below the waterline.
-            (1..=available)
-                .take_while(|&l| params.log_q.get(l as usize) == Some(&params.log_default_scale))
-                .last()
-                .unwrap_or(available)
+            bootstrapping_input_level(&params)
         } else {
             needed
         };
