@@ -6,10 +6,11 @@
 #                           [--precision BITS]
 #
 # Defaults: models/full/navigation.onnx, 1 frame (the first of the model's test.npy), parallel
-# schedule, preset BOOT_N16_L10, approximations at 12 bits (the full model needs 12 for an action
-# error under 2e-3; at 10 bits it simulates at 2.1e-3, docs/compiler.md), output bench/navigation/result-<model variant>-<frames>f.json.
+# schedule, preset BOOT_N16_L14 (the compiler's default), the compiler's per-activation error budget
+# (--precision BITS gives every approximation BITS instead, the older rule; docs/compiler.md), output
+# bench/navigation/result-<model variant>-<frames>f.json.
 # --preset TEST_INSECURE_BOOT_N11 (with --allow-insecure passed on) only checks the script quickly.
-# 1. `fhec compile MODEL --bootstrap-preset BOOT_N16_L10` (N = 2^16, 128-bit secure, bootstrapping;
+# 1. `fhec compile MODEL --bootstrap-preset BOOT_N16_L14` (N = 2^16, 128-bit secure, bootstrapping;
 #    calibration.npy next to the model), timed;
 # 2. `fhec infer PLAN --input test.npy --frames N --json` under /usr/bin/time (wall and peak RSS of the
 #    whole process: key generation, encryption, the server run, decryption, the f64 reference);
@@ -25,8 +26,8 @@ SCHEDULE=parallel
 OUT=""
 INPUT=""
 CALIBRATION=()
-PRESET=BOOT_N16_L10
-PRECISION=12
+PRESET=BOOT_N16_L14
+PRECISION=()
 INSECURE=()
 while [ $# -gt 0 ]; do
   case "$1" in
@@ -37,7 +38,7 @@ while [ $# -gt 0 ]; do
     --input) INPUT="$2"; shift 2 ;;
     --calibration) CALIBRATION=(--calibration "$2"); shift 2 ;;
     --preset) PRESET="$2"; shift 2 ;;
-    --precision) PRECISION="$2"; shift 2 ;;
+    --precision) PRECISION=(--precision "$2"); shift 2 ;;
     *) echo "unknown argument $1" >&2; exit 2 ;;
   esac
 done
@@ -53,7 +54,7 @@ cargo build --release -q -j 2 -p fhec-cli --bin fhec --manifest-path "$ROOT/Carg
 
 PLAN="$WORK/navigation.fhecplan"
 start=$(date +%s.%N)
-if ! "$FHEC" compile "$MODEL" --bootstrap-preset "$PRESET" --precision "$PRECISION" "${CALIBRATION[@]}" "${INSECURE[@]}" \
+if ! "$FHEC" compile "$MODEL" --bootstrap-preset "$PRESET" "${PRECISION[@]}" "${CALIBRATION[@]}" "${INSECURE[@]}" \
     -o "$PLAN" > "$WORK/compile.txt" 2>&1; then
   echo "compile failed:" >&2
   tail -n 5 "$WORK/compile.txt" >&2
