@@ -45,6 +45,29 @@ struct WideTables {
     rows_hi: Vec<Vec<u64>>,
     #[cfg(target_arch = "x86_64")]
     folds: Vec<crate::ring::avx512::RedcConsts>,
+    /// Per target prime, the IFMA folded dot product where it serves that target (`None`: the split
+    /// product): a 40-bit target among 60-bit ones (ModUp's q limbs next to P's, ModDown into the
+    /// compute primes) costs two 52-bit multiply-adds per term instead of four 32-bit products.
+    #[cfg(target_arch = "x86_64")]
+    ifma: Vec<Option<IfmaRow>>,
+    /// The sources at or above 2^52, whose y_i = y_lo + 2^52 y_hi take two rows of the IFMA products
+    /// (the other sources' y fit the 52-bit multiplier whole).
+    high_sources: Vec<usize>,
+    /// Per source prime below 2^51 (IFMA on this CPU): the 52-bit Shoup companion of (Q/q_i)^-1, so that
+    /// y_i = x_i (Q/q_i)^-1 mod q_i is one IFMA Shoup product (`ifma::scale_block`) instead of the 64-bit
+    /// one with its emulated high product; the same fully reduced y_i.
+    #[cfg(target_arch = "x86_64")]
+    hat_inv_shoup52: Vec<Option<u64>>,
+}
+
+/// One target's row of the IFMA folded dot product on the wide path: the constants for the rows
+/// y_0 mod 2^52, .., y_(k-1) mod 2^52 (the plain row of `hat_mod_to`), then one per high source i for
+/// floor(y_i / 2^52) (2^52 hat_mod_to[j][i] mod p_j), so that the sum is the same residue.
+#[cfg(target_arch = "x86_64")]
+#[derive(Clone, Debug)]
+struct IfmaRow {
+    row: Vec<u64>,
+    fold: crate::ring::ifma::FoldConsts,
 }
 
 /// Shoup companions (beta = 2^52) of the conversion constants, for `ring/ifma.rs`.
@@ -111,10 +134,58 @@ impl BasisConverter {
                     .map(|row| row.iter().map(|&w| f(w)).collect())
                     .collect()
             };
+            let k = self.hat_mod_to.first().map_or(0, Vec::len);
+            let high_sources: Vec<usize> = (0..self.from.len())
+                .filter(|&i| self.from[i].value() >= 1 << 52)
+                .collect();
+            // Rows of the IFMA products: every y below 2^52 (the low halves, the quotient u <= k), or
+            // the sources' own bound when none is split.
+            let max_y = if high_sources.is_empty() {
+                self.from
+                    .iter()
+                    .map(|m| m.value() - 1)
+                    .max()
+                    .unwrap_or(1)
+                    .max(k as u64)
+            } else {
+                (1 << 52) - 1
+            };
+            let ifma_ok = crate::ring::ifma::available();
+            let ifma =
+                self.to
+                    .iter()
+                    .zip(&self.hat_mod_to)
+                    .map(|(p, row)| {
+                        let terms = row.len() + high_sources.len();
+                        (ifma_ok && crate::ring::ifma::dot_fold_fits(terms, max_y, p.value())).then(
+                            || {
+                                let mut full = row.clone();
+                                full.extend(high_sources.iter().map(|&i| {
+                                    (((row[i] as u128) << 52) % p.value() as u128) as u64
+                                }));
+                                IfmaRow {
+                                    row: full,
+                                    fold: crate::ring::ifma::FoldConsts::new(p.value()),
+                                }
+                            },
+                        )
+                    })
+                    .collect();
             Some(WideTables {
                 rows_lo: half(|w| w & ((1 << 30) - 1)),
                 rows_hi: half(|w| w >> 30),
                 folds,
+                ifma,
+                high_sources,
+                hat_inv_shoup52: self
+                    .from
+                    .iter()
+                    .zip(&self.hat_inv)
+                    .map(|(q, w)| {
+                        (ifma_ok && q.value() < 1 << 51)
+                            .then(|| crate::ring::ifma::shoup52(w.w, q.value()))
+                    })
+                    .collect(),
             })
         }
         #[cfg(not(target_arch = "x86_64"))]
@@ -257,6 +328,22 @@ impl BasisConverter {
         self
     }
 
+    /// How many targets the wide path serves by the IFMA folded dot product (tests: the mixed path is
+    /// taken where it should be).
+    #[cfg(test)]
+    fn wide_ifma_targets(&self) -> usize {
+        #[cfg(target_arch = "x86_64")]
+        {
+            self.wide
+                .as_ref()
+                .map_or(0, |w| w.ifma.iter().filter(|r| r.is_some()).count())
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            0
+        }
+    }
+
     pub fn from_len(&self) -> usize {
         self.from.len()
     }
@@ -292,10 +379,22 @@ impl BasisConverter {
         }
         #[cfg(target_arch = "x86_64")]
         if let Some(wide) = self.wide.as_ref().filter(|_| block.is_multiple_of(8)) {
+            // y, its 30-bit halves, and (with high sources) its rows for the IFMA targets.
+            let y52_len = if wide.high_sources.is_empty() {
+                0
+            } else {
+                block * (k + wide.high_sources.len())
+            };
             per_block.into_par_iter().enumerate().for_each_init(
-                || (vec![0u64; block * k], vec![0u64; 2 * block * k]),
-                |(y, split), (b, mut outs)| {
-                    self.convert_block_wide(wide, n, input, b * block, y, split, &mut outs)
+                || {
+                    (
+                        vec![0u64; block * k],
+                        vec![0u64; 2 * block * k],
+                        vec![0u64; y52_len],
+                    )
+                },
+                |(y, split, y52), (b, mut outs)| {
+                    self.convert_block_wide(wide, n, input, b * block, y, split, y52, &mut outs)
                 },
             );
             return;
@@ -409,7 +508,9 @@ impl BasisConverter {
 
     /// One block of `convert` on the 64-bit AVX-512 path: y limb-major (the same residues and the same f64
     /// quotient as the scalar path), split into 30-bit halves once, then one split dot product per output
-    /// limb.
+    /// limb, or for the targets the IFMA folded dot product serves (`WideTables::ifma`), that one over y
+    /// itself or, with sources at or above 2^52, over `y52` (y mod 2^52, then floor(y_i / 2^52) of the
+    /// high sources). Every output is the fully reduced residue either way.
     #[cfg(target_arch = "x86_64")]
     #[expect(
         unsafe_code,
@@ -427,13 +528,22 @@ impl BasisConverter {
         start: usize,
         y: &mut [u64],
         split: &mut [u64],
+        y52: &mut [u64],
         outs: &mut [&mut [u64]],
     ) {
-        use crate::ring::avx512;
+        use crate::ring::{avx512, ifma};
         let block = outs.first().map_or(0, |o| o.len());
         let from_len = self.from.len();
         for (i, (qi, w)) in self.from.iter().zip(&self.hat_inv).enumerate() {
             let xi = &input[i * n + start..i * n + start + block];
+            if let Some(ws) = wide.hat_inv_shoup52[i] {
+                // SAFETY: the companion exists only where `ifma::available()` and q_i < 2^51, so the
+                // inputs (residues below q_i) fit the 52-bit multiplier; lengths match, block % 8 == 0.
+                unsafe {
+                    ifma::scale_block(xi, &mut y[i * block..(i + 1) * block], w.w, ws, qi.value())
+                };
+                continue;
+            }
             // SAFETY: `wide` is built only when `avx512::available()`; lengths match, block % 8 == 0.
             unsafe {
                 avx512::mul_shoup_raw(
@@ -451,17 +561,40 @@ impl BasisConverter {
             // SAFETY: as above.
             unsafe { avx512::round_quotient_exact(ys, inv, &mut u[..block]) };
         }
-        // SAFETY: as above; every y is below its prime (< 2^60) or is the quotient u <= k.
-        unsafe { avx512::split_rows(y, block, split) };
-        for (((lo, hi), fold), out) in wide
+        if wide.ifma.iter().any(Option::is_none) {
+            // SAFETY: as above; every y is below its prime (< 2^60) or is the quotient u <= k.
+            unsafe { avx512::split_rows(y, block, split) };
+        }
+        let ifma_rows: &[u64] =
+            if wide.high_sources.is_empty() || wide.ifma.iter().all(Option::is_none) {
+                y
+            } else {
+                let (low, high) = y52.split_at_mut(y.len());
+                for (o, &v) in low.iter_mut().zip(y.iter()) {
+                    *o = v & ((1 << 52) - 1);
+                }
+                for (rows, &i) in high.chunks_exact_mut(block).zip(&wide.high_sources) {
+                    for (o, &v) in rows.iter_mut().zip(&y[i * block..(i + 1) * block]) {
+                        *o = v >> 52;
+                    }
+                }
+                y52
+            };
+        for ((((lo, hi), fold), row), out) in wide
             .rows_lo
             .iter()
             .zip(&wide.rows_hi)
             .zip(&wide.folds)
+            .zip(&wide.ifma)
             .zip(outs.iter_mut())
         {
-            // SAFETY: as above; the rows' constants are below their target prime (< 2^60).
-            unsafe { avx512::dot_block_split(split, lo, hi, fold, out) };
+            match row {
+                // SAFETY: `ifma` rows exist only where `ifma::available()` and `dot_fold_fits` held for
+                // these terms and this bound on the rows (below 2^52); row constants below p_j.
+                Some(r) => unsafe { ifma::dot_block_fold(ifma_rows, &r.row, &r.fold, out) },
+                // SAFETY: as above; the rows' constants are below their target prime (< 2^60).
+                None => unsafe { avx512::dot_block_split(split, lo, hi, fold, out) },
+            }
         }
     }
 
@@ -572,6 +705,71 @@ mod tests {
                     // No IFMA on this CPU: nothing to compare (the scalar path has its own test).
                     return Ok(());
                 }
+                let mut simd = vec![0u64; n * ps.len()];
+                conv.convert(n, &input, simd.chunks_mut(n).collect());
+                let mut scalar = vec![0u64; n * ps.len()];
+                conv.scalar_only().convert(n, &input, scalar.chunks_mut(n).collect());
+                prop_assert_eq!(simd, scalar);
+            }
+        }
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(48))]
+        /// Mixed chains, as the bootstrap's (40/50-bit compute primes, 60-bit EvalMod, CoeffsToSlots and
+        /// special primes): with a 60-bit prime on either side the 64-bit AVX-512 path runs, and its
+        /// 40-50-bit targets take the IFMA folded dot product (over y itself, or over y's 52-bit halves
+        /// when some source is 60-bit). Every residue equals the scalar path's, plain and centred, and
+        /// the 40-bit targets do take the IFMA product (so that this test exercises it).
+        #[test]
+        fn mixed_wide_conversions_agree_with_scalar(
+            seed in any::<u64>(),
+            small_from in 0usize..=7,
+            high_from in 0usize..=6,
+            small_to in 1usize..=6,
+            high_to in 0usize..=6,
+            small_bits in prop::sample::select(vec![40u32, 50]),
+            n in prop::sample::select(vec![16usize, 48, 256]),
+        ) {
+            prop_assume!(small_from + high_from > 0 && high_from + high_to > 0);
+            let mut used: Vec<u64> = Vec::new();
+            let mut draw = |bits: u32, count: usize| -> Vec<Modulus> {
+                let ps = ntt_primes(bits, 256, count, &used).unwrap();
+                used.extend(&ps);
+                ps.into_iter().map(Modulus::new).collect()
+            };
+            // Sources and targets interleaved by size, as a chain's digits and P are.
+            let (qs_small, qs_high) = (draw(small_bits, small_from), draw(60, high_from));
+            let (ps_small, ps_high) = (draw(40, small_to), draw(60, high_to));
+            let interleave = |a: &[Modulus], b: &[Modulus]| -> Vec<Modulus> {
+                let mut out = Vec::new();
+                for i in 0..a.len().max(b.len()) {
+                    out.extend(a.get(i));
+                    out.extend(b.get(i));
+                }
+                out
+            };
+            let qs = interleave(&qs_small, &qs_high);
+            let ps = interleave(&ps_high, &ps_small);
+            let mut s = seed | 1;
+            let input: Vec<u64> = (0..qs.len() * n)
+                .map(|idx| {
+                    s ^= s << 13;
+                    s ^= s >> 7;
+                    s ^= s << 17;
+                    // Edge residues too: 0 and q - 1.
+                    match s % 16 {
+                        0 => 0,
+                        1 => qs[idx / n].value() - 1,
+                        _ => s % qs[idx / n].value(),
+                    }
+                })
+                .collect();
+            for conv in [BasisConverter::new(&qs, &ps), BasisConverter::new_centered(&qs, &ps)] {
+                if !conv.uses_simd() || !crate::ring::ifma::available() {
+                    return Ok(());
+                }
+                prop_assert_eq!(conv.wide_ifma_targets(), small_to, "40-bit targets on the IFMA product");
                 let mut simd = vec![0u64; n * ps.len()];
                 conv.convert(n, &input, simd.chunks_mut(n).collect());
                 let mut scalar = vec![0u64; n * ps.len()];
