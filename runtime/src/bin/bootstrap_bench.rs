@@ -4,6 +4,8 @@
 //!       [--threads 1,2] [--reps 3] [--plan] [--profile] [--one-process]`
 //! `--profile` runs one bootstrap on the first thread count and prints the per-operation profile.
 //! `--encode` times one diagonal's encoding at the top level by each path (thread CPU, median of 7).
+//! `--ab-evalmod` times EvalMod and (sparse presets) the trace against their session 7 evaluations in
+//! one process, alternating, on the first thread count (`bench::evalmod_trace_ab`; ~1.3 GiB at 2^16).
 //! `--plan` prints the circuit (depth, rotations, diagonals, key size) without generating keys. Test-only
 //! presets (`TEST_INSECURE_*`) are accepted here because a benchmark never protects data.
 //! The timed rows run the server side in a second process of this executable (`--serve DIR`, which
@@ -25,6 +27,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mut plan_only = false;
     let mut profile = false;
     let mut encode = false;
+    let mut ab_evalmod = false;
     let mut one_process = false;
     let mut serve_dir: Option<std::path::PathBuf> = None;
     let mut args = std::env::args().skip(1);
@@ -35,6 +38,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             "--serve" => serve_dir = Some(args.next().ok_or("--serve needs a directory")?.into()),
             "--profile" => profile = true,
             "--encode" => encode = true,
+            "--ab-evalmod" => ab_evalmod = true,
             "--preset" => preset = args.next().ok_or("--preset needs a value")?,
             "--threads" => {
                 threads = args
@@ -114,6 +118,40 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 .collect::<Vec<_>>()
         );
         println!("rotations: {rotations:?}");
+        println!(
+            "key switches per bootstrap: {} (EvalMod relinearisations {}); transforms (giant step, key \
+             switches): {:?}",
+            circuit.key_switch_count(),
+            circuit.evalmod().relinearizations(),
+            circuit.transform_shapes()
+        );
+        return Ok(());
+    }
+    if ab_evalmod {
+        let t = threads.first().copied().unwrap_or(1);
+        let (sides, evalmod_diff, trace_diff) =
+            fhec_runtime::bootstrap::bench::evalmod_trace_ab(&preset, t, reps, allow)?;
+        println!(
+            "{preset}, {t} thread(s), {reps} alternating repetitions (medians); largest output \
+             difference old/new: EvalMod {evalmod_diff:.3e}, trace {trace_diff:.3e}"
+        );
+        for s in &sides {
+            println!(
+                "{:<28} wall {:>9.1} ms  cpu {:>9.1} ms  ({} runs)",
+                s.name, s.wall_ms, s.cpu_ms, s.runs
+            );
+        }
+        for pair in sides.chunks(2) {
+            if let [old, new] = pair {
+                println!(
+                    "{} / {}: wall {:.3}, cpu {:.3}",
+                    new.name,
+                    old.name,
+                    new.wall_ms / old.wall_ms,
+                    new.cpu_ms / old.cpu_ms
+                );
+            }
+        }
         return Ok(());
     }
     if encode {

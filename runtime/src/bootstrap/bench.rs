@@ -777,3 +777,150 @@ mod tests {
         assert!(!path.exists(), "the exchange directory is removed");
     }
 }
+
+/// One side of `evalmod_trace_ab`: median wall and process-CPU milliseconds of its repetitions.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct AbSide {
+    pub name: String,
+    pub wall_ms: f64,
+    pub cpu_ms: f64,
+    pub runs: usize,
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v.get(v.len() / 2).copied().unwrap_or(0.0)
+}
+
+/// The session 8 EvalMod and trace against their session 7 evaluations in one process, alternating
+/// (old, new, old, new, ...) `reps` times on the same ciphertexts and keys, in a pool of `threads`:
+/// `EvalModPoly::eval_separate` against `eval` on a ciphertext at EvalMod's input level, and (sparse
+/// presets) the rotation chain `Evaluator::rotate` + add against `trace_extended` at the top level.
+/// It needs only the relinearisation key and the trace's rotation keys (about 1.3 GiB at N = 2^16 for
+/// 2^9 slots), so it runs without the bootstrapping key set; alternating the sides in one process
+/// makes their ratio robust to the load of a shared machine. Also returns the largest difference
+/// between the sides' decrypted outputs (EvalMod, trace), which must be within the noise.
+pub fn evalmod_trace_ab(
+    preset_name: &str,
+    threads: usize,
+    reps: usize,
+    allow: AllowInsecure,
+) -> Result<(Vec<AbSide>, f64, f64), RuntimeError> {
+    let preset = BootstrapPreset::named(preset_name)?;
+    let params = Parameters::new(&preset.literal, allow)?;
+    let circuit = BootstrapCircuit::new(&params, &preset.boot)?;
+    let trace = circuit.trace_rotations();
+    let mut keygen = KeyGenerator::new(&params)?;
+    let pk = keygen.public_key();
+    let keys = pool(threads)?.install(|| keygen.evaluation_keys(&trace, false));
+    let eval = crate::ckks::Evaluator::new(&params, keys)?;
+    let encoder = Encoder::new(&params);
+    let mut enc = Encryptor::new(&params, pk)?;
+    let dec = Decryptor::new(keygen.into_secret_key())?;
+    let slots = params.max_slots();
+    let u = uniform_reals(slots)?;
+    let evalmod_level = params.max_level() - preset.boot.c2s_levels;
+    let x = enc.encrypt(&encoder.encode_complex(
+        &u,
+        slots,
+        evalmod_level,
+        params.q()[evalmod_level] as f64,
+    )?)?;
+    let top = params.max_level();
+    let t = enc.encrypt(&encoder.encode_complex(&u, slots, top, params.default_scale())?)?;
+    let evalmod = circuit.evalmod();
+    let chain = |ct: &Ciphertext| -> Result<Ciphertext, RuntimeError> {
+        let mut acc = ct.clone();
+        for &k in &trace {
+            let r = eval.rotate(&acc, k)?;
+            eval.add_assign(&mut acc, &r)?;
+        }
+        Ok(acc)
+    };
+    let pool = pool(threads)?;
+    let timed = |f: &(dyn Fn() -> Result<Ciphertext, RuntimeError> + Sync)| {
+        pool.install(|| -> Result<(f64, f64, Ciphertext), RuntimeError> {
+            let cpu = cpu_time::ProcessTime::try_now().ok();
+            let start = Instant::now();
+            let out = f()?;
+            let wall = start.elapsed().as_secs_f64() * 1e3;
+            let cpu = cpu.map_or(0.0, |c| c.elapsed().as_secs_f64() * 1e3);
+            Ok((wall, cpu, out))
+        })
+    };
+    let names = [
+        "EvalMod (session 7)",
+        "EvalMod (session 8)",
+        "trace (session 7 chain)",
+        "trace (session 8, extended)",
+    ];
+    let mut samples: Vec<(Vec<f64>, Vec<f64>)> = vec![(Vec::new(), Vec::new()); 4];
+    let mut outputs: Vec<Option<Ciphertext>> = vec![None, None, None, None];
+    // One warm-up round, then `reps` timed ones.
+    for rep in 0..=reps {
+        for side in 0..4 {
+            if side >= 2 && trace.is_empty() {
+                continue;
+            }
+            let (wall, cpu, out) = match side {
+                0 => timed(&|| evalmod.eval_separate(&eval, &x))?,
+                1 => timed(&|| evalmod.eval(&eval, &x))?,
+                2 => timed(&|| chain(&t))?,
+                _ => timed(&|| crate::bootstrap::trace_extended(&eval, &trace, t.clone()))?,
+            };
+            if rep > 0 {
+                samples[side].0.push(wall);
+                samples[side].1.push(cpu);
+            }
+            outputs[side] = Some(out);
+        }
+    }
+    let decode = |c: &Option<Ciphertext>| -> Result<Vec<Complex64>, RuntimeError> {
+        match c {
+            Some(c) => encoder.decode_complex(&dec.decrypt(c)?),
+            None => Ok(Vec::new()),
+        }
+    };
+    let diff = |a: &Option<Ciphertext>, b: &Option<Ciphertext>| -> Result<f64, RuntimeError> {
+        let (a, b) = (decode(a)?, decode(b)?);
+        Ok(a.iter()
+            .zip(&b)
+            .map(|(x, y)| (x - y).norm())
+            .fold(0.0, f64::max))
+    };
+    let evalmod_diff = diff(&outputs[0], &outputs[1])?;
+    let trace_diff = diff(&outputs[2], &outputs[3])?;
+    // Each side against the f64 reference (EvalMod: `eval_plain`; trace: sum_j u[s + n j]).
+    let n = 1usize << preset.boot.log_slots;
+    let gap = slots / n;
+    let reference: [Vec<f64>; 2] = [
+        u.iter().map(|z| evalmod.eval_plain(z.re)).collect(),
+        (0..slots)
+            .map(|s| (0..gap).map(|j| u[(s + n * j) % slots].re).sum())
+            .collect(),
+    ];
+    for (side, out) in outputs.iter().enumerate() {
+        if out.is_none() {
+            continue;
+        }
+        let got = decode(out)?;
+        let worst = got
+            .iter()
+            .zip(&reference[side / 2])
+            .map(|(g, w)| (g.re - w).abs())
+            .fold(0.0, f64::max);
+        eprintln!("{}: largest error against f64 {worst:.3e}", names[side]);
+    }
+    let sides = samples
+        .into_iter()
+        .zip(names)
+        .filter(|((w, _), _)| !w.is_empty())
+        .map(|((w, c), name)| AbSide {
+            name: name.to_string(),
+            runs: w.len(),
+            wall_ms: median(w),
+            cpu_ms: median(c),
+        })
+        .collect();
+    Ok((sides, evalmod_diff, trace_diff))
+}

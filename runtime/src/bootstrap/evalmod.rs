@@ -22,8 +22,12 @@ use num_complex::Complex64;
 use rayon::prelude::*;
 
 use crate::bootstrap::profile;
+use crate::ckks::encoder::reduce_f64_integer;
 use crate::ckks::{Ciphertext, Evaluator};
 use crate::error::RuntimeError;
+use crate::ring::limbs::{self, Pointwise};
+use crate::ring::modulus::ShoupConst;
+use crate::ring::{Form, RnsPoly};
 
 /// Chebyshev coefficients c_0..c_d of the interpolant of `f` on [-1, 1] at the d + 1 Chebyshev nodes.
 pub fn chebyshev_interpolate(f: impl Fn(f64) -> f64, degree: usize) -> Vec<f64> {
@@ -134,8 +138,55 @@ impl EvalModPoly {
             + if self.arcsine { 2 } else { 0 }
     }
 
+    /// Relinearisations of one evaluation: the powers T_j, one per chain of remainders (each split
+    /// evaluated by `eval_recursive`), the double angles and the arcsine's product.
+    pub fn relinearizations(&self) -> usize {
+        let mut needed = std::collections::BTreeSet::new();
+        let levels = power_levels(self.degree(), self.baby, 1_000);
+        let mut stack: Vec<usize> = levels.keys().copied().filter(|&j| j > 1).collect();
+        while let Some(j) = stack.pop() {
+            if j > 1 && needed.insert(j) {
+                let a = j / 2;
+                stack.extend([a, j - a, j - 2 * a]);
+            }
+        }
+        fn chains(coeffs: &[f64], baby: usize, reduced: bool) -> usize {
+            match split_point(coeffs.len().saturating_sub(1), baby) {
+                None => 0,
+                Some(m) => {
+                    let (q, r) = split(coeffs, m);
+                    usize::from(reduced) + chains(&q, baby, true) + chains(&r, baby, false)
+                }
+            }
+        }
+        needed.len()
+            + chains(&self.coeffs, self.baby, true)
+            + self.double_angles as usize
+            + if self.arcsine { 1 } else { 0 }
+    }
+
     /// Evaluates the polynomial and the double angles on a ciphertext of real slots in [-1, 1].
     pub fn eval(&self, eval: &Evaluator, x: &Ciphertext) -> Result<Ciphertext, RuntimeError> {
+        self.eval_with(eval, x, false)
+    }
+
+    /// `eval` as it was before session 8, for the A/B benchmark (`bench::evalmod_trace_ab`) and the
+    /// tests: every split's product relinearised and rescaled on its own, every baby polynomial by the
+    /// evaluator's operations (level drop, constant product, addition per term, rescale).
+    pub fn eval_separate(
+        &self,
+        eval: &Evaluator,
+        x: &Ciphertext,
+    ) -> Result<Ciphertext, RuntimeError> {
+        self.eval_with(eval, x, true)
+    }
+
+    fn eval_with(
+        &self,
+        eval: &Evaluator,
+        x: &Ciphertext,
+        separate: bool,
+    ) -> Result<Ciphertext, RuntimeError> {
         let levels = power_levels(self.degree(), self.baby, x.level as i64);
         let top = max_target_level(&self.coeffs, self.baby, &levels)
             .filter(|&t| t >= 0)
@@ -147,7 +198,11 @@ impl EvalModPoly {
         let powers = Powers::compute(eval, x, levels.keys().copied())?;
         let top = top as usize;
         let target = eval.params().q()[top] as f64;
-        let mut y = eval_recursive(eval, &powers, &self.coeffs, self.baby, top, target)?;
+        let mut y = if separate {
+            eval_recursive_separate(eval, &powers, &self.coeffs, self.baby, top, target)?
+        } else {
+            eval_recursive(eval, &powers, &self.coeffs, self.baby, top, target)?
+        };
         drop(powers);
         for _ in 0..self.double_angles {
             // 2 y^2 - 1, the rescale fused into the relinearisation's ModDown; the doubling and the
@@ -283,7 +338,7 @@ fn at_level<'c>(
 }
 
 /// The Chebyshev powers T_j of one ciphertext that a polynomial evaluation needs.
-struct Powers {
+pub(crate) struct Powers {
     t: BTreeMap<usize, Ciphertext>,
 }
 
@@ -292,7 +347,7 @@ impl Powers {
     /// a = j/2, b = j - a), in rounds: the powers whose factors are ready are computed side by side
     /// (T_3 and T_4; T_5 to T_8). Each power is computed by the same operations whatever the order, so
     /// the result does not depend on the thread count.
-    fn compute(
+    pub(crate) fn compute(
         eval: &Evaluator,
         x: &Ciphertext,
         wanted: impl IntoIterator<Item = usize>,
@@ -377,17 +432,133 @@ impl Powers {
         Ok(prod)
     }
 
-    fn get(&self, j: usize) -> Result<&Ciphertext, RuntimeError> {
+    pub(crate) fn get(&self, j: usize) -> Result<&Ciphertext, RuntimeError> {
         self.t.get(&j).ok_or(RuntimeError::Internal {
             what: "EvalMod Chebyshev power not computed",
         })
     }
 }
 
-/// Evaluates sum c_j T_j at `level` with scale exactly `scale`. The two halves of each split (q T_m and
-/// r) are evaluated side by side, as are the terms of a baby polynomial; their sums are exact (mod q),
-/// so the result does not depend on the thread count.
+/// Evaluates sum c_j T_j at `level` with scale exactly `scale`: `eval_unreduced` one level up, then one
+/// relinearisation fused with the rescale (`relin_rescale`).
 fn eval_recursive(
+    eval: &Evaluator,
+    powers: &Powers,
+    coeffs: &[f64],
+    baby: usize,
+    level: usize,
+    scale: f64,
+) -> Result<Ciphertext, RuntimeError> {
+    let sum = eval_unreduced(eval, powers, coeffs, baby, level, scale)?;
+    let mut out = relin_rescale(eval, sum)?;
+    eval.set_scale(&mut out, scale)?;
+    Ok(out)
+}
+
+/// sum c_j T_j at `level` + 1 with scale `scale` * q_(level+1), neither relinearised nor rescaled (degree
+/// 2 when it holds a product): what `eval_recursive` brings down with one fused relinearisation and
+/// rescale. A baby polynomial is one linear combination of the powers (`linear_combination`); a split
+/// p = q T_m + r is the tensor product q T_m plus r, itself unreduced, at the same level and scale. So
+/// a chain of remainders (p = q T_32 + (q' T_16 + (q'' T_8 + r''))) costs one relinearisation and one
+/// rescale instead of one per product and per baby polynomial: 3 relinearisations instead of 6 for
+/// degree 55, and 4 baby-polynomial rescales instead of 7. The two halves of each split are evaluated
+/// side by side; sums are exact (mod q), so the result does not depend on the thread count.
+fn eval_unreduced(
+    eval: &Evaluator,
+    powers: &Powers,
+    coeffs: &[f64],
+    baby: usize,
+    level: usize,
+    scale: f64,
+) -> Result<Ciphertext, RuntimeError> {
+    let degree = coeffs.len().saturating_sub(1);
+    let q = |l: usize| eval.params().q()[l] as f64;
+    let l = level + 1;
+    match split_point(degree, baby) {
+        None => linear_combination(eval, powers, coeffs, l, scale * q(l)),
+        Some(m) => {
+            let (qc, rc) = split(coeffs, m);
+            let tm = at_level(eval, powers.get(m)?, l)?;
+            let (qct, rct) = rayon::join(
+                || eval_recursive(eval, powers, &qc, baby, l, scale * q(l) / tm.scale),
+                || eval_unreduced(eval, powers, &rc, baby, level, scale),
+            );
+            let (qct, mut rct) = (qct?, rct?);
+            let mut tensor = eval.mul_no_relin(&qct, &tm)?;
+            // Both are scale * q_l up to the f64 rounding of the ratios above.
+            eval.set_scale(&mut rct, tensor.scale)?;
+            eval.add_assign(&mut tensor, &rct)?;
+            Ok(tensor)
+        }
+    }
+}
+
+/// A ciphertext of degree 1 or 2 relinearised and rescaled: for degree 2 the key inner product of its
+/// c_2 with P (c_0, c_1) lifted in, then one ModDown + rescale (the evaluator's fused
+/// `mul_relin_rescale` after its tensor); for degree 1 a rescale.
+fn relin_rescale(eval: &Evaluator, mut t: Ciphertext) -> Result<Ciphertext, RuntimeError> {
+    use crate::ckks::keyswitch::{
+        check_key_level, decompose, key_inner_product_lifted, mod_down_rescale,
+    };
+    match t.degree() {
+        1 => return eval.rescale(&t),
+        2 => {}
+        degree => {
+            return Err(RuntimeError::Degree {
+                op: "EvalMod relinearisation",
+                degree,
+            })
+        }
+    }
+    if t.level == 0 {
+        return Err(RuntimeError::LevelTooLow {
+            op: "EvalMod relinearisation",
+            level: 0,
+            needed: 1,
+        });
+    }
+    let params = eval.params();
+    let key = eval.relin_key()?;
+    check_key_level("EvalMod relinearisation", key, t.level, || {
+        "relinearisation".into()
+    })?;
+    profile::timed(
+        "tensor sum: relinearisation + rescale (fused)",
+        t.level,
+        1,
+        || {
+            let missing = RuntimeError::Internal {
+                what: "degree-2 ciphertext without c2",
+            };
+            let c2 = t.polys.pop().ok_or(missing)?;
+            let dec = decompose(params, &c2);
+            crate::ring::scratch::give(c2.into_data());
+            let (acc0, acc1) =
+                key_inner_product_lifted(params, &dec, key, &t.polys[0], &t.polys[1]);
+            drop(dec);
+            for p in t.polys.drain(..) {
+                crate::ring::scratch::give(p.into_data());
+            }
+            let (r0, r1) = rayon::join(
+                || mod_down_rescale(params, acc0),
+                || mod_down_rescale(params, acc1),
+            );
+            let missing = RuntimeError::Internal {
+                what: "no ModDown+rescale tables at this level",
+            };
+            Ok(Ciphertext {
+                polys: vec![r0.ok_or(missing.clone())?, r1.ok_or(missing)?],
+                level: t.level - 1,
+                scale: t.scale / params.q()[t.level] as f64,
+                slots: t.slots,
+                fingerprint: t.fingerprint,
+            })
+        },
+    )
+}
+
+/// The session 7 evaluation of sum c_j T_j at `level` and `scale` (`EvalModPoly::eval_separate`).
+fn eval_recursive_separate(
     eval: &Evaluator,
     powers: &Powers,
     coeffs: &[f64],
@@ -414,7 +585,6 @@ fn eval_recursive(
                 match acc.as_mut() {
                     None => acc = Some(term),
                     Some(a) => {
-                        // Scales agree up to f64 rounding of the products above.
                         eval.set_scale(a, term.scale)?;
                         eval.add_assign(a, &term)?;
                     }
@@ -434,16 +604,120 @@ fn eval_recursive(
             let tm = at_level(eval, powers.get(m)?, l)?;
             let (prod, rct) = rayon::join(
                 || -> Result<Ciphertext, RuntimeError> {
-                    let qct = eval_recursive(eval, powers, &qc, baby, l, scale * q(l) / tm.scale)?;
+                    let qct = eval_recursive_separate(
+                        eval,
+                        powers,
+                        &qc,
+                        baby,
+                        l,
+                        scale * q(l) / tm.scale,
+                    )?;
                     let mut prod = product(eval, &qct, &tm)?;
                     eval.set_scale(&mut prod, scale)?;
                     Ok(prod)
                 },
-                || eval_recursive(eval, powers, &rc, baby, level, scale),
+                || eval_recursive_separate(eval, powers, &rc, baby, level, scale),
             );
             let mut prod = prod?;
             eval.add_assign(&mut prod, &rct?)?;
             Ok(prod)
         }
     }
+}
+
+/// Words of a limb handled by one task of `linear_combination` (its product buffer stays in L1).
+const COMBINATION_CHUNK: usize = 2048;
+
+/// c_0 + sum_{i >= 1} c_i T_i at `level` (the powers read at their first level + 1 limbs, no copies), each
+/// c_i rounded at the scale that brings c_i T_i to `pre_scale`; not rescaled. One pass over the output
+/// limbs: every task multiplies its piece of each T_i by its constant and accumulates in place (AVX-512
+/// kernels), where the evaluator's path was a level drop (copy), a constant product into a new
+/// ciphertext and an addition per term. The result is bit for bit that path's
+/// (`mul_const_with_scale` per term, `add` in order, `add_const_assign` at the last term's scale): the
+/// same rounded constants, and sums mod q are exact (test `baby_polynomial_combination_matches_the_evaluator`).
+pub(crate) fn linear_combination(
+    eval: &Evaluator,
+    powers: &Powers,
+    coeffs: &[f64],
+    level: usize,
+    pre_scale: f64,
+) -> Result<Ciphertext, RuntimeError> {
+    let degree = coeffs.len().saturating_sub(1);
+    let params = eval.params();
+    let ring = params.ring();
+    let n = params.n();
+    let q_len = level + 1;
+    // Per term: the power and its constant's residues at every limb (Shoup form).
+    let mut terms: Vec<(&Ciphertext, Vec<ShoupConst>)> = Vec::with_capacity(degree.max(1));
+    let mut scale = pre_scale;
+    for i in 1..=degree.max(1) {
+        let c = coeffs.get(i).copied().unwrap_or(0.0);
+        let t = powers.get(i)?;
+        if t.level < level {
+            return Err(RuntimeError::LevelTooHigh {
+                op: "EvalMod baby polynomial",
+                level,
+                current: t.level,
+            });
+        }
+        if t.degree() != 1 {
+            return Err(RuntimeError::Degree {
+                op: "EvalMod baby polynomial",
+                degree: t.degree(),
+            });
+        }
+        let const_scale = pre_scale / t.scale;
+        if !c.is_finite() || !const_scale.is_finite() || const_scale < 1.0 {
+            return Err(RuntimeError::BadScale {
+                log2: const_scale.log2(),
+            });
+        }
+        let x = (c * const_scale).round();
+        let w = (0..q_len)
+            .map(|j| {
+                let m = ring.modulus(q_len, j);
+                ShoupConst::new(m, reduce_f64_integer(m, x))
+            })
+            .collect();
+        // The evaluator's path labels the sum with the last term's scale.
+        scale = t.scale * const_scale;
+        terms.push((t, w));
+    }
+    let first = terms[0].0;
+    let mut o0 = RnsPoly::pooled_uninit(n, q_len, 0, Form::Ntt);
+    let mut o1 = RnsPoly::pooled_uninit(n, q_len, 0, Form::Ntt);
+    let chunk = COMBINATION_CHUNK.min(n);
+    o0.data_mut()
+        .par_chunks_mut(chunk)
+        .zip(o1.data_mut().par_chunks_mut(chunk))
+        .enumerate()
+        .for_each_init(
+            || vec![0u64; chunk],
+            |tmp, (j, (a, b))| {
+                let (i, start) = (j * chunk / n, j * chunk % n);
+                let range = start..start + a.len();
+                let m = ring.modulus(q_len, i);
+                for (k, out) in [a, b].into_iter().enumerate() {
+                    for (t, (power, w)) in terms.iter().enumerate() {
+                        let x = &power.polys[k].limb(i)[range.clone()];
+                        if t == 0 {
+                            limbs::mul_const(m, x, w[i], out);
+                        } else {
+                            let tmp = &mut tmp[..out.len()];
+                            limbs::mul_const(m, x, w[i], tmp);
+                            limbs::pointwise_assign(m, Pointwise::Add, out, tmp);
+                        }
+                    }
+                }
+            },
+        );
+    let mut acc = Ciphertext {
+        polys: vec![o0, o1],
+        level,
+        scale,
+        slots: first.slots,
+        fingerprint: first.fingerprint,
+    };
+    eval.add_const_assign(&mut acc, Complex64::new(coeffs[0], 0.0))?;
+    Ok(acc)
 }

@@ -168,6 +168,32 @@ impl BootstrapCircuit {
         v
     }
 
+    /// Per DFT transform (CoeffsToSlots' then SlotsToCoeffs'): its giant step and the key switches one
+    /// evaluation costs (hoisted baby rotations + giant rotations), for the benchmark's `--plan`.
+    pub fn transform_shapes(&self) -> Vec<(&'static str, usize, usize)> {
+        let shape =
+            |name: &'static str| move |p: &BsgsPlan| (name, p.giant_step(), p.rotation_count());
+        self.c2s
+            .iter()
+            .map(shape("c2s"))
+            .chain(self.s2c.iter().map(shape("s2c")))
+            .collect()
+    }
+
+    /// Key switches of one bootstrap: the back-switch from the sparse secret, the real-slot projection
+    /// (full packing), the trace, the DFTs' rotations and conjugations, EvalMod's relinearisations.
+    pub fn key_switch_count(&self) -> usize {
+        let full_real = self.layout.is_full() && self.boot.real_slots;
+        let conjugations = if full_real { 3 } else { 1 };
+        let dft: usize = self
+            .c2s
+            .iter()
+            .chain(&self.s2c)
+            .map(BsgsPlan::rotation_count)
+            .sum();
+        1 + conjugations + self.trace_rotations().len() + dft + self.evalmod.relinearizations()
+    }
+
     /// Bytes of the stored diagonals of all DFT plans.
     pub fn diagonal_bytes(&self) -> usize {
         self.c2s
@@ -341,12 +367,7 @@ impl Bootstrapper {
         let boost = circuit.scale_boost(label);
         let mut x = self.mod_raise(&low, boost)?;
         self.eval.set_scale(&mut x, label * boost as f64)?;
-        for k in circuit.trace_rotations() {
-            let r = profile::timed("trace rotation (key switch)", x.level, 1, || {
-                self.eval.rotate(&x, k)
-            })?;
-            self.eval.add_assign(&mut x, &r)?;
-        }
+        let mut x = self.trace(&circuit.trace_rotations(), x)?;
         x.slots = layout.view();
         lap("mod_raise", "coeffs_to_slots", &mut phases);
         let c2s_stages = circuit.c2s.len();
@@ -507,6 +528,12 @@ impl Bootstrapper {
         })
     }
 
+    /// The trace of the sparse packing, x <- x + rot_k(x) for each of `rotations`, in the extended
+    /// basis (`trace_extended`).
+    fn trace(&self, rotations: &[i64], x: Ciphertext) -> Result<Ciphertext, RuntimeError> {
+        trace_extended(&self.eval, rotations, x)
+    }
+
     /// Multiplies by i (or -i) exactly: X^(N/2) evaluates to i in every slot, so no level is used.
     fn mul_by_i(&self, ct: &mut Ciphertext, negative: bool) -> Result<(), RuntimeError> {
         let ring = self.circuit.params.ring();
@@ -519,6 +546,96 @@ impl Bootstrapper {
         ct.polys.iter_mut().for_each(|p| ring.mul_assign(p, &unit));
         Ok(())
     }
+}
+
+/// The trace of the sparse packing (`Bootstrapper::trace`), on `eval`'s keys: x <- x + rot_k(x) for each
+/// of `rotations` in turn, in the extended basis Q_l P (double hoisting applied to a chain). The first
+/// image is a key switch of x's c_1 without its ModDown; every later one brings only the running sum's
+/// c_1 down for its own key switch (`keyswitch::image_extended`) and leaves its output in Q_l P; one
+/// ModDown of both halves ends the chain. For the 6 top-level rotations of 2^9 slots at N = 2^16: 7
+/// ModDowns instead of 12 (`eval.rotate` + add, the session 7 chain). The error is the chain's (the
+/// ModDown roundings are a few units each, at the raised ciphertext's scale ~2^56).
+pub fn trace_extended(
+    eval: &Evaluator,
+    rotations: &[i64],
+    x: Ciphertext,
+) -> Result<Ciphertext, RuntimeError> {
+    use crate::ckks::keyswitch::{
+        hoisted_image_extended, image_extended, lift_to_extended, mod_down,
+    };
+    use crate::ring::automorphism::galois_element_for_rotation;
+    const OP: &str = "bootstrap trace";
+    if rotations.is_empty() {
+        return Ok(x);
+    }
+    let params = eval.params();
+    let ring = params.ring();
+    let level = x.level;
+    if x.degree() != 1 {
+        return Err(RuntimeError::Degree {
+            op: OP,
+            degree: x.degree(),
+        });
+    }
+    let keys = rotations
+        .iter()
+        .map(|&k| {
+            let g = galois_element_for_rotation(k, params.n());
+            let (key, perm) = eval
+                .galois_key(g)
+                .ok_or_else(|| RuntimeError::MissingGaloisKey {
+                    op: OP,
+                    what: format!("rotation by {k}"),
+                })?;
+            check_key_level(OP, key, level, || format!("rotation by {k}"))?;
+            Ok((key, perm))
+        })
+        .collect::<Result<Vec<_>, RuntimeError>>()?;
+    let (mut e0, mut e1) = profile::timed(
+        "trace rotation (double-hoisted: in Q_l P)",
+        level,
+        1,
+        || {
+            let (key, perm) = keys[0];
+            let lifted = (
+                lift_to_extended(params, &x.polys[0]),
+                lift_to_extended(params, &x.polys[1]),
+            );
+            let dec = decompose(params, &x.polys[1]);
+            let (d0, d1) = hoisted_image_extended(params, &lifted.0, &dec, key, perm);
+            let (mut e0, mut e1) = lifted;
+            ring.add_assign(&mut e0, &d0);
+            ring.add_assign(&mut e1, &d1);
+            crate::ring::scratch::give(d0.into_data());
+            crate::ring::scratch::give(d1.into_data());
+            (e0, e1)
+        },
+    );
+    for &(key, perm) in &keys[1..] {
+        profile::timed(
+            "trace rotation (double-hoisted: in Q_l P)",
+            level,
+            1,
+            || {
+                // e1 stays in the sum: the image's ModDown works on a (pooled) copy.
+                let mut copy =
+                    RnsPoly::pooled_uninit(params.n(), level + 1, params.p().len(), e1.form());
+                copy.data_mut().copy_from_slice(e1.data());
+                let (c0, c1) = image_extended(params, &e0, copy, key, perm);
+                ring.add_assign(&mut e0, &c0);
+                ring.add_assign(&mut e1, &c1);
+                crate::ring::scratch::give(c0.into_data());
+                crate::ring::scratch::give(c1.into_data());
+            },
+        );
+    }
+    let (r0, r1) = profile::timed("trace ModDown (Q_l P -> Q_l)", level, 2, || {
+        rayon::join(|| mod_down(params, e0), || mod_down(params, e1))
+    });
+    Ok(Ciphertext {
+        polys: vec![r0, r1],
+        ..x
+    })
 }
 
 /// Keys for the circuit plus `extra_rotations` for the computation, generated on the client. The

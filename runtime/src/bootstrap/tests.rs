@@ -375,3 +375,211 @@ fn by_limb_products_equal_whole_plaintexts() {
         }
     }
 }
+
+/// EvalMod's baby polynomials (`evalmod::linear_combination`: one pass over the output limbs) equal the
+/// evaluator's path bit for bit (a level drop, `mul_const_with_scale` per term, the additions in order and
+/// `add_const_assign` at the last term's scale), and decrypt to sum c_i T_i(x) by Clenshaw's recurrence
+/// in f64. The powers T_1..T_7 come from EvalMod's own `Powers` at TEST_INSECURE_BOOT_N11_SINE's
+/// EvalMod input level, so they sit at three different levels. Tolerance of the decrypted check: 1e-6
+/// against values of size ~1 (the encryption and products' noise at scale 2^60 over 2^11 is ~2^-30;
+/// a wrong constant or a missing term is off by ~1e-2 or more).
+#[test]
+fn baby_polynomial_combination_matches_the_evaluator() {
+    use crate::bootstrap::evalmod::{chebyshev_eval, linear_combination, Powers};
+    use crate::bootstrap::params::TEST_INSECURE_BOOT_N11_SINE;
+    let preset = BootstrapPreset::named(TEST_INSECURE_BOOT_N11_SINE).unwrap();
+    let params = Parameters::new(&preset.literal, AllowInsecure::YesForTestsOnly).unwrap();
+    let circuit = BootstrapCircuit::new(&params, &preset.boot).unwrap();
+    let mut keygen = KeyGenerator::new(&params).unwrap();
+    let pk = keygen.public_key();
+    let keys = generate_keys(&circuit, &mut keygen, &[], false).unwrap();
+    let boot = Bootstrapper::new(circuit, keys).unwrap();
+    let eval = boot.evaluator();
+    let encoder = Encoder::new(&params);
+    let mut enc = Encryptor::new(&params, pk).unwrap();
+    let dec = Decryptor::new(keygen.into_secret_key()).unwrap();
+    let slots = 1usize << preset.boot.log_slots;
+    let x: Vec<Complex64> = sweep(slots, 0.0).iter().map(|v| v * 0.9).collect();
+    let top = params.max_level() - preset.boot.c2s_levels;
+    let scale = params.q()[top] as f64;
+    let ct = enc
+        .encrypt(&encoder.encode_complex(&x, slots, top, scale).unwrap())
+        .unwrap();
+    let powers = Powers::compute(eval, &ct, 1..8).unwrap();
+    let levels: Vec<usize> = (1..8).map(|i| powers.get(i).unwrap().level).collect();
+    assert!(levels.iter().min() < levels.iter().max(), "{levels:?}");
+    let level = *levels.iter().min().unwrap();
+    // A baby polynomial of the sine EvalMod (its first 8 Chebyshev coefficients) and one with a zero term.
+    let sine = boot.circuit().evalmod().coeffs[..8].to_vec();
+    let mixed = vec![0.25, -0.5, 0.0, 0.125, 1.0, -0.75, 0.3, 0.01];
+    for coeffs in [sine, mixed] {
+        let pre_scale = params.q()[level] as f64 * 2f64.powi(40);
+        let got = linear_combination(eval, &powers, &coeffs, level, pre_scale).unwrap();
+        let mut want: Option<crate::ckks::Ciphertext> = None;
+        for (i, &c) in coeffs.iter().enumerate().skip(1) {
+            let t = eval.drop_level(powers.get(i).unwrap(), level).unwrap();
+            let term = eval
+                .mul_const_with_scale(&t, Complex64::new(c, 0.0), pre_scale / t.scale)
+                .unwrap();
+            match want.as_mut() {
+                None => want = Some(term),
+                Some(w) => {
+                    eval.set_scale(w, term.scale).unwrap();
+                    eval.add_assign(w, &term).unwrap();
+                }
+            }
+        }
+        let mut want = want.unwrap();
+        eval.add_const_assign(&mut want, Complex64::new(coeffs[0], 0.0))
+            .unwrap();
+        assert_eq!((got.level, got.scale), (want.level, want.scale));
+        for (g, w) in got.polys.iter().zip(&want.polys) {
+            assert!(
+                g.data() == w.data(),
+                "the combination differs from the evaluator's path"
+            );
+        }
+        let mut rescaled = eval.rescale(&got).unwrap();
+        eval.set_scale(&mut rescaled, 2f64.powi(40)).unwrap();
+        let out = encoder
+            .decode_complex(&dec.decrypt(&rescaled).unwrap())
+            .unwrap();
+        let worst = out
+            .iter()
+            .zip(&x)
+            .map(|(o, xi)| (o.re - chebyshev_eval(&coeffs, xi.re)).abs())
+            .fold(0.0, f64::max);
+        assert!(worst < 1e-6, "decrypted combination off by {worst:e}");
+    }
+}
+
+/// The sparse packing's trace in the extended basis (`Bootstrapper::trace`: one ModDown per rotation and
+/// one at the end) decrypts to the plain trace sum_j rot_(n j)(v) (n = 2^5 slots, gap 32 at N = 2^11,
+/// 5 chained rotations at the top level), as the rotation chain with the evaluator's `rotate` does, and
+/// the two agree to within their noise. Tolerance 2^-16: the trace sums the fresh encryption noise of
+/// 32 slots (worst ~2^-24 each at scale 2^40 over 2^11, so at most 2^-19 summed; measured 2^-19.3 to
+/// 2^-21 for both paths, key-switch noise far below); a missing or wrong rotation is off by ~1.
+#[test]
+fn extended_basis_trace_matches_the_rotation_chain() {
+    use crate::bootstrap::params::TEST_INSECURE_BOOT_N11_SPARSE;
+    let preset = BootstrapPreset::named(TEST_INSECURE_BOOT_N11_SPARSE).unwrap();
+    let params = Parameters::new(&preset.literal, AllowInsecure::YesForTestsOnly).unwrap();
+    let circuit = BootstrapCircuit::new(&params, &preset.boot).unwrap();
+    let rotations = circuit.trace_rotations();
+    assert_eq!(rotations.len(), 5);
+    let mut keygen = KeyGenerator::new(&params).unwrap();
+    let pk = keygen.public_key();
+    let keys = generate_keys(&circuit, &mut keygen, &[], false).unwrap();
+    let boot = Bootstrapper::new(circuit, keys).unwrap();
+    let eval = boot.evaluator();
+    let encoder = Encoder::new(&params);
+    let mut enc = Encryptor::new(&params, pk).unwrap();
+    let dec = Decryptor::new(keygen.into_secret_key()).unwrap();
+    let full = params.max_slots();
+    let v: Vec<Complex64> = (0..full)
+        .map(|i| Complex64::new(((i * 37 % 101) as f64 / 50.0) - 1.0, 0.0))
+        .collect();
+    let top = params.max_level();
+    let ct = enc
+        .encrypt(
+            &encoder
+                .encode_complex(&v, full, top, 2f64.powi(40))
+                .unwrap(),
+        )
+        .unwrap();
+    let got = boot.trace(&rotations, ct.clone()).unwrap();
+    assert_eq!((got.level, got.scale), (ct.level, ct.scale));
+    let mut chain = ct;
+    for &k in &rotations {
+        let r = eval.rotate(&chain, k).unwrap();
+        eval.add_assign(&mut chain, &r).unwrap();
+    }
+    let n = 1usize << preset.boot.log_slots;
+    let gap = full / n;
+    let want: Vec<f64> = (0..full)
+        .map(|s| (0..gap).map(|j| v[(s + n * j) % full].re).sum())
+        .collect();
+    let decode = |c: &crate::ckks::Ciphertext| {
+        encoder
+            .decode_complex(&dec.decrypt(c).unwrap())
+            .unwrap()
+            .iter()
+            .map(|z| z.re)
+            .collect::<Vec<f64>>()
+    };
+    let (got, chain) = (decode(&got), decode(&chain));
+    let worst = |a: &[f64], b: &[f64]| {
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0, f64::max)
+    };
+    eprintln!(
+        "trace: extended {:e}, chain {:e}, between {:e}",
+        worst(&got, &want),
+        worst(&chain, &want),
+        worst(&got, &chain)
+    );
+    let bound = 2f64.powi(-16);
+    assert!(
+        worst(&got, &want) < bound,
+        "trace off by {:e}",
+        worst(&got, &want)
+    );
+    assert!(worst(&chain, &want) < bound);
+    assert!(worst(&got, &chain) < bound);
+}
+
+/// EvalMod on a ciphertext (powers, the remainder chains' tensors summed and relinearised once, the
+/// double angles) against its f64 evaluation `eval_plain`, at TEST_INSECURE_BOOT_N11_SINE's EvalMod
+/// input level: u = t / (q_0 K) for integers I in -15..15 plus m in [-1, 1] scaled by Delta / (q_0 K).
+/// Tolerance 2^-30 on outputs of size <= 1: the encryption noise at scale q_l ~2^60 is ~2^-50, the
+/// products' roundings ~2^-45 amplified by up to 4^2 by the double angles; a wrong chain term (a
+/// coefficient of 2^-20 or more lost) fails it.
+#[test]
+fn evalmod_on_ciphertexts_matches_its_plain_evaluation() {
+    use crate::bootstrap::params::TEST_INSECURE_BOOT_N11_SINE;
+    let preset = BootstrapPreset::named(TEST_INSECURE_BOOT_N11_SINE).unwrap();
+    let params = Parameters::new(&preset.literal, AllowInsecure::YesForTestsOnly).unwrap();
+    let circuit = BootstrapCircuit::new(&params, &preset.boot).unwrap();
+    let mut keygen = KeyGenerator::new(&params).unwrap();
+    let pk = keygen.public_key();
+    let keys = generate_keys(&circuit, &mut keygen, &[], false).unwrap();
+    let boot = Bootstrapper::new(circuit, keys).unwrap();
+    let eval = boot.evaluator();
+    let evalmod = boot.circuit().evalmod();
+    let encoder = Encoder::new(&params);
+    let mut enc = Encryptor::new(&params, pk).unwrap();
+    let dec = Decryptor::new(keygen.into_secret_key()).unwrap();
+    let slots = 1usize << preset.boot.log_slots;
+    let k = evalmod.k;
+    let ratio = params.default_scale() / params.q()[0] as f64;
+    let u: Vec<Complex64> = (0..slots)
+        .map(|i| {
+            let big = (i % 31) as f64 - 15.0;
+            let m = -1.0 + 2.0 * (i % 97) as f64 / 96.0;
+            Complex64::new((big + m * ratio) / k, 0.0)
+        })
+        .collect();
+    let top = params.max_level() - preset.boot.c2s_levels;
+    let ct = enc
+        .encrypt(
+            &encoder
+                .encode_complex(&u, slots, top, params.q()[top] as f64)
+                .unwrap(),
+        )
+        .unwrap();
+    let out = evalmod.eval(eval, &ct).unwrap();
+    assert_eq!(out.level, top - evalmod.depth());
+    let got = encoder.decode_complex(&dec.decrypt(&out).unwrap()).unwrap();
+    let worst = got
+        .iter()
+        .zip(&u)
+        .map(|(g, x)| (g.re - evalmod.eval_plain(x.re)).abs())
+        .fold(0.0, f64::max);
+    assert!(
+        worst < 2f64.powi(-30),
+        "EvalMod off by 2^{:.1}",
+        worst.log2()
+    );
+}

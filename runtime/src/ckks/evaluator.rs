@@ -490,7 +490,9 @@ impl Evaluator {
         })
     }
 
-    fn relin_key(&self) -> Result<&SwitchingKey, RuntimeError> {
+    /// The relinearisation key, for circuits that relinearise sums of tensors themselves (EvalMod:
+    /// one relinearisation per chain of products, `bootstrap::evalmod`).
+    pub(crate) fn relin_key(&self) -> Result<&SwitchingKey, RuntimeError> {
         self.keys
             .relin
             .as_ref()
