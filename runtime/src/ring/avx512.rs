@@ -305,30 +305,22 @@ pub fn split_fits(p: u64) -> bool {
     p < 1 << 60
 }
 
-/// Constants of `fold_split` for one modulus p < 2^60: the Shoup companions of 1, 2^30 mod p and
-/// 2^60 mod p.
+/// Constants of `fold_split` for one modulus p < 2^60: Montgomery's REDC constants and 2^64 mod p with
+/// its Shoup companion.
 #[derive(Clone, Copy, Debug)]
 pub struct SplitFold {
-    p: u64,
-    one_shoup: u64,
-    w30: u64,
-    w30_shoup: u64,
-    w60: u64,
-    w60_shoup: u64,
+    redc: RedcConsts,
+    r: u64,
+    r_shoup: u64,
 }
 
 impl SplitFold {
     pub fn new(p: u64) -> Self {
-        let shoup = |w: u64| (((w as u128) << 64) / p as u128) as u64;
-        let w30 = ((1u128 << 30) % p as u128) as u64;
-        let w60 = ((1u128 << 60) % p as u128) as u64;
+        let r = ((1u128 << 64) % p as u128) as u64;
         Self {
-            p,
-            one_shoup: shoup(1),
-            w30,
-            w30_shoup: shoup(w30),
-            w60,
-            w60_shoup: shoup(w60),
+            redc: RedcConsts::new(p),
+            r,
+            r_shoup: (((r as u128) << 64) / p as u128) as u64,
         }
     }
 }
@@ -355,31 +347,24 @@ unsafe fn mac_split(d: &mut [__m512i; 3], xl: __m512i, xh: __m512i, yl: __m512i,
     d[2] = _mm512_add_epi64(d[2], _mm512_mul_epu32(xh, yh));
 }
 
-/// (d0 + d1 2^30 + d2 2^60) mod p, fully reduced: three lazy Shoup products (each below 2p, any 64-bit
-/// input) and three conditional subtractions (the sum is below 6p < 2^63).
+/// (d0 + d1 2^30 + d2 2^60) mod p, fully reduced, for a sum T below p 2^64 (at most `SPLIT_TERMS`
+/// products of residues below p: T < 8 p^2 < p 2^64): Montgomery's REDC gives T 2^-64 mod p and one
+/// Shoup product by 2^64 mod p brings back T mod p. (Until session 8, three lazy Shoup products of the
+/// three accumulators: three emulated 64-bit high products and five 64-bit low ones, against two and
+/// three here.) The same residue, so the kernels' outputs are unchanged.
 #[inline(always)]
 unsafe fn fold_split(d: [__m512i; 3], k: &SplitFold) -> __m512i {
-    let pv = _mm512_set1_epi64(k.p as i64);
-    let r0 = _mm512_sub_epi64(
-        d[0],
-        _mm512_mullo_epi64(mul_hi(d[0], _mm512_set1_epi64(k.one_shoup as i64)), pv),
-    );
-    let r1 = mul_shoup_lazy(
-        d[1],
-        _mm512_set1_epi64(k.w30 as i64),
-        _mm512_set1_epi64(k.w30_shoup as i64),
+    let pv = _mm512_set1_epi64(k.redc.p as i64);
+    let t = redc_split(d, &k.redc);
+    sub_if_ge(
+        mul_shoup_lazy(
+            t,
+            _mm512_set1_epi64(k.r as i64),
+            _mm512_set1_epi64(k.r_shoup as i64),
+            pv,
+        ),
         pv,
-    );
-    let r2 = mul_shoup_lazy(
-        d[2],
-        _mm512_set1_epi64(k.w60 as i64),
-        _mm512_set1_epi64(k.w60_shoup as i64),
-        pv,
-    );
-    let s = _mm512_add_epi64(_mm512_add_epi64(r0, r1), r2);
-    let s = sub_if_ge(s, _mm512_set1_epi64((4 * k.p) as i64));
-    let s = sub_if_ge(s, _mm512_set1_epi64((2 * k.p) as i64));
-    sub_if_ge(s, pv)
+    )
 }
 
 /// u[c] = round(sum_i y_i[c] / q_i) for a block laid out limb-major (`y` holds `inv.len()` rows of
@@ -563,12 +548,12 @@ pub unsafe fn inner_product_split_limb(
         bs.len() == digits
             && as_.len() == digits
             && digits + lift.is_some() as usize <= SPLIT_TERMS
-            && split_fits(k.p)
+            && split_fits(k.redc.p)
             && o1.len() == n
             && n.is_multiple_of(8)
             && xs.iter().chain(bs).chain(as_).all(|s| s.len() == n)
             && perm.is_none_or(|p| p.len() == n && p.iter().all(|&i| (i as usize) < n))
-            && lift.is_none_or(|(t0, t1, w)| t0.len() == n && t1.len() == n && w < k.p)
+            && lift.is_none_or(|(t0, t1, w)| t0.len() == n && t1.len() == n && w < k.redc.p)
     );
     let zero = _mm512_setzero_si512();
     let lift_w = lift.map(|(_, _, w)| split30(_mm512_set1_epi64(w as i64)));
@@ -643,5 +628,80 @@ pub unsafe fn reduce_signed(src: &[i64], out: &mut [u64], q: u64, q_reduce: u64)
         let magnitude = _mm512_abs_epi64(x);
         let r = reduce_with_sign(magnitude, negative, qv, rv);
         _mm512_storeu_epi64(out.as_mut_ptr().add(c) as *mut i64, r);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn refs(v: &[Vec<u64>]) -> Vec<&[u64]> {
+        v.iter().map(Vec::as_slice).collect()
+    }
+
+    /// The split key inner product at the edge of its bound: the largest NTT-friendly primes below 2^60,
+    /// `SPLIT_TERMS` terms (7 digits and the lifted pair), residues p - 1 in most words (the largest sum
+    /// T = 8 (p - 1)^2 that `fold_split`'s REDC must take) and random ones elsewhere, with and without a
+    /// permutation, against u128 arithmetic.
+    #[test]
+    fn split_inner_product_is_exact_at_its_bound() {
+        if !available() {
+            return;
+        }
+        let n = 64;
+        let primes = crate::ring::primes::ntt_primes(60, n, 3, &[]).unwrap();
+        let mut s = 0x9E37_79B9_7F4A_7C15u64;
+        let mut next = || {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            s
+        };
+        for p in primes {
+            let digits = SPLIT_TERMS - 1;
+            let mut draw = |_| -> Vec<u64> {
+                (0..n)
+                    .map(|c| if c % 4 == 3 { next() % p } else { p - 1 })
+                    .collect()
+            };
+            let xs: Vec<Vec<u64>> = (0..digits).map(&mut draw).collect();
+            let bs: Vec<Vec<u64>> = (0..digits).map(&mut draw).collect();
+            let as_: Vec<Vec<u64>> = (0..digits).map(&mut draw).collect();
+            let (t0, t1) = (draw(0), draw(1));
+            let w = p - 1;
+            let perm: Vec<u32> = (0..n as u32).map(|c| (c * 5 + 3) % n as u32).collect();
+            for permuted in [false, true] {
+                let (mut o0, mut o1) = (vec![0u64; n], vec![0u64; n]);
+                // SAFETY: the CPU has AVX-512 F + DQ (checked above); lengths, bounds and terms as the
+                // kernel asserts.
+                unsafe {
+                    inner_product_split_limb(
+                        &refs(&xs),
+                        &refs(&bs),
+                        &refs(&as_),
+                        permuted.then_some(perm.as_slice()),
+                        Some((&t0, &t1, w)),
+                        &SplitFold::new(p),
+                        &mut o0,
+                        &mut o1,
+                    )
+                };
+                for c in 0..n {
+                    let src = if permuted { perm[c] as usize } else { c };
+                    let sum = |key: &[Vec<u64>], t: &[u64]| -> u64 {
+                        let acc = (0..digits)
+                            .fold(0u128, |acc, d| acc + xs[d][src] as u128 * key[d][c] as u128)
+                            + t[c] as u128 * w as u128;
+                        (acc % p as u128) as u64
+                    };
+                    assert_eq!(o0[c], sum(&bs, &t0), "p {p}, word {c}, permuted {permuted}");
+                    assert_eq!(
+                        o1[c],
+                        sum(&as_, &t1),
+                        "p {p}, word {c}, permuted {permuted}"
+                    );
+                }
+            }
+        }
     }
 }
