@@ -1,33 +1,47 @@
 //! The cost table: predicted seconds per ciphertext op and bytes per key and ciphertext, at the chosen
 //! ring degree. This is the one place the numbers live.
 //!
-//! Anchors (method notes §7, OpenFHE 1.6 on this machine, single thread, full chain):
+//! Anchors (session 8): our runtime's own `fhec infer --json` `op_seconds` (bundled small model,
+//! BOOT_N16_L14, one frame, 2 threads, the dataflow schedule; coordinator's base run of 173c390,
+//! /work/coordlogs/s8/base_bundled1.json, 78.4 s a frame) divided by the plan's count of each op
+//! weighted by its primes (sum over instructions of level + 1, `op_census` of the plan):
 //!
-//! | N    | levels | mul+relin+rescale | rotate | bootstrap |
-//! |------|--------|-------------------|--------|-----------|
-//! | 2^14 | 5      | 23 ms             | 19 ms  | -         |
-//! | 2^15 | 14     | 172 ms            | 155 ms | -         |
-//! | 2^16 | 30     | 783 ms            | 643 ms | ~40 s     |
+//! | op (2^16)                     | measured s | sum (l+1) | per prime     | as a rotation |
+//! |-------------------------------|------------|-----------|---------------|---------------|
+//! | rotate (110 of 275 hoisted)   | 5.77       | 1456 (*)  | 3.96 ms       | 1             |
+//! | relinearise + tensor product  | 5.50       | 2190      | 2.51 ms       | 0.58 + 1/20   |
+//! | plaintext product (+ encode)  | 3.95 + 7.60| 16008     | 0.68 ms       | 1/5.8         |
+//! | scalar product                | (in 3.95)  | 2686      | 0.21 ms       | 1/19          |
+//! | additions                     | 2.01       | 18400     | 0.11 ms       | 1/36          |
+//! | rescale                       | 1.38       | 2801      | 0.49 ms       | 1/8           |
+//! | bootstrap, full slots         | 47.25 / (4 + 6 x 0.69 sparse) = 5.80 s a bootstrap          |
 //!
-//! Key switching (rotation, relinearisation) is linear in the number of primes of the ciphertext, so a
-//! cost at level l is the anchor times (l+1)/(L+1). Other N scale by N log N from the nearest anchor.
-//! The cheap ops are fixed fractions of a rotation at the same level, from their operation counts
-//! (a plaintext product is one pointwise pass over 2(l+1) residue polynomials, a rescale one inverse and
-//! one forward NTT per prime): mul_plain 1/40, add 1/200, rescale 1/8, tensor product 1/20; the 2nd and
-//! later rotations of a hoisted group reuse the decomposition and cost 0.4 of a rotation.
+//! (*) hoisted rotations counted at 0.4. Key reads (3.8 s) and the circuit key swap (1.0 s) are
+//! per key, not per op, and are left out. Before session 8 the table was OpenFHE's single-thread
+//! figures (rotate 643 ms at 30 levels, bootstrap ~40 s): a bootstrap then weighed ~3.3x the rest
+//! of the run where it measures 1.5x, because plaintext products with their encodes measure 7x and
+//! additions 5.5x the old fractions of a rotation; the placement search's trade of levels against
+//! refreshes was priced 2.2x towards fewer bootstraps. The figures are now seconds of `fhec infer`'s
+//! run on this 2-core machine (the report's "predicted" line), not single-threaded ones.
+//!
+//! Key switching (rotation, relinearisation) is linear in the number of primes of the ciphertext, and
+//! so, here, is every other op (each is a pass over, or an NTT of, `2 (l + 1)` residue polynomials).
+//! Other N scale by N log N. The 2nd and later rotations of a hoisted group reuse the decomposition
+//! and cost 0.4 of a rotation.
 
 use fhec_ir::ckks_params::CkksParamsLiteral;
 use fhec_ir::plan::{CtOp, Plan};
 
-/// Seconds for one full-chain rotation at N = 2^log_n, and the chain length of that anchor.
-fn rotate_anchor(log_n: u32) -> (f64, u32) {
-    let (base_log_n, secs, levels) = match log_n {
-        0..=14 => (14, 0.019, 5),
-        15 => (15, 0.155, 14),
-        _ => (16, 0.643, 30),
-    };
+/// Seconds of a rotation per prime of its input at N = 2^16 (the measured anchor above).
+const ROTATE_PER_PRIME_2_16: f64 = 3.96e-3;
+
+/// Seconds of a full-slot bootstrap at N = 2^16 (measured above; `bootstrap_cost` prices sparse ones).
+const BOOTSTRAP_2_16: f64 = 5.80;
+
+/// N log N relative to 2^16.
+fn ring_scale(log_n: u32) -> f64 {
     let scale = |ln: u32| f64::from(1u32 << ln.min(20)) * f64::from(ln);
-    (secs * scale(log_n) / scale(base_log_n), levels)
+    scale(log_n) / scale(16)
 }
 
 /// Predicted costs for one parameter set.
@@ -41,14 +55,10 @@ pub struct CostTable {
 
 impl CostTable {
     pub fn new(params: &CkksParamsLiteral) -> Self {
-        let (secs, levels) = rotate_anchor(params.log_n);
-        let rotate_per_prime = secs / f64::from(levels + 1);
-        // Bootstrapping at 2^16: ~40 s (OpenFHE anchor); scaled by N log N below that.
-        let bootstrap_seconds = 40.0 * rotate_anchor(params.log_n).0 / rotate_anchor(16).0;
         Self {
             log_n: params.log_n,
-            rotate_per_prime,
-            bootstrap_seconds,
+            rotate_per_prime: ROTATE_PER_PRIME_2_16 * ring_scale(params.log_n),
+            bootstrap_seconds: BOOTSTRAP_2_16 * ring_scale(params.log_n),
         }
     }
 
@@ -69,14 +79,15 @@ impl CostTable {
                     r
                 }
             }
-            CtOp::Relinearize { .. } => r,
+            CtOp::Relinearize { .. } => 0.58 * r,
             CtOp::MulCt { .. } => r / 20.0,
-            CtOp::MulPlain { .. } | CtOp::MulConst { .. } => r / 40.0,
-            CtOp::Add { .. }
-            | CtOp::Sub { .. }
-            | CtOp::Neg { .. }
-            | CtOp::AddPlain { .. }
-            | CtOp::AddConst { .. } => r / 200.0,
+            // The plaintext is encoded at the product's level (an NTT per prime): most of its cost.
+            CtOp::MulPlain { .. } => r / 5.8,
+            CtOp::AddPlain { .. } => r / 5.8,
+            CtOp::MulConst { .. } => r / 19.0,
+            CtOp::Add { .. } | CtOp::Sub { .. } | CtOp::Neg { .. } | CtOp::AddConst { .. } => {
+                r / 36.0
+            }
             CtOp::Rescale { .. } => r / 8.0,
             CtOp::DropLevel { .. } => 0.0,
             CtOp::Bootstrap { .. } => self.bootstrap_seconds,

@@ -384,7 +384,7 @@ impl CompileReport {
             mb(self.plan_bytes)
         );
         s += &format!(
-            "predicted: {:.2} s single-threaded, peak memory {:.1} MiB{}\n",
+            "predicted: {:.2} s (fhec infer, 2 threads), peak memory {:.1} MiB{}\n",
             self.predicted_seconds,
             mb(self.predicted_peak_bytes),
             self.server_key_bytes.map_or_else(String::new, |b| format!(

@@ -422,16 +422,18 @@ pub fn lower_clip(
 }
 
 /// Largest action (graph output) deviation the ReLU budget allows on the sensitivity frames, summed
-/// over the ReLUs: issue #6's 2e-3 with a 2x margin (the bundled models' target, 1e-3), and 2x more
-/// for the Tanh fits, CKKS noise and the interplay of the ReLUs' errors. Measured on the bundled
-/// models' held-out frames (`fhec simulate`, 16 small / 64 full) at this value with 16 sensitivity
-/// frames: max error 2.3e-4 / 2.8e-4, every block's MAE <= 1.7e-4. (With 4 sensitivity frames the
-/// full model's worst frames were not seen and 3e-4 here gave 7.3e-4 on its 64 test frames.)
-pub const BUDGET_OUTPUT_ERROR: f64 = 5e-4;
+/// over the ReLUs: issue #6's 2e-3 with a 2x margin (the bundled models' target, 1e-3), and 1.4x more
+/// for the Tanh fits, CKKS noise and the interplay of the ReLUs' errors. Session 8: 7e-4 (was 5e-4)
+/// with the mean-error correction ([`BiasCorrection`]) and the refresh-priced search, measured on the
+/// bundled models' held-out frames (`fhec simulate`, 16 small / 64 full): max error 2.1e-4 / 2.7e-4
+/// (at 5e-4 without the correction: 2.3e-4 / 2.8e-4), every block's MAE <= 2.3e-4. (With 4
+/// sensitivity frames the full model's worst frames were not seen and 3e-4 here gave 7.3e-4 on its
+/// 64 test frames; at 1e-3 the priced search gave the full model 8.4e-4, too close to 1e-3.)
+pub const BUDGET_OUTPUT_ERROR: f64 = 7e-4;
 
 /// Largest mean deviation the ReLU budget allows at every activation and output (issue #7's per-block
-/// MAE of 1e-3 with a 2x margin, and about 1.7x for the same reasons as above).
-pub const BUDGET_BLOCK_MAE: f64 = 3e-4;
+/// MAE of 1e-3 with a 2x margin, and 1.25x for the same reasons as above; was 3e-4 before session 8).
+pub const BUDGET_BLOCK_MAE: f64 = 4e-4;
 
 /// Calibration frames on which the sensitivities are measured (the first ones; each costs one
 /// interpreter run per ReLU rung looked at, downstream of it). 16, all the bundled models'
@@ -442,6 +444,23 @@ pub const SENSITIVITY_FRAMES: usize = 16;
 /// The loosest ReLU error the budget starts from (worst case on the calibrated bound).
 pub const BUDGET_RELU_LOOSEST: f64 = 4e-3;
 
+/// The two targets of the ReLU budget: the largest summed output deviation and the largest summed mean
+/// deviation at any activation, on the sensitivity frames.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct BudgetTargets {
+    pub output: f64,
+    pub block_mae: f64,
+}
+
+impl Default for BudgetTargets {
+    fn default() -> Self {
+        Self {
+            output: BUDGET_OUTPUT_ERROR,
+            block_mae: BUDGET_BLOCK_MAE,
+        }
+    }
+}
+
 /// How one ReLU's error target was chosen (for the report).
 #[derive(Clone, Debug, PartialEq)]
 pub struct ReluTarget {
@@ -451,6 +470,111 @@ pub struct ReluTarget {
     pub output_effect: f64,
     /// Largest mean deviation at any activation or output with this ReLU alone approximated.
     pub mae_effect: f64,
+    /// The bias correction added to the approximated ReLU's output (empty: none): element `e` of the
+    /// tensor (in IR order) gets `correction[e / correction_inner]`; see [`BiasCorrection`].
+    pub correction: Vec<f64>,
+    pub correction_inner: usize,
+}
+
+/// Whether the ReLU budget cancels each approximated ReLU's mean error ([`plan_relu_budget_priced`]).
+///
+/// CompG's ReLU errs by `-M u (1 - p(u)) / 2 <= 0` near `y = 0`: a bias of one sign whose mean over a
+/// channel adds up coherently through the next linear layer (a convolution sums hundreds of taps of
+/// it), while its fluctuation adds only as a square root. On the bundled models most of a ReLU's
+/// measured output effect is that mean. Subtracting the mean error per channel (per element of a
+/// flat tensor), fitted on calibration frames the effects are not measured on, costs one plaintext
+/// addition and no level, and leaves the fluctuation: the budget then meets its targets with
+/// shallower rungs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum BiasCorrection {
+    Off,
+    On,
+}
+
+/// Calibration frames, after the sensitivity frames, on which each rung's mean error is fitted (when
+/// the calibration set has fewer, the sensitivity frames themselves are used).
+pub const CORRECTION_FRAMES: usize = 48;
+
+/// (groups, elements per group) of a ReLU input for the bias correction: one group per channel of a
+/// `[.., C, H, W]` tensor (element `e` in group `e / (H W)`), one per element otherwise.
+fn correction_inner(shape: &[usize]) -> usize {
+    match shape {
+        [.., _, h, w] => (h * w).max(1),
+        _ => 1,
+    }
+}
+
+/// The correction that cancels `relu`'s mean error over `inputs`, per group of `inner` elements.
+fn fit_correction(
+    relu: &CompgRelu,
+    inputs: &[Tensor],
+    inner: usize,
+) -> Result<Vec<f64>, CompileError> {
+    let numel = inputs.first().map_or(0, |t| t.data.len());
+    let groups = numel.div_ceil(inner.max(1));
+    let mut sum = vec![0.0; groups];
+    let mut count = vec![0usize; groups];
+    for y in inputs {
+        let approx = relu
+            .eval_slice(&y.data)
+            .map_err(approx_err("error budget"))?;
+        for (i, (a, x)) in approx.iter().zip(&y.data).enumerate() {
+            let g = i / inner.max(1);
+            if let (Some(s), Some(c)) = (sum.get_mut(g), count.get_mut(g)) {
+                *s += x.max(0.0) - a;
+                *c += 1;
+            }
+        }
+    }
+    Ok(sum
+        .iter()
+        .zip(&count)
+        .map(|(s, &c)| if c > 0 { s / c as f64 } else { 0.0 })
+        .collect())
+}
+
+/// Adds `value(e)` to element `e` of `x` (IR order `c, y, x`) on its valid slots, one plaintext
+/// addition per ciphertext (gap slots stay as they are; no level).
+pub fn add_per_element(
+    b: &mut CircuitBuilder,
+    x: &GridLayout,
+    value: impl Fn(usize) -> f64,
+    label: &str,
+) -> GridLayout {
+    let len = x.replica_period;
+    let plane = x.height * x.width;
+    let mut cts = x.cts.clone();
+    for (k, ct) in cts.iter_mut().enumerate() {
+        let mut runs = Vec::new();
+        for (c, p) in x.places.iter().enumerate() {
+            if p.ct != k {
+                continue;
+            }
+            for y in 0..x.height {
+                let values: Vec<f64> = (0..x.width)
+                    .map(|col| value(c * plane + y * x.width + col))
+                    .collect();
+                if values.iter().all(|v| *v == 0.0) {
+                    continue;
+                }
+                let uniform = values.iter().all(|v| *v == values[0]);
+                runs.push(fhec_ir::plan::ConstRun {
+                    start: p.base + y * x.row_step,
+                    step: x.col_step,
+                    count: x.width,
+                    values: if uniform { vec![values[0]] } else { values },
+                });
+            }
+        }
+        if !runs.is_empty() {
+            let c = b.constant(
+                format!("{label}.correction{k}"),
+                fhec_ir::plan::ConstData::Runs { len, runs },
+            );
+            *ct = b.add_plain(*ct, c);
+        }
+    }
+    x.with_cts(cts)
 }
 
 /// One rung of a ReLU's options under the budget, with its measured effect once measured.
@@ -463,6 +587,8 @@ struct Rung {
     sign: fhec_approx::CompG,
     /// (largest output deviation, mean deviation per probe) over the sensitivity frames.
     effect: Option<(f64, Vec<f64>)>,
+    /// Its bias correction (empty when off), fitted when the effect is measured.
+    correction: Vec<f64>,
 }
 
 /// One ReLU under the budget.
@@ -474,6 +600,9 @@ struct BudgetedRelu {
     rungs: Vec<Rung>,
     /// Ciphertexts its input spans (about), to weight its levels.
     weight: f64,
+    /// Its input on the correction frames (empty when the correction is off).
+    fit_inputs: Vec<Tensor>,
+    inner: usize,
 }
 
 /// Re-runs the graph from `node` with its output replaced by `value`; returns the values that changed.
@@ -522,9 +651,11 @@ fn measure_effect(
     probes: &[ValueId],
     r: &BudgetedRelu,
     sign: fhec_approx::CompG,
+    correction: &[f64],
 ) -> Result<(f64, Vec<f64>), CompileError> {
     // eps only enters CompgRelu's loose bound, not its evaluation.
     let relu = CompgRelu::with_sign(sign, r.bound, 0.5).map_err(approx_err("error budget"))?;
+    let inner = r.inner.max(1);
     let per_frame = traces
         .par_iter()
         .map(|t| -> Result<(f64, Vec<f64>), CompileError> {
@@ -532,9 +663,14 @@ fn measure_effect(
                 what: "error budget".into(),
                 message: "a ReLU input has no reference value".into(),
             })?;
-            let approx = relu
+            let mut approx = relu
                 .eval_slice(&y.data)
                 .map_err(approx_err("error budget"))?;
+            if !correction.is_empty() {
+                for (i, a) in approx.iter_mut().enumerate() {
+                    *a += correction.get(i / inner).copied().unwrap_or(0.0);
+                }
+            }
             let changed = rerun_from(
                 graph,
                 order,
@@ -595,7 +731,16 @@ pub fn plan_relu_budget(
     margin: f64,
     slots: usize,
 ) -> Result<BTreeMap<NodeId, ReluTarget>, CompileError> {
-    plan_relu_budget_priced(graph, ranges, frames, margin, slots, None)
+    plan_relu_budget_priced(
+        graph,
+        ranges,
+        frames,
+        margin,
+        slots,
+        None,
+        BudgetTargets::default(),
+        BiasCorrection::Off,
+    )
 }
 
 /// [`plan_relu_budget`], and with bootstrapping (`levels`) the choice then re-priced by refreshes:
@@ -611,8 +756,22 @@ pub fn plan_relu_budget_priced(
     margin: f64,
     slots: usize,
     levels: Option<LevelModel>,
+    targets: BudgetTargets,
+    correct: BiasCorrection,
 ) -> Result<BTreeMap<NodeId, ReluTarget>, CompileError> {
     let order = graph.topo_order()?;
+    // The correction frames: after the sensitivity frames, else those themselves.
+    let fit_frames = match correct {
+        BiasCorrection::Off => &frames[..0],
+        BiasCorrection::On if frames.len() > SENSITIVITY_FRAMES => {
+            &frames[SENSITIVITY_FRAMES..frames.len().min(SENSITIVITY_FRAMES + CORRECTION_FRAMES)]
+        }
+        BiasCorrection::On => frames,
+    };
+    let fit_traces = fit_frames
+        .par_iter()
+        .map(|f| fhec_ir::interpret_trace(graph, f))
+        .collect::<Result<Vec<_>, _>>()?;
     let probes: Vec<ValueId> = order
         .iter()
         .filter(|&&id| {
@@ -650,6 +809,7 @@ pub fn plan_relu_budget_priced(
                 error: bound * c.residual / 2.0,
                 sign: c.sign,
                 effect: None,
+                correction: Vec::new(),
             })
             .collect();
         let first = rungs
@@ -660,39 +820,61 @@ pub fn plan_relu_budget_priced(
         if rungs.is_empty() {
             continue;
         }
-        let numel: usize = graph.shape(input)?.iter().product();
+        let shape = graph.shape(input)?;
+        let numel: usize = shape.iter().product();
+        let fit_inputs = fit_traces
+            .iter()
+            .map(|t| {
+                t.get(input).cloned().ok_or(CompileError::Invalid {
+                    what: "error budget".into(),
+                    message: "a ReLU input has no reference value".into(),
+                })
+            })
+            .collect::<Result<Vec<_>, _>>()?;
         relus.push(BudgetedRelu {
             node: id,
             input,
             bound,
             rungs,
             weight: numel.div_ceil(slots.max(1)).max(1) as f64,
+            fit_inputs,
+            inner: correction_inner(shape),
         });
     }
     let measure = |relus: &mut Vec<BudgetedRelu>, k: usize, i: usize| -> Result<(), CompileError> {
         if relus[k].rungs[i].effect.is_none() {
+            let r = &relus[k];
+            let correction = if r.fit_inputs.is_empty() {
+                Vec::new()
+            } else {
+                let relu = CompgRelu::with_sign(r.rungs[i].sign, r.bound, 0.5)
+                    .map_err(approx_err("error budget"))?;
+                fit_correction(&relu, &r.fit_inputs, r.inner)?
+            };
             let e = measure_effect(
                 graph,
                 &order,
                 &traces,
                 &probes,
-                &relus[k],
-                relus[k].rungs[i].sign,
+                r,
+                r.rungs[i].sign,
+                &correction,
             )?;
             relus[k].rungs[i].effect = Some(e);
+            relus[k].rungs[i].correction = correction;
         }
         Ok(())
     };
     let excess = |relus: &[BudgetedRelu], pick: &[usize]| -> f64 {
         let effect = |k: usize| relus[k].rungs[pick[k]].effect.as_ref();
         let out: f64 = (0..relus.len()).filter_map(&effect).map(|e| e.0).sum();
-        let mut total = (out / BUDGET_OUTPUT_ERROR - 1.0).max(0.0);
+        let mut total = (out / targets.output - 1.0).max(0.0);
         for p in 0..probes.len() {
             let mae: f64 = (0..relus.len())
                 .filter_map(&effect)
                 .map(|e| e.1.get(p).copied().unwrap_or(0.0))
                 .sum();
-            total += (mae / BUDGET_BLOCK_MAE - 1.0).max(0.0);
+            total += (mae / targets.block_mae - 1.0).max(0.0);
         }
         total
     };
@@ -748,6 +930,8 @@ pub fn plan_relu_budget_priced(
                     max_error: rung.error,
                     output_effect: out,
                     mae_effect: mae.iter().copied().fold(0.0, f64::max),
+                    correction: rung.correction.clone(),
+                    correction_inner: r.inner,
                 },
             )
         })
@@ -783,10 +967,11 @@ impl LevelModel {
     }
 }
 
-/// Price of one level of one ciphertext, in full-slot bootstraps: on the bundled model at 2^16 a
-/// bootstrap takes ~7 s of a ~140 s run in which the other ~80 s go to ~130 levels of ReLU stages,
-/// Tanh fits and linear layers (0.6 s a level, docs/compiler.md).
-const LEVEL_PRICE: f64 = 0.08;
+/// Price of one level of one ciphertext, in full-slot bootstraps: measured on the bundled small model
+/// (`fhec infer --json`, 2 threads, session 8 base): 26.4 s of the run outside bootstraps, key reads
+/// and key swaps over its 131 levels of one ciphertext is 0.20 s a level, against 5.8 s a full-slot
+/// bootstrap (`cost.rs`). (Was 0.08, from OpenFHE-anchored prices that overweighed bootstraps.)
+const LEVEL_PRICE: f64 = 0.035;
 
 /// Rung changes the search tries per ReLU, in each direction.
 const SEARCH_STEPS: i64 = 3;
@@ -1081,5 +1266,93 @@ impl RefreshModel {
                 None => return Ok(pick),
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use fhec_ir::plan::CtOp;
+
+    /// Pseudo-random values in [-1, 1) (xorshift), as the test utilities make them.
+    fn values(seed: u64, n: usize) -> Vec<f64> {
+        crate::testutil::pseudo_random(seed, n)
+    }
+
+    #[test]
+    fn the_correction_cancels_the_mean_error_per_channel() {
+        // A [2, 3, 4] input over 5 frames; CompG n=3 dg=2 df=2 on M = 2 errs visibly near 0.
+        let sign = fhec_approx::CompG::new(3, 2, 2).unwrap();
+        let relu = CompgRelu::with_sign(sign, 2.0, 0.5).unwrap();
+        let frames: Vec<Tensor> = (0..5)
+            .map(|f| Tensor::new(vec![2, 3, 4], values(7 + f, 24)).unwrap())
+            .collect();
+        let inner = correction_inner(&[2, 3, 4]);
+        assert_eq!(inner, 12, "one group per channel of [C, H, W]");
+        assert_eq!(
+            correction_inner(&[1, 40]),
+            1,
+            "per element of a flat tensor"
+        );
+        let c = fit_correction(&relu, &frames, inner).unwrap();
+        assert_eq!(c.len(), 2);
+        for (g, &cg) in c.iter().enumerate() {
+            // CompG's ReLU errs by -M u (1 - p(u)) / 2 <= 0, so the correction is positive.
+            assert!(cg > 0.0, "channel {g}: correction {cg}");
+            // After the correction the channel's mean error over the fit frames is 0 (to rounding);
+            // the reference is f64::max(y, 0).
+            let mut sum = 0.0;
+            for f in &frames {
+                let approx = relu.eval_slice(&f.data).unwrap();
+                for i in g * inner..(g + 1) * inner {
+                    sum += approx[i] + cg - f.data[i].max(0.0);
+                }
+            }
+            assert!(sum.abs() <= 1e-12, "channel {g}: mean error left {sum:e}");
+        }
+    }
+
+    #[test]
+    fn per_element_values_land_on_valid_slots_only() {
+        // Two channels of 2 x 3 in a gapped layout (column step 2, row step 8) in one ciphertext of
+        // period 32: channel 1 starts at slot 1 (multiplexed into channel 0's gaps).
+        let params = fhec_ir::ckks_params::CkksParamsLiteral::preset("N16_L30").unwrap();
+        let mut b = CircuitBuilder::new(crate::passes::select_conv::scratch_plan(&params));
+        let x = b.emit(CtOp::Input { input: 0, ct: 0 });
+        let layout = GridLayout {
+            cts: vec![x],
+            channels: 2,
+            height: 2,
+            width: 3,
+            row_step: 8,
+            col_step: 2,
+            places: vec![
+                super::super::layout::ChannelPlace { ct: 0, base: 0 },
+                super::super::layout::ChannelPlace { ct: 0, base: 1 },
+            ],
+            replica_period: 32,
+        };
+        layout.validate(32).unwrap();
+        let out = add_per_element(&mut b, &layout, |e| 1.0 + e as f64, "t");
+        let plan = b.finish();
+        let (CtOp::AddPlain { c, .. }, Some(&y)) =
+            (plan.instrs.last().unwrap().op.clone(), out.cts.first())
+        else {
+            panic!("expected one plaintext addition");
+        };
+        assert_eq!(plan.instrs.last().unwrap().out, y);
+        let data = plan.constants[c.0 as usize].data.expand();
+        assert_eq!(data.len(), 32);
+        let mut expected = vec![0.0; 32];
+        for ch in 0..2 {
+            for row in 0..2 {
+                for col in 0..3 {
+                    let (_, s) = layout.slot(ch, row, col);
+                    expected[s] = 1.0 + (ch * 6 + row * 3 + col) as f64;
+                }
+            }
+        }
+        let got: Vec<f64> = data.iter().map(|v| v.re).collect();
+        assert_eq!(got, expected);
     }
 }

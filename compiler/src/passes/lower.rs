@@ -15,8 +15,9 @@ use fhec_ir::{BinaryKind, NodeId, Op, Tensor, ValueId};
 
 use crate::error::CompileError;
 use crate::lower::activation::{
-    lower_clip, lower_odd_fn, lower_relu, odd_bound, plan_relu_budget, relu_bound,
-    ActivationSettings, ErrorBudget, Lowered,
+    add_per_element, lower_clip, lower_odd_fn, lower_relu, odd_bound, plan_relu_budget_priced,
+    relu_bound, ActivationSettings, BiasCorrection, BudgetTargets, ErrorBudget, LevelModel,
+    Lowered,
 };
 use crate::lower::builder::{CircuitBuilder, Packed};
 use crate::lower::conv::{lower_conv_gapped, ConvGeometry};
@@ -190,7 +191,17 @@ impl Pass for Lower {
         // Without --precision, each ReLU's error target comes from the measured sensitivities.
         let relu_targets = match settings.precision_bits {
             Some(_) => BTreeMap::new(),
-            None => plan_relu_budget(g, &ranges, &state.calibration, settings.margin, slots)?,
+            // With bootstrapping the rungs are then re-priced by the refreshes they cost.
+            None => plan_relu_budget_priced(
+                g,
+                &ranges,
+                &state.calibration,
+                settings.margin,
+                slots,
+                LevelModel::of_options(o),
+                BudgetTargets::default(),
+                BiasCorrection::On,
+            )?,
         };
         let mut packed: BTreeMap<ValueId, GridLayout> = BTreeMap::new();
         // Linear outputs whose only user is a ReLU (Tanh, Sigmoid) are computed divided by the ReLU's
@@ -508,6 +519,27 @@ impl Pass for Lower {
                         c.what += &format!(
                             " (budget: alone it moves the output by {:.1e}, a block's MAE by {:.1e})",
                             t.output_effect, t.mae_effect
+                        );
+                        if !t.correction.is_empty() {
+                            let mean = t.correction.iter().sum::<f64>() / t.correction.len() as f64;
+                            c.what += &format!(
+                                "; mean error corrected per {} ({} values, mean {mean:.1e})",
+                                if t.correction_inner > 1 {
+                                    "channel"
+                                } else {
+                                    "element"
+                                },
+                                t.correction.len()
+                            );
+                        }
+                    }
+                    if let Some(t) = target.filter(|t| !t.correction.is_empty()) {
+                        let inner = t.correction_inner.max(1);
+                        l.out = add_per_element(
+                            &mut b,
+                            &l.out,
+                            |e| t.correction.get(e / inner).copied().unwrap_or(0.0),
+                            &name,
                         );
                     }
                     let p = l.out.clone();
