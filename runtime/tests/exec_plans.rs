@@ -537,3 +537,313 @@ fn files_are_bound_to_their_plan() {
     )
     .is_err());
 }
+
+/// A plan shaped like the compiler's BSGS linear layers: a hoist group of rotations of one input
+/// (steps 1, 2, 3) read by the plaintext products of two giant steps, each summed by a tree of additions
+/// (one balanced, one left-deep), the second giant step rotated, the two added. A block marker on one
+/// inner sum splits the first tree in two; a fourth sum adds products of a dropped input and of a
+/// rescaled one (two different true scales); a fifth sums products of an unrelinearised square, which
+/// the fused kernel does not take (it runs one instruction at a time). Outputs: the linear layer, and
+/// the square's sum after relinearisation and rescale.
+fn bsgs_plan() -> Plan {
+    let params = CkksParamsLiteral::preset(PRESET).unwrap();
+    let slots = 1usize << params.log_slots;
+    let top = params.max_level() as u32;
+    let s = f64::from(params.log_default_scale);
+    let q = |l: u32| f64::from(params.log_q[l as usize]);
+    let mut instrs = Vec::new();
+    let mut next = 0u32;
+    let mut push = |op: CtOp, level: u32, log_scale: f64, free: &[u32]| {
+        instrs.push(Instr {
+            out: CtId(next),
+            op,
+            level,
+            log_scale,
+            node: Some(0),
+            free_after: free.iter().map(|&v| CtId(v)).collect(),
+        });
+        next += 1;
+        next - 1
+    };
+    let v = CtId;
+    let x = push(CtOp::Input { input: 0, ct: 0 }, top, s, &[]);
+    let mut babies = vec![x];
+    for k in 1..=3 {
+        babies.push(push(
+            CtOp::Rotate {
+                x: v(x),
+                steps: k,
+                hoist: Some(0),
+            },
+            top,
+            s,
+            &[],
+        ));
+    }
+    let mut constant = 0u32;
+    let mut product = |push: &mut dyn FnMut(CtOp, u32, f64, &[u32]) -> u32,
+                       of: u32,
+                       level: u32,
+                       in_scale: f64,
+                       free: &[u32]| {
+        constant += 1;
+        push(
+            CtOp::MulPlain {
+                x: v(of),
+                c: PtId(constant - 1),
+                pt_log_scale: s,
+            },
+            level,
+            in_scale + s,
+            free,
+        )
+    };
+    // Giant step 0: (p0 + p1) + (p2 + p3), the left half a block marker.
+    let p: Vec<u32> = babies
+        .iter()
+        .map(|&b| product(&mut push, b, top, s, &[]))
+        .collect();
+    let a = push(
+        CtOp::Add {
+            a: v(p[0]),
+            b: v(p[1]),
+        },
+        top,
+        2.0 * s,
+        &[p[0], p[1]],
+    );
+    let b = push(
+        CtOp::Add {
+            a: v(p[2]),
+            b: v(p[3]),
+        },
+        top,
+        2.0 * s,
+        &[p[2], p[3]],
+    );
+    let g0 = push(CtOp::Add { a: v(a), b: v(b) }, top, 2.0 * s, &[a, b]);
+    // Giant step 1: ((q0 + q1) + q2) + q3, each product freeing its rotation (the root must still
+    // find them), then rotated by 4.
+    let qs: Vec<u32> = babies
+        .iter()
+        .map(|&b| {
+            let free = [b];
+            product(&mut push, b, top, s, if b == x { &[] } else { &free })
+        })
+        .collect();
+    let mut acc = push(
+        CtOp::Add {
+            a: v(qs[0]),
+            b: v(qs[1]),
+        },
+        top,
+        2.0 * s,
+        &[qs[0], qs[1]],
+    );
+    for &t in &qs[2..] {
+        acc = push(CtOp::Add { a: v(acc), b: v(t) }, top, 2.0 * s, &[acc, t]);
+    }
+    let g1 = push(
+        CtOp::Rotate {
+            x: v(acc),
+            steps: 4,
+            hoist: None,
+        },
+        top,
+        2.0 * s,
+        &[acc],
+    );
+    let lin = push(CtOp::Add { a: v(g0), b: v(g1) }, top, 2.0 * s, &[g0, g1]);
+    let lin = push(
+        CtOp::Rescale { x: v(lin) },
+        top - 1,
+        2.0 * s - q(top),
+        &[lin],
+    );
+    let s1 = 2.0 * s - q(top);
+    // Fourth sum at level top - 1: x dropped (scale 2^s) and x * 0.5 rescaled (drifted scale).
+    let d = push(CtOp::DropLevel { x: v(x), levels: 1 }, top - 1, s, &[]);
+    let h = push(
+        CtOp::MulConst {
+            x: v(x),
+            value: 0.5,
+            pt_log_scale: q(top),
+        },
+        top,
+        s + q(top),
+        &[],
+    );
+    let h = push(CtOp::Rescale { x: v(h) }, top - 1, s, &[h]);
+    let e0 = product(&mut push, d, top - 1, s, &[d]);
+    let e1 = product(&mut push, h, top - 1, s, &[h]);
+    let e = push(
+        CtOp::Add { a: v(e0), b: v(e1) },
+        top - 1,
+        2.0 * s,
+        &[e0, e1],
+    );
+    let e = push(
+        CtOp::Rescale { x: v(e) },
+        top - 2,
+        2.0 * s - q(top - 1),
+        &[e],
+    );
+    // Fifth: products of the unrelinearised square x^2, summed, then relinearised and rescaled twice.
+    let m = push(CtOp::MulCt { a: v(x), b: v(x) }, top, 2.0 * s, &[x]);
+    let f0 = product(&mut push, m, top, 2.0 * s, &[]);
+    let f1 = product(&mut push, m, top, 2.0 * s, &[m]);
+    let f = push(CtOp::Add { a: v(f0), b: v(f1) }, top, 3.0 * s, &[f0, f1]);
+    let f = push(CtOp::Relinearize { x: v(f) }, top, 3.0 * s, &[f]);
+    let f = push(CtOp::Rescale { x: v(f) }, top - 1, 3.0 * s - q(top), &[f]);
+    let sf = 3.0 * s - q(top) - q(top - 1);
+    let f = push(CtOp::Rescale { x: v(f) }, top - 2, sf, &[f]);
+    let se = 2.0 * s - q(top - 1);
+    let packed = |value: u32, level: u32, log_scale: f64| PackedCt {
+        value: CtId(value),
+        level,
+        log_scale,
+        period: 8,
+        runs: run_of(8),
+    };
+    let sig = |name: &str, value: u32, level: u32, log_scale: f64| TensorSignature {
+        name: name.into(),
+        shape: vec![1, 8],
+        cts: vec![packed(value, level, log_scale)],
+    };
+    let constants = (0..constant)
+        .map(|k| Constant {
+            label: format!("w{k}"),
+            data: ConstData::Real(
+                (0..8)
+                    .map(|i| 0.4 * ((k * 8 + i) as f64 * 0.61).sin())
+                    .collect(),
+            ),
+        })
+        .collect();
+    Plan {
+        format_version: PLAN_FORMAT_VERSION,
+        model_name: "bsgs".into(),
+        model_fingerprint: "bsgs".into(),
+        source_model: None,
+        params,
+        bootstrap: None,
+        slots,
+        inputs: vec![sig("x", x, top, s)],
+        outputs: vec![
+            sig("y", lin, top - 1, s1),
+            sig("e", e, top - 2, se),
+            sig("f", f, top - 2, sf),
+        ],
+        constants,
+        instrs,
+        rotations: vec![1, 2, 3, 4],
+        needs_conjugation: false,
+        blocks: vec![BlockMarker {
+            name: "half".into(),
+            ir_node: "n".into(),
+            tensor: sig("half", a, top, 2.0 * s),
+        }],
+        domains: Vec::new(),
+        nodes: vec!["n".into()],
+    }
+}
+
+#[test]
+fn fused_sums_and_in_place_updates_give_the_unfused_ciphertexts() {
+    let plan = bsgs_plan();
+    verify(&plan).unwrap();
+    let params = params_of(&plan);
+    let keys = generate_keys(&plan, &params, None).unwrap();
+    let x = input();
+    let cts = encrypt_inputs(&plan, &params, &keys.public, std::slice::from_ref(&x)).unwrap();
+    let dec = PlanDecryptor::new(&params, keys.secret).unwrap();
+    let mut exec = PlanExecutor::new(&plan, &params, keys.eval).unwrap();
+    let sim = simulate(&plan, &[x]).unwrap();
+    let mut reference: Option<Vec<Vec<fhec_runtime::ckks::Ciphertext>>> = None;
+    for unfused in [true, false] {
+        exec.set_fusion(!unfused);
+        for schedule in [Schedule::Sequential, Schedule::Parallel { width: 2 }] {
+            let run = exec
+                .run(
+                    cts.clone(),
+                    &ExecOptions {
+                        keep_blocks: true,
+                        schedule,
+                        ..ExecOptions::default()
+                    },
+                )
+                .unwrap();
+            // The same ciphertexts bit for bit (limbs and scales): a multiply-accumulate is exact
+            // modulo each prime, and the fused scales replay the unfused run's f64 operations.
+            match &reference {
+                None => reference = Some(run.outputs.clone()),
+                Some(r) => assert!(
+                    r == &run.outputs,
+                    "unfused {unfused}, {schedule:?}: other ciphertexts"
+                ),
+            }
+            let st = &run.stats;
+            if unfused {
+                assert_eq!((st.fused_sums, st.fused_products), (0, 0));
+                assert_eq!(st.in_place_ops, 0);
+            } else {
+                // The relinearisation of the square's sum and the final addition update their dying
+                // operand in place (and give the same ciphertexts, checked above).
+                assert!(st.in_place_ops >= 2, "{schedule:?}: {}", st.in_place_ops);
+                // The block marker splits giant step 0 into {p0, p1} and {p2, p3}; then giant step 1
+                // (4 products), the two-scale sum (2); the square's sum (2) runs one by one.
+                assert_eq!(st.fused_sums, 4, "{schedule:?}");
+                assert_eq!(st.fused_products, 10, "{schedule:?}");
+                assert_eq!(st.fused_fallbacks, 1, "{schedule:?}");
+            }
+            assert_eq!(st.plaintexts_encoded, plan.constants.len());
+            // Against the simulator: scale 2^40 at N = 2^10, fresh noise ~2^-30 relative, a key
+            // switch and two rescales add a few bits, values O(1): 2^-20 catches any wrong slot,
+            // constant or missing term (each term is ~0.1).
+            for (k, sig) in plan.outputs.iter().enumerate() {
+                let got = dec.decrypt_tensor(sig, &run.outputs[k]).unwrap();
+                let err = max_abs(&got, &sim.outputs[k]);
+                assert!(
+                    err < 2f64.powi(-20),
+                    "output {k} ({unfused}, {schedule:?}): {err:e}: {got:?} vs {:?}",
+                    sim.outputs[k]
+                );
+                assert!(got.iter().any(|v| v.abs() > 1e-2), "trivial output {k}");
+            }
+            let half = dec
+                .decrypt_tensor(&plan.blocks[0].tensor, &run.blocks[0])
+                .unwrap();
+            assert!(max_abs(&half, &sim.blocks[0].1) < 2f64.powi(-20));
+        }
+    }
+}
+
+#[test]
+fn fused_sum_members_are_still_checked() {
+    // An inner addition of giant step 1 annotated one bit off: the fused run must refuse at that
+    // instruction, as the unfused one does, though the value is never formed.
+    let mut plan = bsgs_plan();
+    let inner = plan
+        .instrs
+        .iter()
+        .enumerate()
+        .filter(|(_, i)| matches!(i.op, CtOp::Add { .. }))
+        .map(|(k, _)| k)
+        .nth(3)
+        .unwrap();
+    plan.instrs[inner].log_scale += 1.0;
+    let params = params_of(&plan);
+    let keys = generate_keys(&plan, &params, None).unwrap();
+    let cts = encrypt_inputs(&plan, &params, &keys.public, &[input()]).unwrap();
+    let mut exec = PlanExecutor::new(&plan, &params, keys.eval).unwrap();
+    for unfused in [false, true] {
+        exec.set_fusion(!unfused);
+        let err = exec.run(cts.clone(), &ExecOptions::default()).unwrap_err();
+        match err {
+            ExecError::Diverged { index, op, .. } => {
+                assert_eq!((index, op), (inner, "add"), "unfused {unfused}");
+            }
+            other => panic!("expected a divergence, got {other}"),
+        }
+    }
+}

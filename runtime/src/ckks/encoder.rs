@@ -81,9 +81,12 @@ impl Encoder {
             let lenh = len >> 1;
             let lenq = len << 2;
             let gap = m / lenq;
+            // lenq is a power of two: `& (lenq - 1)` is the `% lenq` of the papers without a division per
+            // butterfly (which was most of the transform's time), and the same twiddles bit for bit.
+            let mask = lenq - 1;
             for i in (0..size).step_by(len) {
                 for j in 0..lenh {
-                    let idx = (lenq - (self.rot_group[j] as usize % lenq)) * gap;
+                    let idx = (lenq - (self.rot_group[j] as usize & mask)) * gap;
                     let u = vals[i + j] + vals[i + j + lenh];
                     let v = (vals[i + j] - vals[i + j + lenh]) * self.ksi[idx];
                     vals[i + j] = u;
@@ -107,9 +110,10 @@ impl Encoder {
             let lenh = len >> 1;
             let lenq = len << 2;
             let gap = m / lenq;
+            let mask = lenq - 1;
             for i in (0..size).step_by(len) {
                 for j in 0..lenh {
-                    let idx = (self.rot_group[j] as usize % lenq) * gap;
+                    let idx = (self.rot_group[j] as usize & mask) * gap;
                     let u = vals[i + j];
                     let v = vals[i + j + lenh] * self.ksi[idx];
                     vals[i + j] = u + v;
@@ -250,6 +254,45 @@ impl Encoder {
         let coeffs = self.slot_coefficients(values, slots)?;
         Ok(Plaintext {
             poly: self.encode_slot_coefficients(&coeffs, level, scale, true)?,
+            level,
+            scale,
+            slots,
+        })
+    }
+
+    /// The plaintext on `slots` slots of the vector that repeats `period` (slot s holds
+    /// `period[s % period.len()]`), at `level` and `scale`, over Q_l (and P when `with_p`).
+    ///
+    /// A vector of period p (a power of two dividing `slots`) lies in the subring of X^(N/(2p)): it is
+    /// the p-slot encoding of one period (slot j of a p-slot plaintext is slot j mod p of the full one,
+    /// since 5 has order p modulo 4p), so the special FFT runs over p points instead of `slots` and only
+    /// p real and p imaginary coefficients are rounded. The polynomial is `encode_complex` of the repeated
+    /// vector up to the FFT's floating-point rounding (coefficients that are zero in exact arithmetic are
+    /// exactly zero here instead of rounding to zero), and it is labelled with `slots`, so it multiplies
+    /// ciphertexts of `slots` slots. Other periods are repeated over `slots` first.
+    pub fn encode_periodic(
+        &self,
+        period: &[Complex64],
+        slots: usize,
+        level: usize,
+        scale: f64,
+        with_p: bool,
+    ) -> Result<Plaintext, RuntimeError> {
+        self.check_slots(slots)?;
+        let p = period.len();
+        if p == 0 {
+            return Err(RuntimeError::Internal {
+                what: "a periodic plaintext needs at least one value",
+            });
+        }
+        let coeffs = if p.is_power_of_two() && slots % p == 0 {
+            self.slot_coefficients(period, p)?
+        } else {
+            let full: Vec<Complex64> = (0..slots).map(|s| period[s % p]).collect();
+            self.slot_coefficients(&full, slots)?
+        };
+        Ok(Plaintext {
+            poly: self.encode_slot_coefficients(&coeffs, level, scale, with_p)?,
             level,
             scale,
             slots,
@@ -483,5 +526,104 @@ impl Encoder {
         let plan = self.params.ring().plan(q_len, i);
         crate::ring::limbs::reduce_signed(plan.modulus(), rounded, limb);
         plan.forward(limb);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used, reason = "tests fail by panicking")]
+
+    use super::*;
+    use fhec_ir::ckks_params::AllowInsecure;
+
+    fn encoder() -> Encoder {
+        let params =
+            Parameters::preset("TEST_INSECURE_N10_L4", AllowInsecure::YesForTestsOnly).unwrap();
+        Encoder::new(&params)
+    }
+
+    fn period(p: usize) -> Vec<Complex64> {
+        (0..p)
+            .map(|i| Complex64::new((i as f64 * 0.71).sin(), 0.3 * (i as f64 * 0.37).cos()))
+            .collect()
+    }
+
+    /// The periodic encoding against the full one of the repeated vector (an independent path: the FFT
+    /// over every slot, coefficients reduced from f64): the same integer coefficients up to the FFT's
+    /// rounding (a coefficient near a half integer may round the other way: at most 1 apart), and it
+    /// decodes to the repeated vector within 2^-30 (scale 2^40: rounding to integers is 2^-40
+    /// relative, the FFTs add a few ulps of O(1) values).
+    #[test]
+    fn periodic_encoding_is_the_repeated_vector() {
+        let enc = encoder();
+        let slots = enc.params().max_slots();
+        let scale = 2f64.powi(40);
+        // Powers of two dividing the slots (the subring path), the full period, and 3 (repeated first).
+        for p in [1, 2, 8, 64, slots, 3] {
+            let values = period(p);
+            let full: Vec<Complex64> = (0..slots).map(|s| values[s % p]).collect();
+            for level in [0, 2, 4] {
+                let got = enc
+                    .encode_periodic(&values, slots, level, scale, false)
+                    .unwrap();
+                assert_eq!((got.level, got.slots), (level, slots));
+                let want = enc.encode_complex(&full, slots, level, scale).unwrap();
+                let (a, b) = (enc.poly_to_f64(&got.poly), enc.poly_to_f64(&want.poly));
+                let worst = a
+                    .iter()
+                    .zip(&b)
+                    .map(|(x, y)| (x - y).abs())
+                    .fold(0.0, f64::max);
+                assert!(
+                    worst <= 1.0,
+                    "period {p} level {level}: coefficients {worst} apart"
+                );
+                let decoded = enc.decode_complex(&got).unwrap();
+                let err = decoded
+                    .iter()
+                    .zip(&full)
+                    .map(|(x, y)| (x - y).norm())
+                    .fold(0.0, f64::max);
+                assert!(
+                    err < 2f64.powi(-30),
+                    "period {p} level {level}: decoded {err:e} off"
+                );
+            }
+        }
+    }
+
+    /// With P: the q limbs are the plain encoding's, bit for bit, and P is there.
+    #[test]
+    fn periodic_encoding_over_the_extended_basis() {
+        let enc = encoder();
+        let slots = enc.params().max_slots();
+        let values = period(16);
+        let plain = enc
+            .encode_periodic(&values, slots, 3, 2f64.powi(40), false)
+            .unwrap();
+        let ext = enc
+            .encode_periodic(&values, slots, 3, 2f64.powi(40), true)
+            .unwrap();
+        assert_eq!(ext.poly.p_len(), enc.params().p().len());
+        for i in 0..=3 {
+            assert_eq!(ext.poly.limb(i), plain.poly.limb(i));
+        }
+    }
+
+    #[test]
+    fn periodic_encoding_refuses_bad_input() {
+        let enc = encoder();
+        let slots = enc.params().max_slots();
+        assert!(enc
+            .encode_periodic(&[], slots, 0, 2f64.powi(40), false)
+            .is_err());
+        assert!(enc
+            .encode_periodic(&period(4), slots + 1, 0, 2f64.powi(40), false)
+            .is_err());
+        let nan = [Complex64::new(f64::NAN, 0.0)];
+        assert!(matches!(
+            enc.encode_periodic(&nan, slots, 0, 2f64.powi(40), false),
+            Err(RuntimeError::NonFiniteValue { .. })
+        ));
     }
 }

@@ -10,6 +10,8 @@ use std::collections::HashMap;
 
 use fhec_ir::plan::{CtId, CtOp, Plan, PtId};
 
+use crate::exec::fusion::Fusion;
+
 /// Per-plan dependency facts, computed once by the executor.
 #[derive(Debug)]
 pub(crate) struct Dataflow {
@@ -20,10 +22,17 @@ pub(crate) struct Dataflow {
     pub followers: Vec<Vec<usize>>,
     /// Whether the instruction is a hoisted rotation whose result its group's leader computes.
     pub is_follower: Vec<bool>,
-    /// Per value, how many operand slots of instructions read it.
+    /// Per value, how many operand slots of instructions read it (`reads`).
     pub uses: HashMap<CtId, usize>,
-    /// Per constant, how many instructions encode it.
+    /// Per constant, how many instructions encode it (`constants`).
     pub constant_uses: HashMap<PtId, usize>,
+    /// Per instruction, the values it reads when it runs: its operands, except under fusion (a fused
+    /// sum's members read nothing, its root every product's operand).
+    pub reads: Vec<Vec<CtId>>,
+    /// Per instruction, the constants it encodes (the same exception).
+    pub constants: Vec<Vec<PtId>>,
+    /// The fused multiply-accumulate trees (`exec::fusion`; none from `Dataflow::new`).
+    pub fusion: Fusion,
     /// The most ciphertexts alive at once (values plus hoisted results) when the plan runs in order.
     pub sequential_peak: usize,
     /// Per instruction, the bytes its computation adds to the live ciphertexts: its result at the
@@ -38,8 +47,33 @@ pub(crate) struct Dataflow {
 }
 
 impl Dataflow {
+    /// Every instruction on its own.
     pub fn new(plan: &Plan) -> Self {
+        Self::with(plan, Fusion::none(plan))
+    }
+
+    /// With the plan's multiply-accumulate trees fused (`Fusion::find`).
+    pub fn fused(plan: &Plan) -> Self {
+        Self::with(plan, Fusion::find(plan))
+    }
+
+    fn with(plan: &Plan, fusion: Fusion) -> Self {
         let n = plan.instrs.len();
+        let mut reads: Vec<Vec<CtId>> = Vec::with_capacity(n);
+        let mut constants: Vec<Vec<PtId>> = Vec::with_capacity(n);
+        for (index, ins) in plan.instrs.iter().enumerate() {
+            if fusion.is_member(index) {
+                reads.push(Vec::new());
+                constants.push(Vec::new());
+            } else if let Some(sum) = fusion.sum_at(index) {
+                let leaves = sum.leaves.iter().map(|&l| &plan.instrs[l].op);
+                reads.push(leaves.clone().flat_map(CtOp::operands).collect());
+                constants.push(leaves.filter_map(CtOp::constant).collect());
+            } else {
+                reads.push(ins.op.operands());
+                constants.push(ins.op.constant().into_iter().collect());
+            }
+        }
         let mut deps = vec![Vec::new(); n];
         let mut followers = vec![Vec::new(); n];
         let mut is_follower = vec![false; n];
@@ -75,10 +109,10 @@ impl Dataflow {
             d.sort_unstable();
             d.dedup();
             deps[index] = d;
-            for v in ins.op.operands() {
+            for &v in &reads[index] {
                 *uses.entry(v).or_default() += 1;
             }
-            if let Some(c) = ins.op.constant() {
+            for &c in &constants[index] {
                 *constant_uses.entry(c).or_default() += 1;
             }
             if def.insert(ins.out, index).is_some() {
@@ -89,7 +123,12 @@ impl Dataflow {
         let own_bytes: Vec<u64> = plan
             .instrs
             .iter()
-            .map(|ins| {
+            .enumerate()
+            .map(|(index, ins)| {
+                // A fused sum's members never hold a ciphertext.
+                if fusion.is_member(index) {
+                    return 0;
+                }
                 let polys = if matches!(ins.op, CtOp::MulCt { .. }) {
                     3
                 } else {
@@ -108,13 +147,16 @@ impl Dataflow {
             })
             .collect();
         let (sequential_peak, sequential_peak_bytes) =
-            sequential_peak(plan, &followers, &is_follower, &own_bytes);
+            sequential_peak(plan, &followers, &is_follower, &own_bytes, &fusion);
         Self {
             deps,
             followers,
             is_follower,
             uses,
             constant_uses,
+            reads,
+            constants,
+            fusion,
             sequential_peak,
             result_bytes,
             sequential_peak_bytes,
@@ -122,10 +164,12 @@ impl Dataflow {
         }
     }
 
-    /// Instructions that only move a ciphertext (an input, or a rotation its hoist leader computed):
-    /// they cost nothing and do not count against the batch width.
+    /// Instructions that only move a ciphertext (an input, or a rotation its hoist leader computed) or
+    /// do nothing (a fused sum's member): they cost nothing and do not count against the batch width.
     pub fn is_move(&self, plan: &Plan, index: usize) -> bool {
-        self.is_follower[index] || matches!(plan.instrs[index].op, CtOp::Input { .. })
+        self.is_follower[index]
+            || self.fusion.is_member(index)
+            || matches!(plan.instrs[index].op, CtOp::Input { .. })
     }
 }
 
@@ -136,10 +180,13 @@ fn sequential_peak(
     followers: &[Vec<usize>],
     is_follower: &[bool],
     own_bytes: &[u64],
+    fusion: &Fusion,
 ) -> (usize, u64) {
     let mut live: HashMap<CtId, u64> = HashMap::new();
     let (mut live_bytes, mut hoisted, mut hoisted_bytes) = (0u64, 0usize, 0u64);
     let (mut peak, mut peak_bytes) = (0, 0);
+    // A fused sum's members free nothing themselves: their root reads what they free, so it goes then.
+    let mut deferred: HashMap<usize, Vec<CtId>> = HashMap::new();
     for (index, ins) in plan.instrs.iter().enumerate() {
         if is_follower[index] {
             hoisted = hoisted.saturating_sub(1);
@@ -147,13 +194,25 @@ fn sequential_peak(
         }
         hoisted += followers[index].len();
         hoisted_bytes += followers[index].iter().map(|&j| own_bytes[j]).sum::<u64>();
-        if let Some(old) = live.insert(ins.out, own_bytes[index]) {
-            live_bytes -= old;
+        // A fused sum's members hold nothing.
+        if let crate::exec::fusion::Role::Member(k) = fusion.role[index] {
+            let root = fusion.sums[k].root();
+            deferred
+                .entry(root)
+                .or_default()
+                .extend(ins.free_after.iter().copied());
+            continue;
         }
-        live_bytes += own_bytes[index];
-        peak = peak.max(live.len() + hoisted);
-        peak_bytes = peak_bytes.max(live_bytes + hoisted_bytes);
-        for v in &ins.free_after {
+        {
+            if let Some(old) = live.insert(ins.out, own_bytes[index]) {
+                live_bytes -= old;
+            }
+            live_bytes += own_bytes[index];
+            peak = peak.max(live.len() + hoisted);
+            peak_bytes = peak_bytes.max(live_bytes + hoisted_bytes);
+        }
+        let later = deferred.remove(&index).unwrap_or_default();
+        for v in ins.free_after.iter().chain(&later) {
             if let Some(b) = live.remove(v) {
                 live_bytes -= b;
             }

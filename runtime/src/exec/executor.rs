@@ -8,7 +8,7 @@
 //! primes' deviation from their bit sizes, which bounds the per-step check below.
 
 use std::collections::{BTreeSet, HashMap, HashSet};
-use std::sync::RwLock;
+use std::sync::{OnceLock, RwLock};
 use std::time::Instant;
 
 use fhec_ir::plan::{CtId, CtOp, Instr, Plan, PtId};
@@ -24,7 +24,9 @@ use crate::exec::client::{key_set, EncapsulationKeys};
 use crate::exec::dataflow::Dataflow;
 use crate::exec::error::ExecError;
 use crate::exec::files::EvalKeyFile;
+use crate::exec::fusion::FusedSum;
 use crate::exec::keywindow::{rotate_hoisted_with, KeyWindow, LazyKeys};
+use crate::ring::{Form, RnsPoly};
 
 /// Relative tolerance on log2(scale) for values whose scale the executor sets exactly (products with a
 /// plaintext or constant): f64 rounding of products and quotients of scales stays far below it.
@@ -74,6 +76,15 @@ pub struct ExecStats {
     pub sequential_peak_live_bytes: u64,
     /// Most instructions computed at once (1 in order).
     pub widest_batch: usize,
+    /// Fused multiply-accumulate trees run (`exec::fusion`: a tree of additions over plaintext
+    /// products evaluated as one multiply-accumulate), the products they held, and those that ran
+    /// one instruction at a time because the kernel does not take their operands (degree-2 products).
+    pub fused_sums: usize,
+    pub fused_products: usize,
+    pub fused_fallbacks: usize,
+    /// Instructions that updated their operand in place because it died there (a relinearisation, an
+    /// addition into its left operand, a plaintext product...) instead of copying it first.
+    pub in_place_ops: usize,
     /// Plaintexts encoded, and the largest number cached at once.
     pub plaintexts_encoded: usize,
     pub peak_cached_plaintexts: usize,
@@ -188,6 +199,10 @@ impl ExecStats {
         self.bootstraps += c.bootstraps;
         self.scale_alignments += c.scale_alignments;
         self.max_alignment_rel = self.max_alignment_rel.max(c.max_alignment_rel);
+        self.fused_sums += c.fused_sums;
+        self.fused_products += c.fused_products;
+        self.fused_fallbacks += c.fused_fallbacks;
+        self.in_place_ops += c.in_place_ops;
     }
 }
 
@@ -199,6 +214,10 @@ struct StepCounts {
     bootstraps: usize,
     scale_alignments: usize,
     max_alignment_rel: f64,
+    fused_sums: usize,
+    fused_products: usize,
+    fused_fallbacks: usize,
+    in_place_ops: usize,
 }
 
 /// One instruction's result, before it is stored.
@@ -222,8 +241,11 @@ struct RunState {
     done: Vec<bool>,
     /// Per value, reads by instructions not yet run.
     remaining_uses: HashMap<CtId, usize>,
-    /// Bytes of the ciphertexts in `values` and `hoisted`.
+    /// Bytes of the ciphertexts in `values` and `hoisted`, and of operands handed to their last
+    /// instruction to update in place (counted until the plan frees them, as the in-order count does).
     live_bytes: u64,
+    /// Operands taken out of `values` for an in-place update, with their bytes, until freed.
+    taken: HashMap<CtId, u64>,
     /// Values the plan has freed that instructions not yet run still read.
     free_due: HashSet<CtId>,
     /// Per constant, uses not yet run (its cached plaintexts go at zero).
@@ -242,6 +264,9 @@ impl RunState {
         if let Some(ct) = self.values.remove(&v) {
             self.live_bytes -= ct_bytes(&ct);
         }
+        if let Some(b) = self.taken.remove(&v) {
+            self.live_bytes -= b;
+        }
     }
 
     fn store_value(&mut self, v: CtId, ct: Ciphertext) {
@@ -253,10 +278,10 @@ impl RunState {
 
     /// Marks instruction `index` as run: counts down its operands' and constant's uses and frees what
     /// the plan frees once nothing still reads it.
-    fn retire(&mut self, plan: &Plan, index: usize) {
+    fn retire(&mut self, plan: &Plan, flow: &Dataflow, index: usize) {
         let ins = &plan.instrs[index];
         self.done[index] = true;
-        for v in ins.op.operands() {
+        for &v in &flow.reads[index] {
             if let Some(n) = self.remaining_uses.get_mut(&v) {
                 *n = n.saturating_sub(1);
                 if *n == 0 && self.free_due.remove(&v) {
@@ -271,7 +296,7 @@ impl RunState {
                 self.free_due.insert(*v);
             }
         }
-        if let Some(c) = ins.op.constant() {
+        for &c in &flow.constants[index] {
             if let Some(n) = self.constant_remaining.get_mut(&c) {
                 *n = n.saturating_sub(1);
                 if *n == 0 {
@@ -347,8 +372,12 @@ pub struct PlanExecutor<'p> {
     /// Scale of the factor of each plaintext/constant product (by instruction index), from
     /// [`exact_product_scales`].
     product_scales: HashMap<usize, f64>,
-    /// Which instructions wait for which (for parallel batches and out-of-order freeing).
+    /// Which instructions wait for which (for parallel batches and out-of-order freeing), with the
+    /// plan's multiply-accumulate trees fused.
     flow: Dataflow,
+    /// The same without fusion, built on the first run that asks for it (`set_fusion(false)`).
+    unfused_flow: OnceLock<Dataflow>,
+    fuse: bool,
     /// The keys read from the key file per run, when the executor was opened on one.
     lazy: Option<LazyKeys>,
     /// The evaluator, and which circuit phase's keys it holds (an executor on a key file with several
@@ -524,7 +553,9 @@ impl<'p> PlanExecutor<'p> {
             encoder: Encoder::new(params),
             drift_budget: 64.0 * drift,
             product_scales: exact_product_scales(plan, params),
-            flow: Dataflow::new(plan),
+            flow: Dataflow::fused(plan),
+            unfused_flow: OnceLock::new(),
+            fuse: true,
             lazy,
             engine: RwLock::new(EngineSlot {
                 engine: Some(engine),
@@ -615,6 +646,12 @@ impl<'p> PlanExecutor<'p> {
         &self.params
     }
 
+    /// Whether runs fuse the plan's multiply-accumulate trees (`exec::fusion`; on by default). The
+    /// ciphertexts are the same bit for bit either way (tested); off is for comparisons.
+    pub fn set_fusion(&mut self, on: bool) {
+        self.fuse = on;
+    }
+
     /// The tolerance on log2(scale) of the check after each instruction.
     pub fn log_scale_tolerance(&self, log_scale: f64) -> f64 {
         LOG_SCALE_REL_TOLERANCE * log_scale.abs().max(1.0) + self.drift_budget
@@ -635,32 +672,29 @@ impl<'p> PlanExecutor<'p> {
                 what: "constant index out of range",
             })?;
         // One period of the constant, expanded in one pass (`ConstData::at` per slot would scan every
-        // run of a `Runs` constant for each slot), then repeated over the slots.
-        let require_values = |period: usize| -> Result<(), RuntimeError> {
-            if period == 0 {
-                return Err(RuntimeError::Internal {
-                    what: "constant with no values",
-                });
-            }
-            Ok(())
-        };
-        if constant.data.is_real() {
+        // run of a `Runs` constant for each slot), and encoded over one period: the period divides the
+        // slots, so the plaintext lies in a subring and the FFT runs over the period only
+        // (`Encoder::encode_periodic`; the small model's 2262 constants have periods 2 to 16384 of
+        // 32768 slots).
+        let values: Vec<Complex64> = if constant.data.is_real() {
             let mut period = Vec::new();
             constant.data.expand_real_into(&mut period);
-            require_values(period.len())?;
-            let re: Vec<f64> = (0..slots).map(|s| period[s % period.len()]).collect();
-            self.encoder.encode_real(&re, slots, level, scale)
+            period.into_iter().map(|v| Complex64::new(v, 0.0)).collect()
         } else {
-            let period = constant.data.expand();
-            require_values(period.len())?;
-            let values: Vec<Complex64> = (0..slots)
-                .map(|s| {
-                    let v = period[s % period.len()];
-                    Complex64::new(v.re, v.im)
-                })
-                .collect();
-            self.encoder.encode_complex(&values, slots, level, scale)
+            constant
+                .data
+                .expand()
+                .into_iter()
+                .map(|v| Complex64::new(v.re, v.im))
+                .collect()
+        };
+        if values.is_empty() {
+            return Err(RuntimeError::Internal {
+                what: "constant with no values",
+            });
         }
+        self.encoder
+            .encode_periodic(&values, slots, level, scale, false)
     }
 
     /// Runs the plan on `inputs[i][j]`, the ciphertext of `plan.inputs[i].cts[j]`.
@@ -676,7 +710,11 @@ impl<'p> PlanExecutor<'p> {
         options: &ExecOptions,
     ) -> Result<ExecOutput, ExecError> {
         let plan = self.plan;
-        let flow = &self.flow;
+        let flow = if self.fuse {
+            &self.flow
+        } else {
+            self.unfused_flow.get_or_init(|| Dataflow::new(plan))
+        };
         let start = Instant::now();
         if inputs.len() != plan.inputs.len()
             || inputs
@@ -736,6 +774,7 @@ impl<'p> PlanExecutor<'p> {
             free_due: HashSet::new(),
             constant_remaining: flow.constant_uses.clone(),
             live_bytes: 0,
+            taken: HashMap::new(),
             next: 0,
             window: KeyWindow::new(self.lazy.as_ref(), options.key_window_bytes),
         };
@@ -758,9 +797,9 @@ impl<'p> PlanExecutor<'p> {
             let engine = slot.engine.as_ref().ok_or(ExecError::Inputs {
                 what: "the bootstrapping keys were not read back after a phase swap".into(),
             })?;
-            let batch = self.select_batch(&state, width, &limits, slot.phase, engine.eval());
+            let batch = self.select_batch(flow, &state, width, &limits, slot.phase, engine.eval());
             let encode_start = Instant::now();
-            self.encode_ahead(&batch, &mut state, &mut stats)?;
+            self.encode_ahead(flow, &batch, &mut state, &mut stats)?;
             stats.op_seconds.encodes += encode_start.elapsed().as_secs_f64();
             let boots = batch
                 .iter()
@@ -775,8 +814,12 @@ impl<'p> PlanExecutor<'p> {
             // Moves (inputs, hoisted results) need mutable access and no work; the rest computes.
             let mut steps: Vec<Step> = Vec::with_capacity(batch.len());
             let mut compute = Vec::with_capacity(batch.len());
+            // Members of fused sums: nothing to do but retire them (their root computes and checks them).
+            let mut members = Vec::new();
             for &index in &batch {
-                if flow.is_move(plan, index) {
+                if flow.fusion.is_member(index) {
+                    members.push(index);
+                } else if flow.is_move(plan, index) {
                     steps.push(self.move_value(index, &mut inputs, &mut state)?);
                 } else {
                     compute.push(index);
@@ -793,16 +836,29 @@ impl<'p> PlanExecutor<'p> {
             if let (Some(p), true) = (&pool, boots > 0) {
                 p.widen();
             }
+            // Operands that die at their instruction are handed to it to update in place.
+            let owned: Vec<Option<Ciphertext>> = compute
+                .iter()
+                .map(|&i| self.take_dying(flow, &mut state, i))
+                .collect();
             let compute_start = Instant::now();
             let computed: Vec<Result<Step, ExecError>> = if compute.len() <= 1 {
                 compute
                     .iter()
-                    .map(|&i| self.step(engine, i, &state.values, &state.cache, &state.window))
+                    .zip(owned)
+                    .map(|(&i, own)| {
+                        let (values, cache, window) = (&state.values, &state.cache, &state.window);
+                        self.step(flow, engine, i, own, values, cache, window)
+                    })
                     .collect()
             } else {
                 compute
                     .par_iter()
-                    .map(|&i| self.step(engine, i, &state.values, &state.cache, &state.window))
+                    .zip(owned)
+                    .map(|(&i, own)| {
+                        let (values, cache, window) = (&state.values, &state.cache, &state.window);
+                        self.step(flow, engine, i, own, values, cache, window)
+                    })
                     .collect()
             };
             let compute_seconds = compute_start.elapsed().as_secs_f64();
@@ -817,8 +873,13 @@ impl<'p> PlanExecutor<'p> {
             let busy: f64 = steps.iter().map(|s| s.seconds).sum();
             for step in &steps {
                 if busy > 0.0 {
-                    *stats.op_seconds.slot(&plan.instrs[step.index].op) +=
-                        compute_seconds * step.seconds / busy;
+                    let share = compute_seconds * step.seconds / busy;
+                    // A fused sum is its products (and their additions) in one kernel.
+                    if flow.fusion.sum_at(step.index).is_some() {
+                        stats.op_seconds.ct_pt_mults += share;
+                    } else {
+                        *stats.op_seconds.slot(&plan.instrs[step.index].op) += share;
+                    }
                 }
             }
             if boots > 0 {
@@ -829,7 +890,8 @@ impl<'p> PlanExecutor<'p> {
 
             // Commit: store every result first (the batch's results all exist at once), then free.
             let now = start.elapsed().as_secs_f64();
-            let mut executed = Vec::with_capacity(steps.len());
+            let mut executed = Vec::with_capacity(steps.len() + members.len());
+            executed.extend(members);
             for step in steps {
                 let ins = &plan.instrs[step.index];
                 stats.add(&step.counts);
@@ -851,7 +913,7 @@ impl<'p> PlanExecutor<'p> {
                 .max(state.values.len() + state.hoisted.len());
             stats.peak_live_bytes = stats.peak_live_bytes.max(state.live_bytes);
             for index in executed {
-                state.retire(plan, index);
+                state.retire(plan, flow, index);
                 state.window.release(self.lazy.as_ref(), index);
                 if let Some(pb) = &options.progress {
                     pb.inc(1);
@@ -949,6 +1011,7 @@ impl<'p> PlanExecutor<'p> {
     /// without counting against the width.
     fn select_batch(
         &self,
+        flow: &Dataflow,
         state: &RunState,
         width: usize,
         limits: &LiveLimits,
@@ -956,7 +1019,6 @@ impl<'p> PlanExecutor<'p> {
         eval: &Evaluator,
     ) -> Vec<usize> {
         let plan = self.plan;
-        let flow = &self.flow;
         let first = state.next;
         let mut batch = vec![first];
         if width <= 1 {
@@ -1002,14 +1064,16 @@ impl<'p> PlanExecutor<'p> {
     /// of the next `ENCODE_WINDOW` instructions whose operands exist (BSGS diagonals come in runs).
     fn encode_ahead(
         &self,
+        flow: &Dataflow,
         batch: &[usize],
         state: &mut RunState,
         stats: &mut ExecStats,
     ) -> Result<(), ExecError> {
         let plan = self.plan;
         let missing = batch.iter().find(|&&i| {
-            self.plain_key(i, &plan.instrs[i], &state.values)
-                .is_some_and(|k| !state.cache.contains_key(&k))
+            self.plain_keys(flow, i, &state.values)
+                .iter()
+                .any(|k| !state.cache.contains_key(k))
         });
         let Some(&first_missing) = missing else {
             return Ok(());
@@ -1020,7 +1084,7 @@ impl<'p> PlanExecutor<'p> {
             .copied()
             .chain(state.next..window_end)
             .filter(|&j| !state.done[j])
-            .filter_map(|j| self.plain_key(j, &plan.instrs[j], &state.values))
+            .flat_map(|j| self.plain_keys(flow, j, &state.values))
             .filter(|k| !state.cache.contains_key(k))
             .collect();
         let ins = &plan.instrs[first_missing];
@@ -1094,10 +1158,16 @@ impl<'p> PlanExecutor<'p> {
 
     /// Computes instruction `index` from the stored values (read only, so that independent instructions
     /// can compute at once) and checks the result against the plan.
+    #[allow(
+        clippy::too_many_arguments,
+        reason = "the run's read-only state, shared by the batch's instructions, and the owned operand"
+    )]
     fn step(
         &self,
+        flow: &Dataflow,
         engine: &Engine,
         index: usize,
+        owned: Option<Ciphertext>,
         values: &HashMap<CtId, Ciphertext>,
         cache: &HashMap<PtKey, Plaintext>,
         window: &KeyWindow,
@@ -1122,6 +1192,29 @@ impl<'p> PlanExecutor<'p> {
         let mut counts = StepCounts::default();
         let mut hoisted = Vec::new();
         let eval = engine.eval();
+        // The operand `take_dying` handed over (it dies here), else a copy of the stored one.
+        let in_place = owned.is_some();
+        counts.in_place_ops = usize::from(in_place);
+        // A plaintext's cache key from the operand handed over (no longer among the stored values).
+        let owned_key = owned.as_ref().map(|xv| self.plain_key_for(index, ins, xv));
+        let mut owned = owned;
+        let mut take = |v: CtId| -> Result<Ciphertext, ExecError> {
+            match owned.take() {
+                Some(ct) => Ok(ct),
+                None => get(v).cloned(),
+            }
+        };
+        if let Some(sum) = flow.fusion.sum_at(index) {
+            let result = self.fused_sum(eval, sum, values, cache, &mut counts)?;
+            self.check(index, ins, &result)?;
+            return Ok(Step {
+                index,
+                seconds: started.elapsed().as_secs_f64(),
+                result,
+                hoisted,
+                counts,
+            });
+        }
         let result: Ciphertext = match ins.op {
             CtOp::Input { .. } => {
                 return Err(ExecError::Malformed {
@@ -1169,54 +1262,46 @@ impl<'p> PlanExecutor<'p> {
                 }
             }
             CtOp::Conjugate { x } => eval.conjugate(get(x)?).map_err(wrap)?,
-            CtOp::Add { a, b } | CtOp::Sub { a, b } => {
-                let (av, bv) = (get(a)?, get(b)?);
-                let aligned;
-                let bv = if av.scale() != bv.scale() && av.level() == bv.level() {
-                    // Nominally equal scales whose true values drifted apart: relabel b (its value
-                    // changes by the ratio, at most the drift budget).
-                    let rel = (av.scale() / bv.scale() - 1.0).abs();
-                    if rel > 1e-12 {
-                        counts.scale_alignments += 1;
-                        counts.max_alignment_rel = counts.max_alignment_rel.max(rel);
-                    }
-                    let mut b2 = bv.clone();
-                    eval.set_scale(&mut b2, av.scale()).map_err(wrap)?;
-                    aligned = b2;
-                    &aligned
-                } else {
-                    bv
-                };
-                if matches!(ins.op, CtOp::Add { .. }) {
-                    eval.add(av, bv).map_err(wrap)?
-                } else {
-                    eval.sub(av, bv).map_err(wrap)?
-                }
+            CtOp::Add { a, b } | CtOp::Sub { a, b } if in_place => {
+                let mut r = take(a)?;
+                add_aligned_assign(eval, &ins.op, &mut r, get(b)?, &mut counts).map_err(wrap)?;
+                r
             }
-            CtOp::Neg { x } => eval.neg(get(x)?).map_err(wrap)?,
+            CtOp::Add { a, b } | CtOp::Sub { a, b } => {
+                add_aligned(eval, &ins.op, get(a)?, get(b)?, &mut counts).map_err(wrap)?
+            }
+            CtOp::Neg { x } => {
+                let mut r = take(x)?;
+                eval.neg_assign(&mut r).map_err(wrap)?;
+                r
+            }
             CtOp::AddPlain { x, c } | CtOp::MulPlain { x, c, .. } => {
-                let key =
-                    self.plain_key(index, ins, values)
-                        .ok_or_else(|| ExecError::Malformed {
-                            index,
-                            op,
-                            what: format!("operand of constant {c} is undefined"),
-                        })?;
+                let key = owned_key.or_else(|| self.plain_key(index, ins, values));
+                let key = key.ok_or_else(|| ExecError::Malformed {
+                    index,
+                    op,
+                    what: format!("operand of constant {c} is undefined"),
+                })?;
                 let pt = cache.get(&key).ok_or_else(|| ExecError::Malformed {
                     index,
                     op,
                     what: format!("constant {c} was not encoded before its use"),
                 })?;
-                let mut r = get(x)?.clone();
                 if matches!(ins.op, CtOp::AddPlain { .. }) {
+                    let mut r = take(x)?;
                     eval.add_plain_assign(&mut r, pt).map_err(wrap)?;
-                } else {
+                    r
+                } else if in_place {
+                    let mut r = take(x)?;
                     eval.mul_plain_assign(&mut r, pt).map_err(wrap)?;
+                    r
+                } else {
+                    // Into fresh limbs: no copy of x first.
+                    eval.mul_plain(get(x)?, pt).map_err(wrap)?
                 }
-                r
             }
             CtOp::AddConst { x, value } => {
-                let mut r = get(x)?.clone();
+                let mut r = take(x)?;
                 eval.add_const_assign(&mut r, Complex64::new(value, 0.0))
                     .map_err(wrap)?;
                 r
@@ -1233,7 +1318,7 @@ impl<'p> PlanExecutor<'p> {
             }
             CtOp::MulCt { a, b } => eval.mul_no_relin(get(a)?, get(b)?).map_err(wrap)?,
             CtOp::Relinearize { x } => {
-                let mut r = get(x)?.clone();
+                let mut r = take(x)?;
                 eval.relinearize_assign(&mut r).map_err(wrap)?;
                 r
             }
@@ -1297,33 +1382,417 @@ impl<'p> PlanExecutor<'p> {
         values: &HashMap<CtId, Ciphertext>,
     ) -> Option<PtKey> {
         match ins.op {
-            CtOp::AddPlain { x, c } => values
-                .get(&x)
-                .map(|xv| (c, xv.level(), xv.scale().to_bits())),
-            CtOp::MulPlain { x, c, pt_log_scale } => values.get(&x).map(|xv| {
-                let s = self.product_scale(index, ins, xv.scale(), pt_log_scale);
-                (c, xv.level(), s.to_bits())
-            }),
+            CtOp::AddPlain { x, .. } | CtOp::MulPlain { x, .. } => {
+                values.get(&x).map(|xv| self.plain_key_for(index, ins, xv))
+            }
             _ => None,
         }
     }
+
+    /// The cache key of the plaintext of `ins` (an `AddPlain` or `MulPlain`) on the operand `xv`.
+    fn plain_key_for(&self, index: usize, ins: &Instr, xv: &Ciphertext) -> PtKey {
+        match ins.op {
+            CtOp::MulPlain {
+                c, pt_log_scale, ..
+            } => {
+                let s = self.product_scale(index, ins, xv.scale(), pt_log_scale);
+                (c, xv.level(), s.to_bits())
+            }
+            CtOp::AddPlain { c, .. } => (c, xv.level(), xv.scale().to_bits()),
+            _ => (PtId(u32::MAX), usize::MAX, 0),
+        }
+    }
+
+    /// Takes out of the stored values the operand instruction `index` can update in place: one it
+    /// reads once, that no other instruction still to run reads and that the plan frees after it (so
+    /// nothing can see the change). Only for ops with an in-place form (relinearisation, additions into
+    /// their left operand, plaintext and constant additions, plaintext products, negation), and not
+    /// when fusion is off (`set_fusion(false)`: every instruction on copies, for comparisons).
+    fn take_dying(
+        &self,
+        flow: &Dataflow,
+        state: &mut RunState,
+        index: usize,
+    ) -> Option<Ciphertext> {
+        if !self.fuse || flow.fusion.role[index] != crate::exec::fusion::Role::Alone {
+            return None;
+        }
+        let ins = &self.plan.instrs[index];
+        let v = match ins.op {
+            CtOp::Relinearize { x }
+            | CtOp::AddPlain { x, .. }
+            | CtOp::MulPlain { x, .. }
+            | CtOp::AddConst { x, .. }
+            | CtOp::Neg { x } => x,
+            CtOp::Add { a, .. } | CtOp::Sub { a, .. } => a,
+            _ => return None,
+        };
+        let reads_once = flow.reads[index].iter().filter(|&&r| r == v).count() == 1;
+        let last_reader = state.remaining_uses.get(&v) == Some(&1);
+        let freed = ins.free_after.contains(&v) || state.free_due.contains(&v);
+        if !(reads_once && last_reader && freed) {
+            return None;
+        }
+        let ct = state.values.remove(&v)?;
+        state.taken.insert(v, ct_bytes(&ct));
+        Some(ct)
+    }
+    /// The cache keys of the plaintexts instruction `index` needs when it runs (those of its defined
+    /// operands): its own, none for a fused sum's member, every product's for a fused sum's root.
+    fn plain_keys(
+        &self,
+        flow: &Dataflow,
+        index: usize,
+        values: &HashMap<CtId, Ciphertext>,
+    ) -> Vec<PtKey> {
+        let plan = self.plan;
+        if flow.fusion.is_member(index) {
+            return Vec::new();
+        }
+        match flow.fusion.sum_at(index) {
+            Some(sum) => sum
+                .leaves
+                .iter()
+                .filter_map(|&l| self.plain_key(l, &plan.instrs[l], values))
+                .collect(),
+            None => self
+                .plain_key(index, &plan.instrs[index], values)
+                .into_iter()
+                .collect(),
+        }
+    }
+
+    /// A fused sum (`exec::fusion`) at its root: sum_t x_t * pt_t in one multiply-accumulate, the same
+    /// ciphertext as the products and additions one by one, bit for bit: the limbs because the
+    /// arithmetic is exact modulo each prime, the scale because it is replayed with the unfused run's
+    /// f64 operations (a product's scale is x's times the plaintext's; an addition keeps its left
+    /// operand's and relabels the right one where they drifted apart, which only changes the label, and
+    /// is counted as it is unfused). Every member is checked against the plan's level and its replayed
+    /// scale (the root by the caller). Operands the kernel does not take (a degree-2 product, limbs
+    /// not in NTT form, another parameter set) go through the instructions one by one instead, whose
+    /// evaluator checks then say what is wrong.
+    fn fused_sum(
+        &self,
+        eval: &Evaluator,
+        sum: &FusedSum,
+        values: &HashMap<CtId, Ciphertext>,
+        cache: &HashMap<PtKey, Plaintext>,
+        counts: &mut StepCounts,
+    ) -> Result<Ciphertext, ExecError> {
+        let plan = self.plan;
+        let mut xs: Vec<&Ciphertext> = Vec::with_capacity(sum.leaves.len());
+        let mut pts: Vec<&Plaintext> = Vec::with_capacity(sum.leaves.len());
+        for &l in &sum.leaves {
+            let ins = &plan.instrs[l];
+            let op = ins.op.name();
+            let CtOp::MulPlain { x, c, .. } = ins.op else {
+                return Err(ExecError::Malformed {
+                    index: l,
+                    op,
+                    what: "a fused sum's leaf is not a plaintext product".into(),
+                });
+            };
+            let xv = values.get(&x).ok_or_else(|| ExecError::Malformed {
+                index: l,
+                op,
+                what: format!("value {x} is used before it is defined or after it was freed"),
+            })?;
+            let pt = self
+                .plain_key(l, ins, values)
+                .and_then(|k| cache.get(&k))
+                .ok_or_else(|| ExecError::Malformed {
+                    index: l,
+                    op,
+                    what: format!("constant {c} was not encoded before its use"),
+                })?;
+            xs.push(xv);
+            pts.push(pt);
+        }
+        let (Some(x0), Some(p0)) = (xs.first(), pts.first()) else {
+            return Err(ExecError::Malformed {
+                index: sum.root(),
+                op: "add",
+                what: "a fused sum without products".into(),
+            });
+        };
+        let level = x0.level;
+        let fingerprint = self.params.fingerprint();
+        let fusable = xs.iter().zip(&pts).all(|(x, p)| {
+            x.level == level
+                && p.level == level
+                && x.slots == x0.slots
+                && p.slots == x.slots
+                && x.fingerprint == fingerprint
+                && x.polys.len() == 2
+                && x.polys
+                    .iter()
+                    .all(|q| q.q_len() == level + 1 && q.p_len() == 0 && q.form() == Form::Ntt)
+                && p.poly.q_len() == level + 1
+                && p.poly.p_len() == 0
+                && p.poly.form() == Form::Ntt
+        });
+        if !fusable {
+            counts.fused_fallbacks += 1;
+            return self.sum_one_by_one(eval, sum, values, cache, counts);
+        }
+        // The scales the unfused run would give each member, in plan order.
+        let mut scales: HashMap<CtId, f64> = HashMap::new();
+        for (&l, (x, p)) in sum.leaves.iter().zip(xs.iter().zip(&pts)) {
+            scales.insert(plan.instrs[l].out, x.scale * p.scale);
+        }
+        let mut scale = x0.scale * p0.scale;
+        for &a in &sum.adds {
+            let ins = &plan.instrs[a];
+            let CtOp::Add { a: left, b: right } = ins.op else {
+                continue;
+            };
+            let (Some(&sa), Some(&sb)) = (scales.get(&left), scales.get(&right)) else {
+                return Err(ExecError::Malformed {
+                    index: a,
+                    op: ins.op.name(),
+                    what: "a fused sum's addition reads a value outside its tree".into(),
+                });
+            };
+            if sa != sb {
+                let rel = (sa / sb - 1.0).abs();
+                if rel > 1e-12 {
+                    counts.scale_alignments += 1;
+                    counts.max_alignment_rel = counts.max_alignment_rel.max(rel);
+                }
+            }
+            scales.insert(ins.out, sa);
+            scale = sa;
+        }
+        let n = self.params.n();
+        let mut o0 = RnsPoly::pooled_uninit(n, level + 1, 0, Form::Ntt);
+        let mut o1 = RnsPoly::pooled_uninit(n, level + 1, 0, Form::Ntt);
+        let pt_polys: Vec<&RnsPoly> = pts.iter().map(|p| &p.poly).collect();
+        let c0: Vec<&RnsPoly> = xs.iter().map(|x| &x.polys[0]).collect();
+        let c1: Vec<&RnsPoly> = xs.iter().map(|x| &x.polys[1]).collect();
+        accumulate_pair_chunked(
+            &self.params,
+            &pt_polys,
+            &c0,
+            &c1,
+            level + 1,
+            &mut o0,
+            &mut o1,
+        );
+        for m in sum.members() {
+            let ins = &plan.instrs[m];
+            let s = scales.get(&ins.out).copied().unwrap_or(scale);
+            self.check_at(m, ins, level, s)?;
+        }
+        counts.fused_sums += 1;
+        counts.fused_products += sum.leaves.len();
+        Ok(Ciphertext {
+            polys: vec![o0, o1],
+            level,
+            scale,
+            slots: x0.slots,
+            fingerprint: x0.fingerprint,
+        })
+    }
+
+    /// A fused sum's instructions one by one, as the unfused run does them (each checked; the root by
+    /// the caller).
+    fn sum_one_by_one(
+        &self,
+        eval: &Evaluator,
+        sum: &FusedSum,
+        values: &HashMap<CtId, Ciphertext>,
+        cache: &HashMap<PtKey, Plaintext>,
+        counts: &mut StepCounts,
+    ) -> Result<Ciphertext, ExecError> {
+        let plan = self.plan;
+        let mut order: Vec<usize> = sum.leaves.iter().chain(&sum.adds).copied().collect();
+        order.sort_unstable();
+        let mut local: HashMap<CtId, Ciphertext> = HashMap::new();
+        let mut last = None;
+        for index in order {
+            let ins = &plan.instrs[index];
+            let op = ins.op.name();
+            let wrap = |source: RuntimeError| ExecError::Instr {
+                index,
+                op,
+                node: node_label(plan, ins),
+                source,
+            };
+            let missing = |v: CtId| ExecError::Malformed {
+                index,
+                op,
+                what: format!("value {v} is used before it is defined or after it was freed"),
+            };
+            let r = match ins.op {
+                CtOp::MulPlain { x, c, .. } => {
+                    let xv = values.get(&x).ok_or_else(|| missing(x))?;
+                    let pt = self
+                        .plain_key(index, ins, values)
+                        .and_then(|k| cache.get(&k))
+                        .ok_or_else(|| ExecError::Malformed {
+                            index,
+                            op,
+                            what: format!("constant {c} was not encoded before its use"),
+                        })?;
+                    eval.mul_plain(xv, pt).map_err(wrap)?
+                }
+                CtOp::Add { a, b } => {
+                    let av = local.remove(&a).ok_or_else(|| missing(a))?;
+                    let bv = local.remove(&b).ok_or_else(|| missing(b))?;
+                    add_aligned(eval, &ins.op, &av, &bv, counts).map_err(wrap)?
+                }
+                _ => {
+                    return Err(ExecError::Malformed {
+                        index,
+                        op,
+                        what: "a fused sum holds only plaintext products and additions".into(),
+                    })
+                }
+            };
+            if index != sum.root() {
+                self.check(index, ins, &r)?;
+                local.insert(ins.out, r);
+            } else {
+                last = Some(r);
+            }
+        }
+        last.ok_or_else(|| ExecError::Malformed {
+            index: sum.root(),
+            op: "add",
+            what: "a fused sum without its root".into(),
+        })
+    }
+
     /// The step check: level exact, log2(scale) within tolerance of the plan's.
     fn check(&self, index: usize, ins: &Instr, ct: &Ciphertext) -> Result<(), ExecError> {
-        let log_scale = ct.scale().log2();
+        self.check_at(index, ins, ct.level(), ct.scale())
+    }
+
+    /// The step check of a value of `level` and `scale` (for a fused sum's members, whose values are
+    /// never formed).
+    fn check_at(
+        &self,
+        index: usize,
+        ins: &Instr,
+        level: usize,
+        scale: f64,
+    ) -> Result<(), ExecError> {
+        let log_scale = scale.log2();
         let tolerance = self.log_scale_tolerance(ins.log_scale);
-        if ct.level() != ins.level as usize || (log_scale - ins.log_scale).abs() > tolerance {
+        if level != ins.level as usize || (log_scale - ins.log_scale).abs() > tolerance {
             return Err(ExecError::Diverged {
                 index,
                 op: ins.op.name(),
                 node: node_label(self.plan, ins),
                 plan_level: ins.level,
                 plan_log_scale: ins.log_scale,
-                level: ct.level(),
+                level,
                 log_scale,
                 tolerance,
             });
         }
         Ok(())
+    }
+}
+
+/// `ring::accumulate::accumulate_pair` with the work split over coefficient blocks of every limb, not
+/// over limbs alone: at the low levels where most of the plan's products are (levels 2 and 8: 3 and 9
+/// limbs) a split by limbs leaves one of two cores idle for a third of the time at level 2. The
+/// kernels are per coefficient, so the result is the same.
+fn accumulate_pair_chunked(
+    params: &Parameters,
+    pts: &[&RnsPoly],
+    c0: &[&RnsPoly],
+    c1: &[&RnsPoly],
+    q_len: usize,
+    o0: &mut RnsPoly,
+    o1: &mut RnsPoly,
+) {
+    let ring = params.ring();
+    let n = params.n();
+    // At least 8 tasks per thread, blocks of at least 256 coefficients (a power of two dividing n;
+    // the SIMD kernels take multiples of 8).
+    let tasks = 8 * rayon::current_num_threads();
+    let per_limb = tasks.div_ceil(q_len.max(1)).next_power_of_two();
+    let block = (n / per_limb).max(256).min(n);
+    o0.data_mut()
+        .par_chunks_mut(block)
+        .zip(o1.data_mut().par_chunks_mut(block))
+        .enumerate()
+        .for_each(|(k, (b0, b1))| {
+            let (limb, start) = ((k * block) / n, (k * block) % n);
+            let range = start..start + b0.len();
+            let p: Vec<&[u64]> = pts.iter().map(|x| &x.limb(limb)[range.clone()]).collect();
+            let x0: Vec<&[u64]> = c0.iter().map(|x| &x.limb(limb)[range.clone()]).collect();
+            let x1: Vec<&[u64]> = c1.iter().map(|x| &x.limb(limb)[range.clone()]).collect();
+            crate::ring::accumulate::accumulate_limb(
+                ring.modulus(q_len, limb),
+                &p,
+                &x0,
+                &x1,
+                b0,
+                b1,
+                true,
+            );
+        });
+}
+
+/// a + b or a - b (`op`), with b relabelled onto a's true scale when the two drifted apart (nominally
+/// equal scales: the value changes by the ratio, at most the drift budget).
+fn add_aligned(
+    eval: &Evaluator,
+    op: &CtOp,
+    av: &Ciphertext,
+    bv: &Ciphertext,
+    counts: &mut StepCounts,
+) -> Result<Ciphertext, RuntimeError> {
+    let aligned;
+    let bv = if av.scale() != bv.scale() && av.level() == bv.level() {
+        let rel = (av.scale() / bv.scale() - 1.0).abs();
+        if rel > 1e-12 {
+            counts.scale_alignments += 1;
+            counts.max_alignment_rel = counts.max_alignment_rel.max(rel);
+        }
+        let mut b2 = bv.clone();
+        eval.set_scale(&mut b2, av.scale())?;
+        aligned = b2;
+        &aligned
+    } else {
+        bv
+    };
+    if matches!(op, CtOp::Add { .. }) {
+        eval.add(av, bv)
+    } else {
+        eval.sub(av, bv)
+    }
+}
+
+/// `add_aligned` into a (owned: the plan frees it here).
+fn add_aligned_assign(
+    eval: &Evaluator,
+    op: &CtOp,
+    av: &mut Ciphertext,
+    bv: &Ciphertext,
+    counts: &mut StepCounts,
+) -> Result<(), RuntimeError> {
+    let aligned;
+    let bv = if av.scale() != bv.scale() && av.level() == bv.level() {
+        let rel = (av.scale() / bv.scale() - 1.0).abs();
+        if rel > 1e-12 {
+            counts.scale_alignments += 1;
+            counts.max_alignment_rel = counts.max_alignment_rel.max(rel);
+        }
+        let mut b2 = bv.clone();
+        eval.set_scale(&mut b2, av.scale())?;
+        aligned = b2;
+        &aligned
+    } else {
+        bv
+    };
+    if matches!(op, CtOp::Add { .. }) {
+        eval.add_assign(av, bv)
+    } else {
+        eval.sub_assign(av, bv)
     }
 }
 

@@ -15,6 +15,7 @@ mod dataflow;
 pub mod error;
 pub mod executor;
 pub mod files;
+mod fusion;
 mod keywindow;
 pub mod memory;
 pub mod progress;
