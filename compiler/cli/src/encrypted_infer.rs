@@ -489,6 +489,13 @@ struct RunReport {
     /// Over the swaps: circuit keys kept from the outgoing phase, and read from the key file.
     circuit_keys_kept: usize,
     circuit_keys_read: usize,
+    /// Multiply-accumulate trees the executor ran fused (one key switch decomposition and one
+    /// ModDown per tree), the plaintext products they held, the products that fell back to one
+    /// instruction at a time, and instructions that updated a dying operand in place.
+    fused_sums: usize,
+    fused_products: usize,
+    fused_fallbacks: usize,
+    in_place_ops: usize,
     /// What the server held right after the batch in which the peak resident memory last grew
     /// (over all frames).
     peak_rss_snapshot: Option<PeakSnapshot>,
@@ -837,6 +844,10 @@ pub fn run(target: InferTarget<'_>, settings: &InferSettings<'_>) -> Result<(), 
             circuit_key_swap_seconds: st.circuit_key_swap_seconds,
             circuit_keys_kept: st.circuit_keys_kept,
             circuit_keys_read: st.circuit_keys_read,
+            fused_sums: st.fused_sums,
+            fused_products: st.fused_products,
+            fused_fallbacks: st.fused_fallbacks,
+            in_place_ops: st.in_place_ops,
             peak_rss_snapshot: st.peak_rss.clone().or(run_report.peak_rss_snapshot.take()),
             instructions: st.instructions,
             rotations: st.rotations,
