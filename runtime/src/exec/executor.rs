@@ -1737,8 +1737,28 @@ fn accumulate_pair_chunked(
         });
 }
 
-/// a + b or a - b (`op`), with b relabelled onto a's true scale when the two drifted apart (nominally
-/// equal scales: the value changes by the ratio, at most the drift budget).
+/// b relabelled onto a's true scale when the two drifted apart at the same level (nominally equal
+/// scales: the value changes by the ratio, at most the drift budget); b itself otherwise.
+fn aligned_to<'b>(
+    eval: &Evaluator,
+    av: &Ciphertext,
+    bv: &'b Ciphertext,
+    counts: &mut StepCounts,
+) -> Result<std::borrow::Cow<'b, Ciphertext>, RuntimeError> {
+    if av.scale() == bv.scale() || av.level() != bv.level() {
+        return Ok(std::borrow::Cow::Borrowed(bv));
+    }
+    let rel = (av.scale() / bv.scale() - 1.0).abs();
+    if rel > 1e-12 {
+        counts.scale_alignments += 1;
+        counts.max_alignment_rel = counts.max_alignment_rel.max(rel);
+    }
+    let mut b2 = bv.clone();
+    eval.set_scale(&mut b2, av.scale())?;
+    Ok(std::borrow::Cow::Owned(b2))
+}
+
+/// a + b or a - b (`op`), b aligned onto a's scale (`aligned_to`).
 fn add_aligned(
     eval: &Evaluator,
     op: &CtOp,
@@ -1746,24 +1766,11 @@ fn add_aligned(
     bv: &Ciphertext,
     counts: &mut StepCounts,
 ) -> Result<Ciphertext, RuntimeError> {
-    let aligned;
-    let bv = if av.scale() != bv.scale() && av.level() == bv.level() {
-        let rel = (av.scale() / bv.scale() - 1.0).abs();
-        if rel > 1e-12 {
-            counts.scale_alignments += 1;
-            counts.max_alignment_rel = counts.max_alignment_rel.max(rel);
-        }
-        let mut b2 = bv.clone();
-        eval.set_scale(&mut b2, av.scale())?;
-        aligned = b2;
-        &aligned
-    } else {
-        bv
-    };
+    let bv = aligned_to(eval, av, bv, counts)?;
     if matches!(op, CtOp::Add { .. }) {
-        eval.add(av, bv)
+        eval.add(av, &bv)
     } else {
-        eval.sub(av, bv)
+        eval.sub(av, &bv)
     }
 }
 
@@ -1775,24 +1782,11 @@ fn add_aligned_assign(
     bv: &Ciphertext,
     counts: &mut StepCounts,
 ) -> Result<(), RuntimeError> {
-    let aligned;
-    let bv = if av.scale() != bv.scale() && av.level() == bv.level() {
-        let rel = (av.scale() / bv.scale() - 1.0).abs();
-        if rel > 1e-12 {
-            counts.scale_alignments += 1;
-            counts.max_alignment_rel = counts.max_alignment_rel.max(rel);
-        }
-        let mut b2 = bv.clone();
-        eval.set_scale(&mut b2, av.scale())?;
-        aligned = b2;
-        &aligned
-    } else {
-        bv
-    };
+    let bv = aligned_to(eval, av, bv, counts)?;
     if matches!(op, CtOp::Add { .. }) {
-        eval.add_assign(av, bv)
+        eval.add_assign(av, &bv)
     } else {
-        eval.sub_assign(av, bv)
+        eval.sub_assign(av, &bv)
     }
 }
 
