@@ -1569,8 +1569,8 @@ impl<'p> PlanExecutor<'p> {
         let pt_polys: Vec<&RnsPoly> = pts.iter().map(|p| &p.poly).collect();
         let c0: Vec<&RnsPoly> = xs.iter().map(|x| &x.polys[0]).collect();
         let c1: Vec<&RnsPoly> = xs.iter().map(|x| &x.polys[1]).collect();
-        accumulate_pair_chunked(
-            &self.params,
+        crate::ring::accumulate::accumulate_pair_blocks(
+            self.params.ring(),
             &pt_polys,
             &c0,
             &c1,
@@ -1693,48 +1693,6 @@ impl<'p> PlanExecutor<'p> {
         }
         Ok(())
     }
-}
-
-/// `ring::accumulate::accumulate_pair` with the work split over coefficient blocks of every limb, not
-/// over limbs alone: at the low levels where most of the plan's products are (levels 2 and 8: 3 and 9
-/// limbs) a split by limbs leaves one of two cores idle for a third of the time at level 2. The
-/// kernels are per coefficient, so the result is the same.
-fn accumulate_pair_chunked(
-    params: &Parameters,
-    pts: &[&RnsPoly],
-    c0: &[&RnsPoly],
-    c1: &[&RnsPoly],
-    q_len: usize,
-    o0: &mut RnsPoly,
-    o1: &mut RnsPoly,
-) {
-    let ring = params.ring();
-    let n = params.n();
-    // At least 8 tasks per thread, blocks of at least 256 coefficients (a power of two dividing n;
-    // the SIMD kernels take multiples of 8).
-    let tasks = 8 * rayon::current_num_threads();
-    let per_limb = tasks.div_ceil(q_len.max(1)).next_power_of_two();
-    let block = (n / per_limb).max(256).min(n);
-    o0.data_mut()
-        .par_chunks_mut(block)
-        .zip(o1.data_mut().par_chunks_mut(block))
-        .enumerate()
-        .for_each(|(k, (b0, b1))| {
-            let (limb, start) = ((k * block) / n, (k * block) % n);
-            let range = start..start + b0.len();
-            let p: Vec<&[u64]> = pts.iter().map(|x| &x.limb(limb)[range.clone()]).collect();
-            let x0: Vec<&[u64]> = c0.iter().map(|x| &x.limb(limb)[range.clone()]).collect();
-            let x1: Vec<&[u64]> = c1.iter().map(|x| &x.limb(limb)[range.clone()]).collect();
-            crate::ring::accumulate::accumulate_limb(
-                ring.modulus(q_len, limb),
-                &p,
-                &x0,
-                &x1,
-                b0,
-                b1,
-                true,
-            );
-        });
 }
 
 /// b relabelled onto a's true scale when the two drifted apart at the same level (nominally equal

@@ -35,6 +35,39 @@ pub fn accumulate_pair(
         });
 }
 
+/// `accumulate_pair` with the work split over coefficient blocks of every limb, not
+/// over limbs alone: at the low levels where most of the plan's products are (levels 2 and 8: 3 and 9
+/// limbs) a split by limbs leaves one of two cores idle for a third of the time at level 2. The
+/// kernels are per coefficient, so the result is the same.
+pub fn accumulate_pair_blocks(
+    ring: &RingContext,
+    pts: &[&RnsPoly],
+    c0: &[&RnsPoly],
+    c1: &[&RnsPoly],
+    q_len: usize,
+    o0: &mut RnsPoly,
+    o1: &mut RnsPoly,
+) {
+    let n = ring.n();
+    // At least 8 tasks per thread, blocks of at least 256 coefficients (a power of two dividing n;
+    // the SIMD kernels take multiples of 8).
+    let tasks = 8 * rayon::current_num_threads();
+    let per_limb = tasks.div_ceil(q_len.max(1)).next_power_of_two();
+    let block = (n / per_limb).max(256).min(n);
+    o0.data_mut()
+        .par_chunks_mut(block)
+        .zip(o1.data_mut().par_chunks_mut(block))
+        .enumerate()
+        .for_each(|(k, (b0, b1))| {
+            let (limb, start) = ((k * block) / n, (k * block) % n);
+            let range = start..start + b0.len();
+            let p: Vec<&[u64]> = pts.iter().map(|x| &x.limb(limb)[range.clone()]).collect();
+            let x0: Vec<&[u64]> = c0.iter().map(|x| &x.limb(limb)[range.clone()]).collect();
+            let x1: Vec<&[u64]> = c1.iter().map(|x| &x.limb(limb)[range.clone()]).collect();
+            accumulate_limb(ring.modulus(q_len, limb), &p, &x0, &x1, b0, b1, true);
+        });
+}
+
 /// One limb of a degree-1 multiply-accumulate: o0 = sum_t pts_t c0_t, o1 = sum_t pts_t c1_t mod m, on the
 /// IFMA kernel when `simd`, the CPU has it and the prime allows it, else in u128.
 pub fn accumulate_limb(
