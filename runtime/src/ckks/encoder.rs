@@ -5,8 +5,12 @@
 //! imaginary coefficients spaced N/(2n) apart. Decoding a sparse plaintext with more slots shows the values
 //! replicated.
 
+use std::sync::{Arc, OnceLock};
+
 use num_complex::Complex64;
 use rayon::prelude::*;
+
+use crate::bootstrap::subring::SubringNtt;
 
 use crate::ckks::params::Parameters;
 use crate::ckks::Plaintext;
@@ -20,6 +24,10 @@ pub struct Encoder {
     rot_group: Vec<u64>,
     /// exp(2 pi i k / 2N) for k <= 2N.
     ksi: Vec<Complex64>,
+    /// The subring transform of `encode_periodic` (short periods without the N-point NTT), built on first
+    /// use (N-point NTTs of every prime: not paid by encoders that never encode periodic constants) and
+    /// shared by clones. None if it could not be built (then the NTT path serves).
+    subring: Arc<OnceLock<Option<SubringNtt>>>,
 }
 
 impl Encoder {
@@ -42,7 +50,14 @@ impl Encoder {
             params: params.clone(),
             rot_group,
             ksi,
+            subring: Arc::new(OnceLock::new()),
         }
+    }
+
+    fn subring(&self) -> Option<&SubringNtt> {
+        self.subring
+            .get_or_init(|| SubringNtt::new(&self.params).ok())
+            .as_ref()
     }
 
     pub fn params(&self) -> &Parameters {
@@ -203,6 +218,18 @@ impl Encoder {
         values: &[Complex64],
         slots: usize,
     ) -> Result<Vec<Complex64>, RuntimeError> {
+        let mut vals = Vec::new();
+        self.slot_coefficients_in(values, slots, &mut vals)?;
+        Ok(vals)
+    }
+
+    /// `slot_coefficients` into `vals` (its contents replaced, its memory reused).
+    fn slot_coefficients_in(
+        &self,
+        values: &[Complex64],
+        slots: usize,
+        vals: &mut Vec<Complex64>,
+    ) -> Result<(), RuntimeError> {
         self.check_slots(slots)?;
         if values.len() > slots {
             return Err(RuntimeError::TooManyValues {
@@ -220,10 +247,11 @@ impl Encoder {
                 value: if v.re.is_finite() { v.im } else { v.re },
             });
         }
-        let mut vals = vec![Complex64::new(0.0, 0.0); slots];
-        vals[..values.len()].copy_from_slice(values);
-        self.special_ifft(&mut vals);
-        Ok(vals)
+        vals.clear();
+        vals.extend_from_slice(values);
+        vals.resize(slots, Complex64::new(0.0, 0.0));
+        self.special_ifft(vals);
+        Ok(())
     }
 
     /// The polynomial of `slot_coefficients` output at `scale`, in NTT form over q_0..q_level and, when
@@ -285,6 +313,79 @@ impl Encoder {
                 what: "a periodic plaintext needs at least one value",
             });
         }
+        let mut coeffs = VALUES.take();
+        let result = self.encode_periodic_in(period, slots, level, scale, with_p, &mut coeffs);
+        VALUES.set(coeffs);
+        result
+    }
+
+    /// `encode_periodic` with the FFT values in `coeffs` (this thread's reused buffer).
+    fn encode_periodic_in(
+        &self,
+        period: &[Complex64],
+        slots: usize,
+        level: usize,
+        scale: f64,
+        with_p: bool,
+        coeffs: &mut Vec<Complex64>,
+    ) -> Result<Plaintext, RuntimeError> {
+        let p = period.len();
+        if p.is_power_of_two() && slots % p == 0 {
+            self.slot_coefficients_in(period, p, coeffs)?;
+        } else {
+            let full: Vec<Complex64> = (0..slots).map(|s| period[s % p]).collect();
+            self.slot_coefficients_in(&full, slots, coeffs)?;
+        }
+        let coeffs: &[Complex64] = coeffs;
+        self.check_level_and_scale(level, scale)?;
+        // A short period: the 2p subring coefficients' t-point transform and N fills per limb
+        // (`SubringNtt`, bit for bit the NTT path's limbs) instead of N reductions and an N-point NTT.
+        // `rounded` declines (None) periods beyond its `MAX_TERMS`, coefficients of 2^62 and more, and
+        // non-finite ones (the NTT path then reports them).
+        if let Some((sub, g)) = self
+            .subring()
+            .and_then(|sub| Some((sub, sub.rounded(coeffs, level, scale)?)))
+        {
+            let n = self.params.n();
+            let p_len = if with_p { self.params.p().len() } else { 0 };
+            let q_len = level + 1;
+            // Every limb is written below.
+            let mut poly = RnsPoly::pooled_uninit(n, q_len, p_len, Form::Ntt);
+            self.params.ring().for_each_limb(&mut poly, |i, _, limb| {
+                sub.limb_into(&g, sub.prime_of_limb(q_len, i), limb)
+            });
+            return Ok(Plaintext {
+                poly,
+                level,
+                scale,
+                slots,
+            });
+        }
+        Ok(Plaintext {
+            poly: self.encode_slot_coefficients(&coeffs, level, scale, with_p)?,
+            level,
+            scale,
+            slots,
+        })
+    }
+
+    /// `encode_periodic` without the subring transform (the N-point NTT path for every period): the
+    /// reference of the tests and benchmarks.
+    pub fn encode_periodic_by_ntt(
+        &self,
+        period: &[Complex64],
+        slots: usize,
+        level: usize,
+        scale: f64,
+        with_p: bool,
+    ) -> Result<Plaintext, RuntimeError> {
+        self.check_slots(slots)?;
+        let p = period.len();
+        if p == 0 {
+            return Err(RuntimeError::Internal {
+                what: "a periodic plaintext needs at least one value",
+            });
+        }
         let coeffs = if p.is_power_of_two() && slots % p == 0 {
             self.slot_coefficients(period, p)?
         } else {
@@ -315,6 +416,43 @@ impl Encoder {
         self.check_level_and_scale(level, scale)?;
         let n = self.params.n();
         let gap = n / 2 / slots;
+        let ring = self.params.ring();
+        let p_len = if with_p { self.params.p().len() } else { 0 };
+        let words = n * (level + 1 + p_len);
+        if buffer.capacity() < words {
+            // A pooled buffer (stale contents: every word is written below): a fresh one costs a page
+            // fault and the kernel's zeroing per 4 KiB, 13% of an encode's samples at level 14.
+            crate::ring::scratch::give(std::mem::take(&mut buffer));
+            buffer = crate::ring::scratch::take(words);
+        } else {
+            buffer.resize(words, 0);
+        }
+        // The usual case, every rounded coefficient finite and below 2^62: rounded straight to i64 in
+        // this thread's reused buffer (two fresh N-word vectors per encode were a fifth of its samples in
+        // page faults). The same integers as the general path below, which reports the errors.
+        const SMALL: f64 = (1u64 << 62) as f64;
+        let mut small = ROUNDED.take();
+        small.clear();
+        small.resize(n, 0);
+        let mut fits = true;
+        for (i, v) in coeffs.iter().enumerate() {
+            let (re, im) = ((v.re * scale).round(), (v.im * scale).round());
+            // NaN and infinities fail the comparison.
+            fits &= re.abs() < SMALL && im.abs() < SMALL;
+            small[i * gap] = re as i64;
+            small[i * gap + n / 2] = im as i64;
+        }
+        if fits {
+            let mut poly = RnsPoly::from_limbs(n, level + 1, p_len, Form::Coeff, buffer)?;
+            ring.for_each_limb(&mut poly, |_, plan, limb| {
+                crate::ring::limbs::reduce_signed(plan.modulus(), &small, limb);
+                plan.forward(limb);
+            });
+            ROUNDED.set(small);
+            poly.set_form(Form::Ntt);
+            return Ok(poly);
+        }
+        ROUNDED.set(small);
         let mut rounded = vec![0f64; n];
         for (i, v) in coeffs.iter().enumerate() {
             rounded[i * gap] = (v.re * scale).round();
@@ -323,12 +461,7 @@ impl Encoder {
         if let Some((index, &value)) = rounded.iter().enumerate().find(|(_, c)| !c.is_finite()) {
             return Err(RuntimeError::NonFiniteValue { index, value });
         }
-        let ring = self.params.ring();
-        let p_len = if with_p { self.params.p().len() } else { 0 };
-        let words = n * (level + 1 + p_len);
-        buffer.resize(words, 0);
         let mut poly = RnsPoly::from_limbs(n, level + 1, p_len, Form::Coeff, buffer)?;
-        const SMALL: f64 = (1u64 << 62) as f64;
         if rounded.iter().all(|c| c.abs() < SMALL) {
             let small: Vec<i64> = rounded.iter().map(|&c| c as i64).collect();
             ring.for_each_limb(&mut poly, |_, plan, limb| {
@@ -438,6 +571,15 @@ impl Encoder {
             )
             .collect()
     }
+}
+
+thread_local! {
+    /// This thread's buffer of rounded coefficients for `encode_slot_coefficients_into` (taken out for
+    /// the encode and put back after, so that a nested encode on the same thread, which rayon's work
+    /// stealing allows, finds it empty and allocates its own).
+    static ROUNDED: std::cell::Cell<Vec<i64>> = const { std::cell::Cell::new(Vec::new()) };
+    /// This thread's buffer of FFT values for `encode_periodic` (the same discipline).
+    static VALUES: std::cell::Cell<Vec<Complex64>> = const { std::cell::Cell::new(Vec::new()) };
 }
 
 fn bit_reverse_permute(vals: &mut [Complex64]) {
@@ -608,6 +750,121 @@ mod tests {
         for i in 0..=3 {
             assert_eq!(ext.poly.limb(i), plain.poly.limb(i));
         }
+    }
+
+    /// Random complex values of both signs up to `amp`, from a xorshift seed.
+    fn random_period(p: usize, seed: u64, amp: f64) -> Vec<Complex64> {
+        let mut s = seed | 1;
+        let mut next = || {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            (s >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0
+        };
+        (0..p)
+            .map(|_| Complex64::new(amp * next(), amp * next()))
+            .collect()
+    }
+
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(6))]
+        /// The subring path of `encode_periodic` (t-point transforms and fills) gives the limbs of the
+        /// N-point NTT path (`encode_periodic_by_ntt`, which rounds and reduces every coefficient and
+        /// transforms each limb) bit for bit: every power-of-two period up to the slots and a
+        /// non-power-of-two one, every level, with and without P, on a 40/50/60-bit chain (the
+        /// bootstrap test chain) and the N = 2^10 one; scales from 2^20 to 2^70 (coefficients past 2^62
+        /// take the wide NTT path on both sides).
+        #[test]
+        fn periodic_subring_path_equals_the_ntt_path(seed in proptest::prelude::any::<u64>()) {
+            let boot = crate::bootstrap::BootstrapPreset::named(
+                crate::bootstrap::params::TEST_INSECURE_BOOT_N11,
+            )
+            .unwrap();
+            let sets = [
+                Parameters::new(&boot.literal, AllowInsecure::YesForTestsOnly).unwrap(),
+                encoder().params().clone(),
+            ];
+            for params in sets {
+                let enc = Encoder::new(&params);
+                let slots = params.max_slots();
+                let mut periods: Vec<usize> =
+                    std::iter::successors(Some(1), |&p| (p < slots).then_some(2 * p)).collect();
+                periods.push(3);
+                for (k, &p) in periods.iter().enumerate() {
+                    let values = random_period(p, seed ^ (k as u64) << 32, 1.5);
+                    for level in [0, params.max_level() / 2, params.max_level()] {
+                        for log_scale in [20, 45, 70] {
+                            let scale = 2f64.powi(log_scale);
+                            for with_p in [false, true] {
+                                let got = enc.encode_periodic(&values, slots, level, scale, with_p).unwrap();
+                                let want = enc
+                                    .encode_periodic_by_ntt(&values, slots, level, scale, with_p)
+                                    .unwrap();
+                                proptest::prop_assert_eq!(
+                                    (got.level, got.slots, got.poly.q_len(), got.poly.p_len()),
+                                    (want.level, want.slots, want.poly.q_len(), want.poly.p_len())
+                                );
+                                proptest::prop_assert!(
+                                    got.poly.data() == want.poly.data(),
+                                    "N {} period {} level {} scale 2^{} P {}",
+                                    params.n(), p, level, log_scale, with_p
+                                );
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    /// The i64 rounding of `encode_slot_coefficients` (this thread's reused buffer, `reduce_signed`)
+    /// against `integers_to_poly` of the rounded coefficients built here (reduced one f64 at a time by
+    /// `reduce_f64_integer`, an independent path): bit for bit, twice in a row on one thread (the
+    /// second encode reuses the buffer the first left), at every slot count (sparse and full gaps).
+    #[test]
+    fn rounding_into_the_reused_buffer_equals_the_f64_reduction() {
+        let enc = encoder();
+        let n = enc.params().n();
+        let scale = 2f64.powi(45);
+        for (k, slots) in [4, 64, enc.params().max_slots()].into_iter().enumerate() {
+            let coeffs = enc
+                .slot_coefficients(&random_period(slots, 11 + k as u64, 3.0), slots)
+                .unwrap();
+            let gap = n / 2 / slots;
+            let mut rounded = vec![0f64; n];
+            for (i, v) in coeffs.iter().enumerate() {
+                rounded[i * gap] = (v.re * scale).round();
+                rounded[i * gap + n / 2] = (v.im * scale).round();
+            }
+            let want = enc.integers_to_poly(&rounded, 4).unwrap();
+            for _ in 0..2 {
+                let got = enc
+                    .encode_slot_coefficients(&coeffs, 3, scale, false)
+                    .unwrap();
+                assert!(got.data() == want.data(), "{slots} slots");
+            }
+        }
+    }
+
+    /// A pooled buffer with stale contents (the plaintext encoder takes one when it is given none):
+    /// the encoding overwrites every word, so two encodings of the same values agree whatever the
+    /// pool held before.
+    #[test]
+    fn encoding_into_a_stale_pooled_buffer_is_complete() {
+        let enc = encoder();
+        let slots = enc.params().max_slots();
+        let coeffs = enc
+            .slot_coefficients(&random_period(slots, 7, 1.0), slots)
+            .unwrap();
+        let want = enc
+            .encode_slot_coefficients_into(&coeffs, 4, 2f64.powi(40), true, vec![0; 1 << 20])
+            .unwrap();
+        let words = want.data().len();
+        crate::ring::scratch::give(vec![u64::MAX; words]);
+        let got = enc
+            .encode_slot_coefficients(&coeffs, 4, 2f64.powi(40), true)
+            .unwrap();
+        assert!(got.data() == want.data());
     }
 
     #[test]
