@@ -4,7 +4,8 @@
 //!       [--threads 1,2] [--reps 3] [--plan] [--profile] [--one-process]`
 //! `--profile` runs one bootstrap on the first thread count and prints the per-operation profile.
 //! `--encode` times one diagonal's encoding at the top level by each path (thread CPU, median of 7).
-//! `--ab-evalmod` times EvalMod and (sparse presets) the trace against their session 7 evaluations in
+//! `--ab-evalmod` times EvalMod with its doublings multiplied (input at q_l, session 8) against
+//! relabelled (input at 2 q_l, session 9), and (sparse presets) the trace against its session 7 chain, in
 //! one process, alternating, on the first thread count (`bench::evalmod_trace_ab`; ~1.3 GiB at 2^16).
 //! `--plan` prints the circuit (depth, rotations, diagonals, key size) without generating keys. Test-only
 //! presets (`TEST_INSECURE_*`) are accepted here because a benchmark never protects data.
@@ -137,7 +138,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         );
         for s in &sides {
             println!(
-                "{:<28} wall {:>9.1} ms  cpu {:>9.1} ms  ({} runs)",
+                "{:<58} wall {:>9.1} ms  cpu {:>9.1} ms  ({} runs)",
                 s.name, s.wall_ms, s.cpu_ms, s.runs
             );
         }

@@ -792,9 +792,10 @@ fn median(mut v: Vec<f64>) -> f64 {
     v.get(v.len() / 2).copied().unwrap_or(0.0)
 }
 
-/// The session 8 EvalMod and trace against their session 7 evaluations in one process, alternating
-/// (old, new, old, new, ...) `reps` times on the same ciphertexts and keys, in a pool of `threads`:
-/// `EvalModPoly::eval_separate` against `eval` on a ciphertext at EvalMod's input level, and (sparse
+/// EvalMod with its doublings multiplied (input at q_l, session 8) against relabelled (input at 2 q_l,
+/// session 9), and the session 8 trace against the session 7 chain, in one process, alternating
+/// (old, new, old, new, ...) `reps` times on the same messages and keys, in a pool of `threads`:
+/// `EvalModPoly::eval` on the messages encrypted at EvalMod's input level at both scales, and (sparse
 /// presets) the rotation chain `Evaluator::rotate` + add against `trace_extended` at the top level.
 /// It needs only the relinearisation key and the trace's rotation keys (about 1.3 GiB at N = 2^16 for
 /// 2^9 slots), so it runs without the bootstrapping key set; alternating the sides in one process
@@ -826,6 +827,13 @@ pub fn evalmod_trace_ab(
         evalmod_level,
         params.q()[evalmod_level] as f64,
     )?)?;
+    // The same messages at 2 q_l, as the bootstrap now delivers them: EvalMod's doublings relabelled.
+    let x2 = enc.encrypt(&encoder.encode_complex(
+        &u,
+        slots,
+        evalmod_level,
+        2.0 * params.q()[evalmod_level] as f64,
+    )?)?;
     let top = params.max_level();
     let t = enc.encrypt(&encoder.encode_complex(&u, slots, top, params.default_scale())?)?;
     let evalmod = circuit.evalmod();
@@ -849,8 +857,8 @@ pub fn evalmod_trace_ab(
         })
     };
     let names = [
-        "EvalMod (session 7)",
-        "EvalMod (session 8)",
+        "EvalMod (session 8: doublings multiplied, input at q_l)",
+        "EvalMod (session 9: doublings relabelled, input at 2 q_l)",
         "trace (session 7 chain)",
         "trace (session 8, extended)",
     ];
@@ -863,8 +871,8 @@ pub fn evalmod_trace_ab(
                 continue;
             }
             let (wall, cpu, out) = match side {
-                0 => timed(&|| evalmod.eval_separate(&eval, &x))?,
-                1 => timed(&|| evalmod.eval(&eval, &x))?,
+                0 => timed(&|| evalmod.eval(&eval, &x))?,
+                1 => timed(&|| evalmod.eval(&eval, &x2))?,
                 2 => timed(&|| chain(&t))?,
                 _ => timed(&|| crate::bootstrap::trace_extended(&eval, &trace, t.clone()))?,
             };

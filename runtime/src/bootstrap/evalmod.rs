@@ -166,6 +166,17 @@ impl EvalModPoly {
     }
 
     /// Evaluates the polynomial and the double angles on a ciphertext of real slots in [-1, 1].
+    ///
+    /// The factor 2 of every T_2a = 2 T_a^2 - 1, T_2a+1 = 2 (T_a T_a+1 - T_1 / 2) and double angle
+    /// 2 y^2 - 1 is applied in one of two ways, chosen by `x`'s scale against q_l (l = `x`'s level):
+    /// - about 2 q_l (ratio >= `RELABEL_RATIO`; the bootstrap delivers 2 q_l): the doubling halves the
+    ///   scale label instead of multiplying the limbs (no pass over the ciphertext). With every power's
+    ///   scale twice what it would be from q_l, s_2a = s_a^2 / (2 q) keeps that factor 2 at every level
+    ///   (2 s_a 2 s_a / (2 q) = 2 s_a^2 / q), and the polynomial and the double angles are delivered at
+    ///   2 q too, so the output is at twice the scale of the other way, with the same integers up to the
+    ///   roundings (the next transform's diagonals take any input scale);
+    /// - about q_l: the product is multiplied by the integer 2 (one pass each). Relabelling there would
+    ///   halve the powers' scales, squared at every level (q / 2^31 at T_32).
     pub fn eval(&self, eval: &Evaluator, x: &Ciphertext) -> Result<Ciphertext, RuntimeError> {
         self.eval_with(eval, x, false)
     }
@@ -195,9 +206,11 @@ impl EvalModPoly {
                 level: x.level,
                 needed: self.depth(),
             })?;
-        let powers = Powers::compute(eval, x, levels.keys().copied())?;
+        let relabel = relabels(eval, x);
+        let powers = Powers::compute(eval, x, levels.keys().copied(), relabel)?;
         let top = top as usize;
-        let target = eval.params().q()[top] as f64;
+        // Relabelled doublings: the polynomial at 2 q_top keeps the double angles' factor 2 (see `eval`).
+        let target = eval.params().q()[top] as f64 * if relabel { 2.0 } else { 1.0 };
         let mut y = if separate {
             eval_recursive_separate(eval, &powers, &self.coeffs, self.baby, top, target)?
         } else {
@@ -205,10 +218,10 @@ impl EvalModPoly {
         };
         drop(powers);
         for _ in 0..self.double_angles {
-            // 2 y^2 - 1, the rescale fused into the relinearisation's ModDown; the doubling and the
-            // constant after it (exact integer and constant operations at the rescaled scale).
+            // 2 y^2 - 1, the rescale fused into the relinearisation's ModDown; the doubling (a relabelling
+            // or an exact integer product, see `eval`) and the constant after it, at the rescaled scale.
             let mut sq = product(eval, &y, &y)?;
-            eval.mul_integer_assign(&mut sq, 2)?;
+            double(eval, &mut sq, relabel)?;
             eval.add_const_assign(&mut sq, Complex64::new(-1.0, 0.0))?;
             y = sq;
         }
@@ -313,6 +326,24 @@ fn max_target_level(coeffs: &[f64], baby: usize, levels: &BTreeMap<usize, i64>) 
     }
 }
 
+/// `x / q_l` from which `EvalModPoly::eval` doubles by relabelling the scale (2 expected; 1 otherwise).
+pub(crate) const RELABEL_RATIO: f64 = 1.5;
+
+/// Whether `EvalModPoly::eval` doubles `x`'s powers by relabelling (`x` at about 2 q_l).
+fn relabels(eval: &Evaluator, x: &Ciphertext) -> bool {
+    x.scale >= RELABEL_RATIO * eval.params().q()[x.level] as f64
+}
+
+/// `ct` times 2: its scale label halved (`relabel`, no pass over the limbs) or its limbs doubled.
+fn double(eval: &Evaluator, ct: &mut Ciphertext, relabel: bool) -> Result<(), RuntimeError> {
+    if relabel {
+        let half = ct.scale / 2.0;
+        eval.set_scale(ct, half)
+    } else {
+        eval.mul_integer_assign(ct, 2)
+    }
+}
+
 /// a * b relinearised and rescaled in one step (the rescale fused into the relinearisation's ModDown:
 /// one ModDown instead of a ModDown and a rescale of each polynomial).
 fn product(eval: &Evaluator, a: &Ciphertext, b: &Ciphertext) -> Result<Ciphertext, RuntimeError> {
@@ -347,10 +378,13 @@ impl Powers {
     /// a = j/2, b = j - a), in rounds: the powers whose factors are ready are computed side by side
     /// (T_3 and T_4; T_5 to T_8). Each power is computed by the same operations whatever the order, so
     /// the result does not depend on the thread count.
+    /// The doublings are relabellings of the scale with `relabel` (for `x` at about 2 q_l: see
+    /// `EvalModPoly::eval`), integer products otherwise.
     pub(crate) fn compute(
         eval: &Evaluator,
         x: &Ciphertext,
         wanted: impl IntoIterator<Item = usize>,
+        relabel: bool,
     ) -> Result<Self, RuntimeError> {
         let mut needed = std::collections::BTreeSet::new();
         let mut stack: Vec<usize> = wanted.into_iter().filter(|&j| j > 1).collect();
@@ -380,7 +414,7 @@ impl Powers {
             }
             let done = ready
                 .par_iter()
-                .map(|&j| Self::power(eval, &t, j).map(|c| (j, c)))
+                .map(|&j| Self::power(eval, &t, j, relabel).map(|c| (j, c)))
                 .collect::<Result<Vec<_>, RuntimeError>>()?;
             for (j, c) in done {
                 needed.remove(&j);
@@ -395,6 +429,7 @@ impl Powers {
         eval: &Evaluator,
         t: &BTreeMap<usize, Ciphertext>,
         j: usize,
+        relabel: bool,
     ) -> Result<Ciphertext, RuntimeError> {
         let missing = RuntimeError::Internal {
             what: "EvalMod Chebyshev power computed before its factors",
@@ -409,14 +444,15 @@ impl Powers {
         let ta = at_level(eval, ta, level)?;
         let tb = at_level(eval, tb, level)?;
         if a == b {
-            // T_2a = 2 T_a^2 - 1 (the rescale fused into the product; doubling and constant after it).
+            // T_2a = 2 T_a^2 - 1 (the rescale fused into the product; doubling and constant after it, the
+            // doubling a relabelling or an exact integer product: see `EvalModPoly::eval`).
             let mut prod = product(eval, &ta, &tb)?;
-            eval.mul_integer_assign(&mut prod, 2)?;
+            double(eval, &mut prod, relabel)?;
             eval.add_const_assign(&mut prod, Complex64::new(-1.0, 0.0))?;
             return Ok(prod);
         }
         // T_{2a+1} = 2 (T_a T_{a+1} - T_1 / 2): -T_1 / 2 brought to the product's scale joins the tensor
-        // before the fused ModDown + rescale, and the doubling comes after it (exact, as for T_2a).
+        // before the fused ModDown + rescale, and the doubling comes after it (as for T_2a).
         let t1 = at_level(eval, t.get(&(b - a)).ok_or(missing)?, level)?;
         let product_scale = ta.scale * tb.scale;
         let mut half_t1 =
@@ -428,7 +464,7 @@ impl Powers {
             1,
             || eval.mul_relin_rescale_add(&ta, &tb, &half_t1),
         )?;
-        eval.mul_integer_assign(&mut prod, 2)?;
+        double(eval, &mut prod, relabel)?;
         Ok(prod)
     }
 

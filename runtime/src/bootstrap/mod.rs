@@ -216,6 +216,11 @@ impl BootstrapCircuit {
 /// How far above q_{l-1} CoeffsToSlots' intermediate outputs are kept (2^4; see `bootstrap_timed`).
 const C2S_HEADROOM: f64 = 16.0;
 
+/// CoeffsToSlots' output scale over q_{l-1}: at 2 q_l EvalMod doubles its powers and double angles by
+/// halving the scale label instead of a pass over the limbs (`EvalModPoly::eval`; 11 passes a
+/// bootstrap at BOOT_N16_L14).
+const EVALMOD_INPUT_RATIO: f64 = 2.0;
+
 /// Seconds spent in each phase of one bootstrap, in order.
 pub type PhaseTimes = Vec<(&'static str, f64)>;
 
@@ -379,9 +384,14 @@ impl Bootstrapper {
             // The intermediate outputs 2^C2S_HEADROOM_BITS above q_{l-1}: the next stage's baby
             // rotations add absolute key-switch noise (~2^18 per slot), which reaches m amplified by
             // q_0 K / Delta times the remaining DFT stages; the next diagonals' scale is as much lower
-            // (2^56, still far above their rounding's share). The last stage delivers q_{l-1} exactly
-            // (EvalMod's scale management starts from it).
-            let headroom = if last { 1.0 } else { C2S_HEADROOM };
+            // (2^56, still far above their rounding's share). The last stage delivers 2 q_{l-1} exactly
+            // (EvalMod's scale management starts from it: at 2 q_l its doublings are relabellings of
+            // the scale instead of integer products, `EvalModPoly::eval`).
+            let headroom = if last {
+                EVALMOD_INPUT_RATIO
+            } else {
+                C2S_HEADROOM
+            };
             let target = params.q()[x.level - 1] as f64 * headroom;
             if last && real_half {
                 // x + conj x before the last rescale, at the products' scale (~2^120): the

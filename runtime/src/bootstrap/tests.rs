@@ -405,7 +405,7 @@ fn baby_polynomial_combination_matches_the_evaluator() {
     let ct = enc
         .encrypt(&encoder.encode_complex(&x, slots, top, scale).unwrap())
         .unwrap();
-    let powers = Powers::compute(eval, &ct, 1..8).unwrap();
+    let powers = Powers::compute(eval, &ct, 1..8, false).unwrap();
     let levels: Vec<usize> = (1..8).map(|i| powers.get(i).unwrap().level).collect();
     assert!(levels.iter().min() < levels.iter().max(), "{levels:?}");
     let level = *levels.iter().min().unwrap();
@@ -582,4 +582,63 @@ fn evalmod_on_ciphertexts_matches_its_plain_evaluation() {
         "EvalMod off by 2^{:.1}",
         worst.log2()
     );
+}
+
+/// EvalMod with its doublings relabelled (input at 2 q_l, as the bootstrap delivers it) against the
+/// integer-doubling path (input at q_l) on the same messages: both decrypt to the f64 `eval_plain`
+/// within 2^-30 (the tolerance of `evalmod_on_ciphertexts_matches_its_plain_evaluation`, same noise
+/// budget: the relabelled path's integers are the same size), at the same level, and the relabelled
+/// output's scale is exactly twice the other's up to f64 rounding (1e-9 relative). A relabelling taken
+/// at q_l, or a multiplication at 2 q_l, would square the scale's deviation at every power (2^-31 or
+/// 2^31 off at T_32), which the scale check and the tolerance both catch.
+#[test]
+fn evalmod_relabelled_doublings_match_the_multiplied_ones() {
+    use crate::bootstrap::params::TEST_INSECURE_BOOT_N11_SINE;
+    let preset = BootstrapPreset::named(TEST_INSECURE_BOOT_N11_SINE).unwrap();
+    let params = Parameters::new(&preset.literal, AllowInsecure::YesForTestsOnly).unwrap();
+    let circuit = BootstrapCircuit::new(&params, &preset.boot).unwrap();
+    let mut keygen = KeyGenerator::new(&params).unwrap();
+    let pk = keygen.public_key();
+    let keys = generate_keys(&circuit, &mut keygen, &[], false).unwrap();
+    let boot = Bootstrapper::new(circuit, keys).unwrap();
+    let eval = boot.evaluator();
+    let evalmod = boot.circuit().evalmod();
+    let encoder = Encoder::new(&params);
+    let mut enc = Encryptor::new(&params, pk).unwrap();
+    let dec = Decryptor::new(keygen.into_secret_key()).unwrap();
+    let slots = 1usize << preset.boot.log_slots;
+    let k = evalmod.k;
+    let ratio = params.default_scale() / params.q()[0] as f64;
+    let u: Vec<Complex64> = (0..slots)
+        .map(|i| {
+            let big = (i % 29) as f64 - 14.0;
+            let m = -1.0 + 2.0 * (i % 89) as f64 / 88.0;
+            Complex64::new((big + m * ratio) / k, 0.0)
+        })
+        .collect();
+    let top = params.max_level() - preset.boot.c2s_levels;
+    let q_top = params.q()[top] as f64;
+    let mut outs = Vec::new();
+    for input_scale in [q_top, 2.0 * q_top] {
+        let ct = enc
+            .encrypt(&encoder.encode_complex(&u, slots, top, input_scale).unwrap())
+            .unwrap();
+        let out = evalmod.eval(eval, &ct).unwrap();
+        assert_eq!(out.level, top - evalmod.depth());
+        let got = encoder.decode_complex(&dec.decrypt(&out).unwrap()).unwrap();
+        let worst = got
+            .iter()
+            .zip(&u)
+            .map(|(g, x)| (g.re - evalmod.eval_plain(x.re)).abs())
+            .fold(0.0, f64::max);
+        assert!(
+            worst < 2f64.powi(-30),
+            "EvalMod from scale 2^{:.3} off by 2^{:.1}",
+            input_scale.log2(),
+            worst.log2()
+        );
+        outs.push(out.scale);
+    }
+    let r = outs[1] / outs[0];
+    assert!((r - 2.0).abs() < 2e-9, "relabelled / multiplied scale {r}");
 }
