@@ -153,6 +153,34 @@ struct Reader<'a> {
 impl<'a> Reader<'a> {
     /// Checks magic, version, kind, fingerprint and checksum; positions after the header.
     fn open(bytes: &'a [u8], kind: Kind, params: &Parameters) -> Result<Self, RuntimeError> {
+        let r = Self::open_unchecked(bytes, kind, params)?;
+        match Self::checksum_error(bytes, kind) {
+            Some(e) => Err(e),
+            None => Ok(r),
+        }
+    }
+
+    /// The checksum's verdict on a file whose header `open_unchecked` accepted: None when it holds.
+    fn checksum_error(bytes: &[u8], kind: Kind) -> Option<RuntimeError> {
+        let mut sum = [0u8; 8];
+        sum.copy_from_slice(&bytes[bytes.len() - 8..]);
+        // A cut-off file also fails here; say which is likelier.
+        (u64::from_le_bytes(sum) != checksum(&bytes[..bytes.len() - 8])).then(|| {
+            RuntimeError::Corrupt {
+                kind: kind.name(),
+                offset: bytes.len() - 8,
+                what: "checksum mismatch: the file is truncated or was modified".into(),
+            }
+        })
+    }
+
+    /// `open` without the checksum (magic, version, kind and fingerprint checked; at least a header and
+    /// a checksum's bytes): for a caller that checks `checksum_error` itself before using what it read.
+    fn open_unchecked(
+        bytes: &'a [u8],
+        kind: Kind,
+        params: &Parameters,
+    ) -> Result<Self, RuntimeError> {
         let name = kind.name();
         let header = MAGIC.len() + 2 + 1 + 8;
         if bytes.len() < MAGIC.len() || &bytes[..MAGIC.len()] != MAGIC {
@@ -209,16 +237,6 @@ impl<'a> Reader<'a> {
                 kind: name,
                 expected: params.fingerprint(),
                 found: fingerprint,
-            });
-        }
-        let mut sum = [0u8; 8];
-        sum.copy_from_slice(&bytes[bytes.len() - 8..]);
-        if u64::from_le_bytes(sum) != checksum(&bytes[..bytes.len() - 8]) {
-            // A cut-off file also fails here; say which is likelier.
-            return Err(RuntimeError::Corrupt {
-                kind: name,
-                offset: bytes.len() - 8,
-                what: "checksum mismatch: the file is truncated or was modified".into(),
             });
         }
         Ok(r)
@@ -534,7 +552,26 @@ impl EvaluationKeys {
         bytes: &[u8],
         cut: Option<usize>,
     ) -> Result<Self, RuntimeError> {
-        let mut r = Reader::open(bytes, Kind::EvaluationKeys, params)?;
+        let r = Reader::open_unchecked(bytes, Kind::EvaluationKeys, params)?;
+        // The checksum (serial: one multiply per 8 bytes, a third of a key load) runs beside the parse
+        // and the expansion of the seeded halves, which are parallel over digits and limbs; nothing
+        // parsed is returned unless it holds, and its error comes first, as when it ran before.
+        let (checksum_error, parsed) = rayon::join(
+            || Reader::checksum_error(bytes, Kind::EvaluationKeys),
+            || Self::parse_up_to(r, params, cut),
+        );
+        match checksum_error {
+            Some(e) => Err(e),
+            None => parsed,
+        }
+    }
+
+    /// The body of `from_bytes_up_to` after the header.
+    fn parse_up_to(
+        mut r: Reader<'_>,
+        params: &Parameters,
+        cut: Option<usize>,
+    ) -> Result<Self, RuntimeError> {
         let relin = match r.u8()? {
             0 => None,
             1 => Some(read_switching_key_up_to(&mut r, params, cut)?),
@@ -648,6 +685,45 @@ mod tests {
     use super::*;
     use crate::ckks::{Decryptor, Encoder, Encryptor, Evaluator, KeyGenerator};
     use fhec_ir::ckks_params::AllowInsecure;
+
+    /// Evaluation keys check their checksum beside the parse (`from_bytes_up_to`): a flipped bit in a
+    /// kept limb, in the limbs and digits a cut load skips, in the seed, and in the checksum itself each
+    /// give the checksum's error, cut or not; a flipped bit in the header's fingerprint still gives the
+    /// header's error first; the untouched bytes parse to the same key either way.
+    #[test]
+    fn evaluation_keys_refuse_any_flipped_bit_cut_or_not() {
+        let (params, mut kg) = setup();
+        let keys = kg.evaluation_keys(&[1, 2], false);
+        let bytes = keys.to_bytes();
+        let whole = EvaluationKeys::from_bytes(&params, &bytes).unwrap();
+        let cut = EvaluationKeys::from_bytes_up_to(&params, &bytes, Some(1)).unwrap();
+        assert_eq!(whole.galois.len(), 2);
+        for (g, k) in &cut.galois {
+            assert_eq!(k.max_level(), 1);
+            assert_eq!(k.a[0].limb(0), whole.galois[g].a[0].limb(0));
+        }
+        // After the header (19 bytes): the relinearisation flag and seed, then the first polynomial's
+        // limbs; the middle of the file (a later digit, skipped by the cut to level 1); the last
+        // residue before the checksum; the checksum.
+        let n = bytes.len();
+        for at in [20, 40, 200, n / 2, n - 12, n - 1] {
+            let mut t = bytes.clone();
+            t[at] ^= 0x10;
+            for level in [None, Some(1)] {
+                let err = EvaluationKeys::from_bytes_up_to(&params, &t, level).unwrap_err();
+                assert!(
+                    matches!(&err, RuntimeError::Corrupt { what, .. } if what.contains("checksum")),
+                    "byte {at}, cut {level:?}: {err:?}"
+                );
+            }
+        }
+        let mut t = bytes.clone();
+        t[12] ^= 1;
+        assert!(matches!(
+            EvaluationKeys::from_bytes_up_to(&params, &t, Some(1)),
+            Err(RuntimeError::ParamsMismatch { .. })
+        ));
+    }
 
     fn setup() -> (Parameters, KeyGenerator) {
         let params =

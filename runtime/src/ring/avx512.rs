@@ -621,6 +621,30 @@ pub unsafe fn reduce_signed(src: &[i64], out: &mut [u64], q: u64, q_reduce: u64)
         _mm512_set1_epi64(q_reduce as i64),
     );
     let zero = _mm512_setzero_si512();
+    if q >= 1 << 30 {
+        // The quotient from f64 (no 64-bit high product, which AVX-512 emulates with four 32-bit
+        // multiplies): |x| <= 2^63 and q >= 2^30 make the true quotient below 2^33, and |x|, 1/q and
+        // their product each carry a relative error below 2^-53 (q itself converts with one more), so
+        // the estimate is off by under 2^33 * 2^-51 = 2^-18 before truncation: the truncated quotient is
+        // the true one or one off either way, and r = |x| - quot q lies in [-q, 2q) (|r| < 2^63: exact as
+        // a signed word). One correction each way leaves the residue, the same as the Barrett path's.
+        let inv = _mm512_set1_pd(1.0 / q as f64);
+        for c in (0..out.len()).step_by(8) {
+            let x = _mm512_loadu_epi64(src.as_ptr().add(c));
+            let negative = _mm512_cmplt_epi64_mask(x, zero);
+            let magnitude = _mm512_abs_epi64(x);
+            let quot = _mm512_cvttpd_epu64(_mm512_mul_pd(_mm512_cvtepu64_pd(magnitude), inv));
+            let r = _mm512_sub_epi64(magnitude, _mm512_mullo_epi64(quot, qv));
+            let r = _mm512_mask_add_epi64(r, _mm512_cmplt_epi64_mask(r, zero), r, qv);
+            let r = sub_if_ge(r, qv);
+            let negated = sub_if_ge(_mm512_sub_epi64(qv, r), qv);
+            _mm512_storeu_epi64(
+                out.as_mut_ptr().add(c) as *mut i64,
+                _mm512_mask_mov_epi64(r, negative, negated),
+            );
+        }
+        return;
+    }
     for c in (0..out.len()).step_by(8) {
         let x = _mm512_loadu_epi64(src.as_ptr().add(c));
         let negative = _mm512_cmplt_epi64_mask(x, zero);
