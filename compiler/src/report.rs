@@ -394,14 +394,22 @@ impl CompileReport {
         );
         if let Some(p) = &self.placement {
             s += &format!(
-                "bootstrap placement: {} bootstraps, {:.2} s predicted (greedy: {}, {:.2} s); refreshes forced at {} of {} boundaries, {} placements tried\n",
+                "bootstrap placement: {} bootstraps, {:.2} s predicted (greedy: {}, {:.2} s); refreshes forced at {} of {} boundaries, {} placements tried{}\n",
                 p.bootstraps,
                 p.seconds,
                 p.greedy_bootstraps,
                 p.greedy_seconds,
                 p.forced_groups,
                 p.groups,
-                p.tried
+                p.tried,
+                if p.input_level < p.top_input_level {
+                    format!(
+                        "; inputs encrypted at level {} rather than {} (the levels between were only carried to the first refresh)",
+                        p.input_level, p.top_input_level
+                    )
+                } else {
+                    String::new()
+                }
             );
         }
         if self.bootstrapping_declared && self.bootstraps > 0 {

@@ -190,6 +190,10 @@ pub struct PlacementSummary {
     pub groups: usize,
     /// Placements scheduled and priced.
     pub tried: usize,
+    /// The highest level the inputs could be encrypted at, and the level kept (lower when the
+    /// levels above it were only carried to the first refresh; session 9).
+    pub top_input_level: u32,
+    pub input_level: u32,
 }
 
 impl CompileState {

@@ -13,7 +13,8 @@
 //! - Bootstrapping (when the parameters declare it): greedy. A value about to be multiplied with no
 //!   level left to rescale the product is bootstrapped first; with several operands, each one low on
 //!   levels is refreshed. This keeps the count minimal along a chain; `place_bootstraps` then searches
-//!   forced refreshes at layer and stage boundaries by predicted time.
+//!   forced refreshes at layer and stage boundaries, and the level the inputs are encrypted at (no
+//!   higher than the first refresh needs), by predicted time.
 //! - ReLU variants (`CompileState::relu_variants`): a CompG ReLU's last stage comes twice, fused with the
 //!   product by `(M/2) u` and unfused; at its first instruction the schedule keeps the side that ends
 //!   at the higher level there (`Schedule::fused_leaves_more`) and never emits the other.
@@ -220,6 +221,13 @@ struct Schedule<'a> {
     variant_of: HashMap<CtId, (usize, bool)>,
 }
 
+impl Schedule<'_> {
+    /// The lowest input level a placement may try: enough for one product and a refresh after it.
+    fn min_input_level(&self) -> u32 {
+        1 + self.bootstrap.as_ref().map_or(0, |s| s.min_input_level)
+    }
+}
+
 /// The instructions of each ReLU variant's two sides, by output id: the id ranges `lower` recorded,
 /// plus the products `relinearize` moved to fresh ids (their relinearisation kept the original id).
 fn variant_members(instrs: &[Instr], variants: &[ReluVariant]) -> HashMap<CtId, (usize, bool)> {
@@ -287,8 +295,16 @@ impl<'a> Schedule<'a> {
         &self,
         forced: &HashSet<CtId>,
     ) -> Result<(Emitter<'a>, HashMap<CtId, M>), CompileError> {
+        self.emit_at(forced, self.input_level)
+    }
+
+    /// [`Self::emit`] with the inputs encrypted at `input_level` rather than the highest level.
+    fn emit_at(
+        &self,
+        forced: &HashSet<CtId>,
+        input_level: u32,
+    ) -> Result<(Emitter<'a>, HashMap<CtId, M>), CompileError> {
         let delta = self.delta;
-        let input_level = self.input_level;
         let mut em = Emitter {
             out: Vec::with_capacity(self.instrs.len() * 2),
             next: 0,
@@ -577,6 +593,7 @@ fn place_bootstraps<'a>(
 ) -> Result<(Scheduled<'a>, PlacementSummary), CompileError> {
     let groups = hint_groups(ctx.instrs, ctx.hints);
     let mut forced: HashSet<CtId> = HashSet::new();
+    let mut input_level = ctx.input_level;
     let mut best = ctx.emit(&forced)?;
     let mut best_seconds = placement_seconds(table, &best.0);
     let mut summary = PlacementSummary {
@@ -587,37 +604,68 @@ fn place_bootstraps<'a>(
         forced_groups: 0,
         groups: groups.len(),
         tried: 1,
+        top_input_level: ctx.input_level,
+        input_level,
     };
-    for _ in 0..PLACEMENT_SWEEPS {
-        let mut improved = false;
-        for group in &groups {
-            if group.iter().all(|v| best.0.refreshed_hints.contains(v)) {
-                continue;
+    for _ in 0..INPUT_LEVEL_ROUNDS {
+        for _ in 0..PLACEMENT_SWEEPS {
+            let mut improved = false;
+            for group in &groups {
+                if group.iter().all(|v| best.0.refreshed_hints.contains(v)) {
+                    continue;
+                }
+                let mut trial = forced.clone();
+                trial.extend(group.iter().copied());
+                summary.tried += 1;
+                // A placement that runs out of depth somewhere is not a candidate.
+                let Ok(candidate) = ctx.emit_at(&trial, input_level) else {
+                    continue;
+                };
+                let seconds = placement_seconds(table, &candidate.0);
+                if seconds < best_seconds * (1.0 - 1e-9) {
+                    best = candidate;
+                    best_seconds = seconds;
+                    forced = trial;
+                    summary.forced_groups += 1;
+                    improved = true;
+                }
             }
-            let mut trial = forced.clone();
-            trial.extend(group.iter().copied());
+            if !improved {
+                break;
+            }
+        }
+        // The input level: the highest one is what the greedy rule assumes, but where the first
+        // refresh comes before the inputs' levels are used up (a ReLU stage that does not fit in
+        // what is left), the levels above it are only carried, and every op before that refresh
+        // (the first convolution, the first stages) pays for them. Each lower level is priced with
+        // the placement found; a lower one is kept only when it is strictly cheaper.
+        let mut lowered = false;
+        for level in (ctx.min_input_level()..input_level).rev() {
             summary.tried += 1;
-            // A placement that runs out of depth somewhere is not a candidate.
-            let Ok(candidate) = ctx.emit(&trial) else {
+            let Ok(candidate) = ctx.emit_at(&forced, level) else {
                 continue;
             };
             let seconds = placement_seconds(table, &candidate.0);
             if seconds < best_seconds * (1.0 - 1e-9) {
                 best = candidate;
                 best_seconds = seconds;
-                forced = trial;
-                summary.forced_groups += 1;
-                improved = true;
+                input_level = level;
+                lowered = true;
             }
         }
-        if !improved {
+        if !lowered {
             break;
         }
     }
+    summary.input_level = input_level;
     summary.seconds = best_seconds;
     summary.bootstraps = bootstraps_in(&best.0.out);
     Ok((best, summary))
 }
+
+/// Rounds of the placement search and the input level scan (the scan changes what the sweeps see;
+/// the bundled models settle after one lowering).
+const INPUT_LEVEL_ROUNDS: usize = 2;
 
 impl Pass for ManageScales {
     fn name(&self) -> &'static str {
@@ -749,5 +797,88 @@ impl Pass for ManageScales {
         }
         state.managed = true;
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use fhec_ir::plan::BootstrapSpec;
+
+    /// Input, then two stages of 12 scalar products each, the second hinted to need 12 levels (as a
+    /// lowering hints a ReLU stage's input), on a chain of 40-bit primes (levels 0..=17) refreshing to
+    /// 14 from level 0.
+    fn two_stage_chain() -> (Vec<Instr>, BTreeMap<CtId, u32>, Vec<u32>) {
+        let ins = |out: u32, op: CtOp| Instr {
+            out: CtId(out),
+            op,
+            level: 0,
+            log_scale: 0.0,
+            node: Some(0),
+            free_after: Vec::new(),
+        };
+        let mut instrs = vec![ins(0, CtOp::Input { input: 0, ct: 0 })];
+        for k in 1..=24u32 {
+            instrs.push(ins(
+                k,
+                CtOp::MulConst {
+                    x: CtId(k - 1),
+                    value: 0.5,
+                    pt_log_scale: 0.0,
+                },
+            ));
+        }
+        let hints = BTreeMap::from([(CtId(12), 12u32)]);
+        (instrs, hints, vec![40; 18])
+    }
+
+    #[test]
+    fn the_inputs_start_no_higher_than_the_first_refresh_needs() {
+        let (instrs, hints, log_q) = two_stage_chain();
+        let nodes = vec!["chain".to_string()];
+        let params = fhec_ir::ckks_params::CkksParamsLiteral::preset("N16_L30").unwrap();
+        let ctx = Schedule {
+            instrs: &instrs,
+            nodes: &nodes,
+            hints: &hints,
+            log_q: &log_q,
+            delta: 40.0,
+            bootstrap: Some(BootstrapSpec::new(14, 0, 1.0)),
+            input_level: 17,
+            needed: 24,
+            available: 17,
+            periods: PeriodTracker::new(&[], &[], 1 << 15),
+            slots: 1 << 15,
+            log_n: 16,
+            variants: &[],
+            variant_of: HashMap::new(),
+        };
+        let table = CostTable::new(&params);
+        let top = ctx.emit(&HashSet::new()).unwrap();
+        let ((em, _), summary) = place_bootstraps(&ctx, &table).unwrap();
+        // At level 17 the first stage ends at 5 and the hint refreshes there, 5 levels unused. By
+        // hand: from level L the first stage's products run at L..1 and the refresh comes at level 0
+        // (L <= 12); the 12 - L products left of it and the second stage's 12 then fit the refresh's
+        // 14 levels, one refresh in all, when 24 - L <= 14, i.e. L >= 10. Every scalar product is
+        // cheaper a level lower, so 10 is the cheapest level with the one refresh.
+        assert_eq!(bootstraps_in(&top.0.out), 1);
+        assert_eq!(summary.top_input_level, 17);
+        assert_eq!(summary.input_level, 10, "{summary:?}");
+        assert_eq!(bootstraps_in(&em.out), 1);
+        assert!(
+            summary.seconds < placement_seconds(&table, &top.0),
+            "{summary:?}"
+        );
+        let input = em.out.iter().find(|i| matches!(i.op, CtOp::Input { .. }));
+        assert_eq!(input.map(|i| i.level), Some(10));
+        // The refresh takes the value at level 0, and no product runs below level 1 (a rescale).
+        let levels: HashMap<CtId, u32> = em.out.iter().map(|i| (i.out, i.level)).collect();
+        for i in &em.out {
+            match i.op {
+                CtOp::Bootstrap { x, .. } => assert_eq!(levels[&x], 0),
+                CtOp::MulConst { .. } => assert!(i.level >= 1, "{i:?}"),
+                _ => {}
+            }
+        }
     }
 }
