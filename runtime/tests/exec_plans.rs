@@ -847,3 +847,246 @@ fn fused_sum_members_are_still_checked() {
         }
     }
 }
+
+/// CompG-shaped product chains at TEST_INSECURE_N10_L4: y = x^2 rescaled (MulCt -> Relinearize ->
+/// Rescale); z1 = 0.25 x y + x y rescaled with the product the addition's right operand; z2 = y^2 +
+/// 0.3 y y... written as Add(relin(y * y), 0.3 y at scale 2 y's) with the product left; and one chain
+/// the executor must not fuse (its addition goes to a level drop, not a rescale). Returns the plan and
+/// the indices of z1's addition and of the unfused chain's product.
+fn products_plan() -> (Plan, usize, usize) {
+    let params = CkksParamsLiteral::preset(PRESET).unwrap();
+    let slots = 1usize << params.log_slots;
+    let top = params.max_level() as u32;
+    let s = f64::from(params.log_default_scale);
+    let q = |l: u32| f64::from(params.log_q[l as usize]);
+    let mut instrs: Vec<Instr> = Vec::new();
+    let mut push = |op: CtOp, level: u32, log_scale: f64, free: &[u32]| {
+        let next = instrs.len() as u32;
+        instrs.push(Instr {
+            out: CtId(next),
+            op,
+            level,
+            log_scale,
+            node: Some(0),
+            free_after: free.iter().map(|&v| CtId(v)).collect(),
+        });
+        next
+    };
+    let v = CtId;
+    let x = push(CtOp::Input { input: 0, ct: 0 }, top, s, &[]);
+    let sq = push(CtOp::MulCt { a: v(x), b: v(x) }, top, 2.0 * s, &[]);
+    let r = push(CtOp::Relinearize { x: v(sq) }, top, 2.0 * s, &[sq]);
+    let sy = 2.0 * s - q(top);
+    let y = push(CtOp::Rescale { x: v(r) }, top - 1, sy, &[r]);
+    let d = push(CtOp::DropLevel { x: v(x), levels: 1 }, top - 1, s, &[x]);
+    // z1: addend 0.25 d at scale 2^(s + sy), left; the product d * y right.
+    let c = push(
+        CtOp::MulConst {
+            x: v(d),
+            value: 0.25,
+            pt_log_scale: sy,
+        },
+        top - 1,
+        s + sy,
+        &[],
+    );
+    let m = push(CtOp::MulCt { a: v(d), b: v(y) }, top - 1, s + sy, &[]);
+    let mr = push(CtOp::Relinearize { x: v(m) }, top - 1, s + sy, &[m]);
+    let add1 = push(CtOp::Add { a: v(c), b: v(mr) }, top - 1, s + sy, &[c, mr]);
+    let z1 = push(
+        CtOp::Rescale { x: v(add1) },
+        top - 2,
+        s + sy - q(top - 1),
+        &[add1],
+    );
+    // z2: the product y * y left, the addend 0.3 y at scale 2^(2 sy) right.
+    let m2 = push(CtOp::MulCt { a: v(y), b: v(y) }, top - 1, 2.0 * sy, &[]);
+    let m2r = push(CtOp::Relinearize { x: v(m2) }, top - 1, 2.0 * sy, &[m2]);
+    let c2 = push(
+        CtOp::MulConst {
+            x: v(y),
+            value: 0.3,
+            pt_log_scale: sy,
+        },
+        top - 1,
+        2.0 * sy,
+        &[],
+    );
+    let add2 = push(
+        CtOp::Add {
+            a: v(m2r),
+            b: v(c2),
+        },
+        top - 1,
+        2.0 * sy,
+        &[m2r, c2],
+    );
+    let z2 = push(
+        CtOp::Rescale { x: v(add2) },
+        top - 2,
+        2.0 * sy - q(top - 1),
+        &[add2],
+    );
+    // Not fused: d^2 + 0.5 d * (d's scale), then a level drop instead of a rescale.
+    let m3 = push(CtOp::MulCt { a: v(d), b: v(d) }, top - 1, 2.0 * s, &[]);
+    let m3r = push(CtOp::Relinearize { x: v(m3) }, top - 1, 2.0 * s, &[m3]);
+    let c3 = push(
+        CtOp::MulConst {
+            x: v(d),
+            value: 0.5,
+            pt_log_scale: s,
+        },
+        top - 1,
+        2.0 * s,
+        &[d],
+    );
+    let add3 = push(
+        CtOp::Add {
+            a: v(m3r),
+            b: v(c3),
+        },
+        top - 1,
+        2.0 * s,
+        &[m3r, c3],
+    );
+    let w = push(
+        CtOp::DropLevel {
+            x: v(add3),
+            levels: 1,
+        },
+        top - 2,
+        2.0 * s,
+        &[add3],
+    );
+    let packed = |value: u32, level: u32, log_scale: f64| PackedCt {
+        value: CtId(value),
+        level,
+        log_scale,
+        period: 8,
+        runs: run_of(8),
+    };
+    let sig = |name: &str, value: u32, level: u32, log_scale: f64| TensorSignature {
+        name: name.into(),
+        shape: vec![1, 8],
+        cts: vec![packed(value, level, log_scale)],
+    };
+    let (s1, s2) = (s + sy - q(top - 1), 2.0 * sy - q(top - 1));
+    let plan = Plan {
+        format_version: PLAN_FORMAT_VERSION,
+        model_name: "products".into(),
+        model_fingerprint: "products".into(),
+        source_model: None,
+        params,
+        bootstrap: None,
+        slots,
+        inputs: vec![sig("x", x, top, s)],
+        outputs: vec![
+            sig("y", y, top - 1, sy),
+            sig("z1", z1, top - 2, s1),
+            sig("z2", z2, top - 2, s2),
+            sig("w", w, top - 2, 2.0 * s),
+        ],
+        constants: Vec::new(),
+        instrs,
+        rotations: Vec::new(),
+        needs_conjugation: false,
+        blocks: Vec::new(),
+        domains: Vec::new(),
+        nodes: vec!["n".into()],
+    };
+    (plan, add1 as usize, m3 as usize)
+}
+
+#[test]
+fn fused_products_match_the_unfused_run_and_the_simulator() {
+    let (plan, _, _) = products_plan();
+    verify(&plan).unwrap();
+    let params = params_of(&plan);
+    let keys = generate_keys(&plan, &params, None).unwrap();
+    let x = input();
+    let cts = encrypt_inputs(&plan, &params, &keys.public, std::slice::from_ref(&x)).unwrap();
+    let dec = PlanDecryptor::new(&params, keys.secret).unwrap();
+    let mut exec = PlanExecutor::new(&plan, &params, keys.eval).unwrap();
+    let sim = simulate(&plan, &[x]).unwrap();
+    let run = |exec: &PlanExecutor, schedule| {
+        exec.run(
+            cts.clone(),
+            &ExecOptions {
+                schedule,
+                ..ExecOptions::default()
+            },
+        )
+        .unwrap()
+    };
+    exec.set_product_fusion(false);
+    let plain = run(&exec, Schedule::Sequential);
+    assert_eq!(plain.stats.fused_mul_rescales, 0);
+    exec.set_product_fusion(true);
+    let fused = run(&exec, Schedule::Sequential);
+    // y, z1 and z2; w's chain ends in a level drop.
+    assert_eq!(fused.stats.fused_mul_rescales, 3);
+    assert_eq!(fused.stats.fused_fallbacks, 0);
+    // In parallel: the same ciphertexts bit for bit (every operation is deterministic).
+    let parallel = run(&exec, Schedule::Parallel { width: 2 });
+    assert_eq!(parallel.stats.fused_mul_rescales, 3);
+    assert!(
+        parallel.outputs == fused.outputs,
+        "parallel fused run differs"
+    );
+    // The in-order live-byte count holds the run to it exactly (members hold nothing).
+    assert_eq!(
+        fused.stats.peak_live_bytes,
+        fused.stats.sequential_peak_live_bytes
+    );
+    exec.set_fusion(false);
+    let unfused = run(&exec, Schedule::Sequential);
+    assert_eq!(unfused.stats.fused_mul_rescales, 0);
+    assert!(unfused.outputs == plain.outputs, "sums-only run differs");
+    for (k, sig) in plan.outputs.iter().enumerate() {
+        let (f, u) = (&fused.outputs[k][0], &unfused.outputs[k][0]);
+        // Same level and the same scale to the bit: the fused scales replay the unfused f64 operations.
+        assert_eq!(f.level(), u.level(), "output {k}");
+        assert_eq!(f.scale().to_bits(), u.scale().to_bits(), "output {k}");
+        let got = dec.decrypt_tensor(sig, &fused.outputs[k]).unwrap();
+        let want = dec.decrypt_tensor(sig, &unfused.outputs[k]).unwrap();
+        // Scale 2^40 at N = 2^10: fresh noise ~2^-30 relative, a key switch and a rescale add a few
+        // bits; values O(0.1-1). 2^-20 catches a missing or wrong term (each is >= 0.01 here but for
+        // slots near a zero of sin, which other slots make up for).
+        let err = max_abs(&got, &sim.outputs[k]);
+        assert!(
+            err < 2f64.powi(-20),
+            "output {k}: {err:e}: {got:?} vs {:?}",
+            sim.outputs[k]
+        );
+        assert!(
+            max_abs(&got, &want) < 2f64.powi(-20),
+            "output {k} vs unfused"
+        );
+        assert!(got.iter().any(|v| v.abs() > 1e-2), "trivial output {k}");
+    }
+}
+
+#[test]
+fn fused_product_members_are_still_checked() {
+    // z1's addition annotated one bit off: refused at that instruction, fused or not, though the
+    // fused run never forms its value; likewise the unfused chain's product.
+    for which in 0..2 {
+        let (mut plan, add1, m3) = products_plan();
+        let bad = [add1, m3][which];
+        plan.instrs[bad].log_scale += 1.0;
+        let params = params_of(&plan);
+        let keys = generate_keys(&plan, &params, None).unwrap();
+        let cts = encrypt_inputs(&plan, &params, &keys.public, &[input()]).unwrap();
+        let mut exec = PlanExecutor::new(&plan, &params, keys.eval).unwrap();
+        for unfused in [false, true] {
+            exec.set_fusion(!unfused);
+            let err = exec.run(cts.clone(), &ExecOptions::default()).unwrap_err();
+            match err {
+                ExecError::Diverged { index, .. } => {
+                    assert_eq!(index, bad, "unfused {unfused}");
+                }
+                other => panic!("expected a divergence, got {other}"),
+            }
+        }
+    }
+}

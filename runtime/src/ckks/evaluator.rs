@@ -567,6 +567,42 @@ impl Evaluator {
         self.mul_relin_rescale_with(a, b, Some(addend))
     }
 
+    /// (a * b + addend), relinearised and rescaled, with the sum labelled `sum_scale` before the rescale
+    /// (the result's scale is sum_scale / q_l): for the executor's fused products, whose additions keep
+    /// their left operand's scale and relabel the right one, so the addend's scale may differ from
+    /// a.scale * b.scale by the primes' drift. The addend must be degree 1, at a's level, over a's
+    /// slots; its scale is not checked (the caller's label decides).
+    pub fn mul_relin_rescale_labelled(
+        &self,
+        a: &Ciphertext,
+        b: &Ciphertext,
+        addend: Option<&Ciphertext>,
+        sum_scale: f64,
+    ) -> Result<Ciphertext, RuntimeError> {
+        const OP: &str = "mul_relin_rescale_labelled";
+        if let Some(d) = addend {
+            self.check_ct(OP, d)?;
+            self.check_degree(OP, d)?;
+            if d.level != a.level {
+                return Err(RuntimeError::LevelMismatch {
+                    op: OP,
+                    left: a.level,
+                    right: d.level,
+                });
+            }
+            if d.slots != a.slots {
+                return Err(RuntimeError::SlotMismatch {
+                    op: OP,
+                    left: a.slots,
+                    right: d.slots,
+                });
+            }
+        }
+        let mut r = self.mul_relin_rescale_with(a, b, addend)?;
+        self.set_scale(&mut r, sum_scale / self.params.q()[a.level] as f64)?;
+        Ok(r)
+    }
+
     fn mul_relin_rescale_with(
         &self,
         a: &Ciphertext,

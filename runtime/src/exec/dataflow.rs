@@ -27,7 +27,8 @@ pub(crate) struct Dataflow {
     /// Per constant, how many instructions encode it (`constants`).
     pub constant_uses: HashMap<PtId, usize>,
     /// Per instruction, the values it reads when it runs: its operands, except under fusion (a fused
-    /// sum's members read nothing, its root every product's operand).
+    /// sum's members read nothing, its root every product's operand; a fused product's root reads
+    /// the product's operands and the addend).
     pub reads: Vec<Vec<CtId>>,
     /// Per instruction, the constants it encodes (the same exception).
     pub constants: Vec<Vec<PtId>>,
@@ -52,9 +53,10 @@ impl Dataflow {
         Self::with(plan, Fusion::none(plan))
     }
 
-    /// With the plan's multiply-accumulate trees fused (`Fusion::find`).
-    pub fn fused(plan: &Plan) -> Self {
-        Self::with(plan, Fusion::find(plan))
+    /// With the plan's multiply-accumulate trees fused, and its product chains if `products`
+    /// (`Fusion::find`).
+    pub fn fused(plan: &Plan, products: bool) -> Self {
+        Self::with(plan, Fusion::find(plan, products))
     }
 
     fn with(plan: &Plan, fusion: Fusion) -> Self {
@@ -69,6 +71,21 @@ impl Dataflow {
                 let leaves = sum.leaves.iter().map(|&l| &plan.instrs[l].op);
                 reads.push(leaves.clone().flat_map(CtOp::operands).collect());
                 constants.push(leaves.filter_map(CtOp::constant).collect());
+            } else if let Some(p) = fusion.product_at(index) {
+                // The product's operands and the addition's other operand.
+                let mut r = plan.instrs[p.mul].op.operands();
+                if let Some(a) = p.add {
+                    let relinearised = plan.instrs[p.relin].out;
+                    r.extend(
+                        plan.instrs[a]
+                            .op
+                            .operands()
+                            .into_iter()
+                            .filter(|&v| v != relinearised),
+                    );
+                }
+                reads.push(r);
+                constants.push(Vec::new());
             } else {
                 reads.push(ins.op.operands());
                 constants.push(ins.op.constant().into_iter().collect());
@@ -185,7 +202,8 @@ fn sequential_peak(
     let mut live: HashMap<CtId, u64> = HashMap::new();
     let (mut live_bytes, mut hoisted, mut hoisted_bytes) = (0u64, 0usize, 0u64);
     let (mut peak, mut peak_bytes) = (0, 0);
-    // A fused sum's members free nothing themselves: their root reads what they free, so it goes then.
+    // A fused sum's (or product's) members free nothing themselves: their root reads what they free, so
+    // it goes then.
     let mut deferred: HashMap<usize, Vec<CtId>> = HashMap::new();
     for (index, ins) in plan.instrs.iter().enumerate() {
         if is_follower[index] {
@@ -194,9 +212,8 @@ fn sequential_peak(
         }
         hoisted += followers[index].len();
         hoisted_bytes += followers[index].iter().map(|&j| own_bytes[j]).sum::<u64>();
-        // A fused sum's members hold nothing.
-        if let crate::exec::fusion::Role::Member(k) = fusion.role[index] {
-            let root = fusion.sums[k].root();
+        // A fused sum's or product's members hold nothing.
+        if let Some(root) = fusion.root_of(index) {
             deferred
                 .entry(root)
                 .or_default()

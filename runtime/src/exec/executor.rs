@@ -78,10 +78,14 @@ pub struct ExecStats {
     pub widest_batch: usize,
     /// Fused multiply-accumulate trees run (`exec::fusion`: a tree of additions over plaintext
     /// products evaluated as one multiply-accumulate), the products they held, and those that ran
-    /// one instruction at a time because the kernel does not take their operands (degree-2 products).
+    /// one instruction at a time because the kernel does not take their operands (degree-2 products;
+    /// also fused product chains run one by one, see `fused_mul_rescales`).
     pub fused_sums: usize,
     pub fused_products: usize,
     pub fused_fallbacks: usize,
+    /// Fused products run (`exec::fusion::FusedProduct`: a ciphertext product, its relinearisation,
+    /// optionally an addition, and the rescale, as one key switch ending in a ModDown + rescale).
+    pub fused_mul_rescales: usize,
     /// Instructions that updated their operand in place because it died there (a relinearisation, an
     /// addition into its left operand, a plaintext product...) instead of copying it first.
     pub in_place_ops: usize,
@@ -202,6 +206,7 @@ impl ExecStats {
         self.fused_sums += c.fused_sums;
         self.fused_products += c.fused_products;
         self.fused_fallbacks += c.fused_fallbacks;
+        self.fused_mul_rescales += c.fused_mul_rescales;
         self.in_place_ops += c.in_place_ops;
     }
 }
@@ -217,6 +222,7 @@ struct StepCounts {
     fused_sums: usize,
     fused_products: usize,
     fused_fallbacks: usize,
+    fused_mul_rescales: usize,
     in_place_ops: usize,
 }
 
@@ -377,7 +383,10 @@ pub struct PlanExecutor<'p> {
     flow: Dataflow,
     /// The same without fusion, built on the first run that asks for it (`set_fusion(false)`).
     unfused_flow: OnceLock<Dataflow>,
+    /// With the sums fused but not the product chains (`set_product_fusion(false)`).
+    sums_flow: OnceLock<Dataflow>,
     fuse: bool,
+    fuse_products: bool,
     /// The keys read from the key file per run, when the executor was opened on one.
     lazy: Option<LazyKeys>,
     /// The evaluator, and which circuit phase's keys it holds (an executor on a key file with several
@@ -553,9 +562,11 @@ impl<'p> PlanExecutor<'p> {
             encoder: Encoder::new(params),
             drift_budget: 64.0 * drift,
             product_scales: exact_product_scales(plan, params),
-            flow: Dataflow::fused(plan),
+            flow: Dataflow::fused(plan, true),
             unfused_flow: OnceLock::new(),
+            sums_flow: OnceLock::new(),
             fuse: true,
+            fuse_products: true,
             lazy,
             engine: RwLock::new(EngineSlot {
                 engine: Some(engine),
@@ -646,10 +657,20 @@ impl<'p> PlanExecutor<'p> {
         &self.params
     }
 
-    /// Whether runs fuse the plan's multiply-accumulate trees (`exec::fusion`; on by default). The
-    /// ciphertexts are the same bit for bit either way (tested); off is for comparisons.
+    /// Whether runs fuse the plan's multiply-accumulate trees and (unless `set_product_fusion(false)`)
+    /// its product chains (`exec::fusion`; on by default). The fused sums give the same ciphertexts
+    /// bit for bit (tested), the fused products the same within their rounding (one division by
+    /// P q_l instead of two); off is for comparisons.
     pub fn set_fusion(&mut self, on: bool) {
         self.fuse = on;
+    }
+
+    /// Whether runs (with fusion on) also fuse the plan's product chains, MulCt -> Relinearize ->
+    /// [Add] -> Rescale, into one key switch ending in a ModDown + rescale (`exec::fusion`; on by
+    /// default). Unlike the sums, this changes the ciphertexts: one rounding division by P q_l instead
+    /// of one by P and one by q_l (tested against the unfused run and the simulator).
+    pub fn set_product_fusion(&mut self, on: bool) {
+        self.fuse_products = on;
     }
 
     /// The tolerance on log2(scale) of the check after each instruction.
@@ -710,8 +731,10 @@ impl<'p> PlanExecutor<'p> {
         options: &ExecOptions,
     ) -> Result<ExecOutput, ExecError> {
         let plan = self.plan;
-        let flow = if self.fuse {
+        let flow = if self.fuse && self.fuse_products {
             &self.flow
+        } else if self.fuse {
+            self.sums_flow.get_or_init(|| Dataflow::fused(plan, false))
         } else {
             self.unfused_flow.get_or_init(|| Dataflow::new(plan))
         };
@@ -877,6 +900,10 @@ impl<'p> PlanExecutor<'p> {
                     // A fused sum is its products (and their additions) in one kernel.
                     if flow.fusion.sum_at(step.index).is_some() {
                         stats.op_seconds.ct_pt_mults += share;
+                    } else if flow.fusion.product_at(step.index).is_some() {
+                        // A fused product is a ciphertext product whose relinearisation also
+                        // rescales: its time goes to the products (its rescale's to none).
+                        stats.op_seconds.ct_ct_mults += share;
                     } else {
                         *stats.op_seconds.slot(&plan.instrs[step.index].op) += share;
                     }
@@ -1204,6 +1231,17 @@ impl<'p> PlanExecutor<'p> {
                 None => get(v).cloned(),
             }
         };
+        if let Some(product) = flow.fusion.product_at(index) {
+            let result = self.fused_product(eval, product, values, &mut counts)?;
+            self.check(index, ins, &result)?;
+            return Ok(Step {
+                index,
+                seconds: started.elapsed().as_secs_f64(),
+                result,
+                hoisted,
+                counts,
+            });
+        }
         if let Some(sum) = flow.fusion.sum_at(index) {
             let result = self.fused_sum(eval, sum, values, cache, &mut counts)?;
             self.check(index, ins, &result)?;
@@ -1591,6 +1629,171 @@ impl<'p> PlanExecutor<'p> {
             scale,
             slots: x0.slots,
             fingerprint: x0.fingerprint,
+        })
+    }
+
+    /// A fused product (`exec::fusion::FusedProduct`) at its rescale: the tensor of a and b plus the
+    /// addend, relinearised and rescaled by one key switch whose ModDown also divides by q_l
+    /// (`Evaluator::mul_relin_rescale_labelled`). The scales are the unfused run's f64 operations (the
+    /// product's a.scale * b.scale; an addition keeps its left operand's and relabels the right one,
+    /// counted as unfused; the rescale divides by q_l), and every member is checked against the plan at
+    /// its level and replayed scale (the root by the caller). Operands the fused kernel does not take
+    /// (a degree-2 operand, levels that differ, level 0) go through the instructions one by one,
+    /// whose evaluator checks then say what is wrong.
+    fn fused_product(
+        &self,
+        eval: &Evaluator,
+        p: &crate::exec::fusion::FusedProduct,
+        values: &HashMap<CtId, Ciphertext>,
+        counts: &mut StepCounts,
+    ) -> Result<Ciphertext, ExecError> {
+        let plan = self.plan;
+        let get = |index: usize, v: CtId| {
+            values.get(&v).ok_or_else(|| ExecError::Malformed {
+                index,
+                op: plan.instrs[index].op.name(),
+                what: format!("value {v} is used before it is defined or after it was freed"),
+            })
+        };
+        let malformed = |index: usize, what: &str| ExecError::Malformed {
+            index,
+            op: plan.instrs[index].op.name(),
+            what: what.into(),
+        };
+        let CtOp::MulCt { a, b } = plan.instrs[p.mul].op else {
+            return Err(malformed(
+                p.mul,
+                "a fused product's head is not a ciphertext product",
+            ));
+        };
+        let (av, bv) = (get(p.mul, a)?, get(p.mul, b)?);
+        let relinearised = plan.instrs[p.relin].out;
+        // The addend, and whether the product is the addition's left operand (whose scale it keeps).
+        let addend = match p.add {
+            None => None,
+            Some(k) => {
+                let CtOp::Add { a: l, b: r } = plan.instrs[k].op else {
+                    return Err(malformed(k, "a fused product's addition is not an Add"));
+                };
+                let (other, product_left) = if l == relinearised {
+                    (r, true)
+                } else {
+                    (l, false)
+                };
+                Some((k, get(k, other)?, product_left))
+            }
+        };
+        let level = av.level();
+        let fusable = bv.level() == level
+            && level >= 1
+            && av.polys.len() == 2
+            && bv.polys.len() == 2
+            && av.slots == bv.slots
+            && addend.as_ref().is_none_or(|(_, d, _)| {
+                d.level() == level && d.polys.len() == 2 && d.slots == av.slots
+            })
+            && self.params.moddown_rescale(level).is_some();
+        if !fusable {
+            counts.fused_fallbacks += 1;
+            return self.product_one_by_one(eval, p, values, counts);
+        }
+        let product_scale = av.scale() * bv.scale();
+        self.check_at(p.mul, &plan.instrs[p.mul], level, product_scale)?;
+        self.check_at(p.relin, &plan.instrs[p.relin], level, product_scale)?;
+        let mut sum_scale = product_scale;
+        if let Some((k, d, product_left)) = &addend {
+            let (left, right) = if *product_left {
+                (product_scale, d.scale())
+            } else {
+                (d.scale(), product_scale)
+            };
+            // As `aligned_to` counts a relabelling.
+            if left != right {
+                let rel = (left / right - 1.0).abs();
+                if rel > 1e-12 {
+                    counts.scale_alignments += 1;
+                    counts.max_alignment_rel = counts.max_alignment_rel.max(rel);
+                }
+            }
+            sum_scale = left;
+            self.check_at(*k, &plan.instrs[*k], level, sum_scale)?;
+        }
+        let rescale = &plan.instrs[p.rescale];
+        let wrap = |source: RuntimeError| ExecError::Instr {
+            index: p.rescale,
+            op: rescale.op.name(),
+            node: node_label(plan, rescale),
+            source,
+        };
+        let r = eval
+            .mul_relin_rescale_labelled(av, bv, addend.as_ref().map(|(_, d, _)| *d), sum_scale)
+            .map_err(wrap)?;
+        counts.fused_mul_rescales += 1;
+        Ok(r)
+    }
+
+    /// A fused product's instructions one by one, as the unfused run does them (each checked; the root
+    /// by the caller).
+    fn product_one_by_one(
+        &self,
+        eval: &Evaluator,
+        p: &crate::exec::fusion::FusedProduct,
+        values: &HashMap<CtId, Ciphertext>,
+        counts: &mut StepCounts,
+    ) -> Result<Ciphertext, ExecError> {
+        let plan = self.plan;
+        let mut current: Option<Ciphertext> = None;
+        let mut order = p.members();
+        order.push(p.rescale);
+        for index in order {
+            let ins = &plan.instrs[index];
+            let op = ins.op.name();
+            let wrap = |source: RuntimeError| ExecError::Instr {
+                index,
+                op,
+                node: node_label(plan, ins),
+                source,
+            };
+            let get = |v: CtId| {
+                values.get(&v).ok_or_else(|| ExecError::Malformed {
+                    index,
+                    op,
+                    what: format!("value {v} is used before it is defined or after it was freed"),
+                })
+            };
+            let missing = || ExecError::Malformed {
+                index,
+                op,
+                what: "a fused product's chain is broken".into(),
+            };
+            let r = match (ins.op.clone(), current.take()) {
+                (CtOp::MulCt { a, b }, None) => {
+                    eval.mul_no_relin(get(a)?, get(b)?).map_err(wrap)?
+                }
+                (CtOp::Relinearize { .. }, Some(mut t)) => {
+                    eval.relinearize_assign(&mut t).map_err(wrap)?;
+                    t
+                }
+                (CtOp::Add { a, b }, Some(t)) => {
+                    let relinearised = plan.instrs[p.relin].out;
+                    if a == relinearised {
+                        add_aligned(eval, &ins.op, &t, get(b)?, counts).map_err(wrap)?
+                    } else {
+                        add_aligned(eval, &ins.op, get(a)?, &t, counts).map_err(wrap)?
+                    }
+                }
+                (CtOp::Rescale { .. }, Some(t)) => eval.rescale(&t).map_err(wrap)?,
+                _ => return Err(missing()),
+            };
+            if index != p.rescale {
+                self.check(index, ins, &r)?;
+            }
+            current = Some(r);
+        }
+        current.ok_or_else(|| ExecError::Malformed {
+            index: p.rescale,
+            op: "rescale",
+            what: "a fused product without its rescale".into(),
         })
     }
 

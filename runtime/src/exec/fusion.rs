@@ -17,6 +17,17 @@
 //! nothing they read is freed or dropped from the plaintext cache before the root runs. The level and
 //! scale of every member is still checked against the plan, at the root.
 //!
+//! Products (session 9). A ciphertext product whose tensor is read only by its relinearisation, whose
+//! relinearisation is read only by a rescale, or by one addition (of any degree-1 value at the same
+//! level) read only by a rescale, is a `FusedProduct`: the root (the rescale) forms the tensor, adds
+//! the addend to its degree-0 and degree-1 parts, key-switches the degree-2 part and divides by P q_l
+//! in one ModDown (`Evaluator::mul_relin_rescale_labelled`), instead of a ModDown to Q_l and then a
+//! rescale's own transforms. This is the ReLU polynomials' shape (CompG: x^2 then rescaled, c x^3 + x
+//! then rescaled). The result is not the unfused ciphertext bit for bit (one rounding division
+//! instead of two, so its error is at most the unfused one's), which is why it has its own switch
+//! (`PlanExecutor::set_product_fusion`); its scale and every member's level and scale are the
+//! unfused run's.
+//!
 //! Why not the double-hoisted `Evaluator::rotate_mul_plain_sum`: in the small model's plan every such
 //! tree sums the rotations of a hoist group that several giant steps share (148 trees of 3-23
 //! products, every rotation read by several trees), so a per-tree decomposition would repeat
@@ -54,6 +65,29 @@ impl FusedSum {
     }
 }
 
+/// A ciphertext product, its relinearisation, optionally one addition, and the rescale of the result,
+/// evaluated at the rescale as one key switch ending in a fused ModDown + rescale.
+#[derive(Clone, Debug, PartialEq)]
+pub(crate) struct FusedProduct {
+    /// The `MulCt` instruction.
+    pub mul: usize,
+    /// The `Relinearize` of its tensor.
+    pub relin: usize,
+    /// The `Add` of the relinearised product and another value, if any.
+    pub add: Option<usize>,
+    /// The `Rescale` (the root).
+    pub rescale: usize,
+}
+
+impl FusedProduct {
+    /// Every instruction but the root, in plan order.
+    pub fn members(&self) -> Vec<usize> {
+        let mut m = vec![self.mul, self.relin];
+        m.extend(self.add);
+        m
+    }
+}
+
 /// What fusion makes of an instruction.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub(crate) enum Role {
@@ -63,6 +97,10 @@ pub(crate) enum Role {
     Member(usize),
     /// The root addition of the fused sum with this index: computes the whole tree.
     Root(usize),
+    /// A product, relinearisation or addition of the fused product with this index: a no-op.
+    ProductMember(usize),
+    /// The rescale of the fused product with this index: computes it.
+    ProductRoot(usize),
 }
 
 /// The fused sums of a plan, and every instruction's role.
@@ -70,6 +108,7 @@ pub(crate) enum Role {
 pub(crate) struct Fusion {
     pub role: Vec<Role>,
     pub sums: Vec<FusedSum>,
+    pub products: Vec<FusedProduct>,
 }
 
 impl Fusion {
@@ -78,11 +117,13 @@ impl Fusion {
         Self {
             role: vec![Role::Alone; plan.instrs.len()],
             sums: Vec::new(),
+            products: Vec::new(),
         }
     }
 
-    /// The maximal trees of single-reader additions over single-reader plaintext products.
-    pub fn find(plan: &Plan) -> Self {
+    /// The maximal trees of single-reader additions over single-reader plaintext products, and (with
+    /// `products`) the fused products.
+    pub fn find(plan: &Plan, products: bool) -> Self {
         let mut fusion = Self::none(plan);
         // Readers of each value: operand slots, plan outputs and block markers.
         let mut readers: HashMap<CtId, usize> = HashMap::new();
@@ -151,11 +192,97 @@ impl Fusion {
             fusion.role[tree.root()] = Role::Root(k);
         }
         fusion.sums = done;
+        if products {
+            fusion.find_products(plan, &readers);
+        }
         fusion
     }
 
+    /// The chains MulCt -> Relinearize -> [Add] -> Rescale in which each value but the last has exactly
+    /// one reader, the next instruction of the chain (instructions not already in a fused sum).
+    fn find_products(&mut self, plan: &Plan, readers: &HashMap<CtId, usize>) {
+        let single = |v: CtId| readers.get(&v).copied() == Some(1);
+        // The one instruction reading each single-reader value.
+        let mut reader_of: HashMap<CtId, usize> = HashMap::new();
+        for (index, ins) in plan.instrs.iter().enumerate() {
+            for v in ins.op.operands() {
+                if single(v) {
+                    reader_of.insert(v, index);
+                }
+            }
+        }
+        let next = |v: CtId| {
+            if single(v) {
+                reader_of.get(&v).copied()
+            } else {
+                None
+            }
+        };
+        for (mul, ins) in plan.instrs.iter().enumerate() {
+            if !matches!(ins.op, CtOp::MulCt { .. }) || self.role[mul] != Role::Alone {
+                continue;
+            }
+            let Some(relin) = next(ins.out) else { continue };
+            let r = &plan.instrs[relin];
+            if !matches!(r.op, CtOp::Relinearize { x } if x == ins.out) {
+                continue;
+            }
+            let Some(after) = next(r.out) else { continue };
+            let (add, rescale) = match plan.instrs[after].op {
+                CtOp::Rescale { .. } => (None, after),
+                CtOp::Add { a, b } if a != b => {
+                    let Some(s) = next(plan.instrs[after].out) else {
+                        continue;
+                    };
+                    (Some(after), s)
+                }
+                _ => continue,
+            };
+            if !matches!(plan.instrs[rescale].op, CtOp::Rescale { .. }) {
+                continue;
+            }
+            let chain = [Some(mul), Some(relin), add, Some(rescale)];
+            if chain.iter().flatten().any(|&i| self.role[i] != Role::Alone) {
+                continue;
+            }
+            let k = self.products.len();
+            let p = FusedProduct {
+                mul,
+                relin,
+                add,
+                rescale,
+            };
+            for m in p.members() {
+                self.role[m] = Role::ProductMember(k);
+            }
+            self.role[rescale] = Role::ProductRoot(k);
+            self.products.push(p);
+        }
+    }
+
+    /// A no-op of a fused sum or product (its root computes it).
     pub fn is_member(&self, index: usize) -> bool {
-        matches!(self.role.get(index), Some(Role::Member(_)))
+        matches!(
+            self.role.get(index),
+            Some(Role::Member(_) | Role::ProductMember(_))
+        )
+    }
+
+    /// The root of the fused sum or product instruction `index` is a member of.
+    pub fn root_of(&self, index: usize) -> Option<usize> {
+        match self.role.get(index) {
+            Some(Role::Member(k)) => self.sums.get(*k).map(FusedSum::root),
+            Some(Role::ProductMember(k)) => self.products.get(*k).map(|p| p.rescale),
+            _ => None,
+        }
+    }
+
+    /// The fused product `index` is the root of.
+    pub fn product_at(&self, index: usize) -> Option<&FusedProduct> {
+        match self.role.get(index) {
+            Some(Role::ProductRoot(k)) => self.products.get(*k),
+            _ => None,
+        }
     }
 
     /// The fused sum `index` is the root of.
