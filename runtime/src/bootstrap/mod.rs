@@ -370,9 +370,13 @@ impl Bootstrapper {
         let gap = circuit.gap();
         let label = params.q()[0] as f64 * circuit.boot.k_range * gap as f64;
         let boost = circuit.scale_boost(label);
-        let mut x = self.mod_raise(&low, boost)?;
+        let rotations = circuit.trace_rotations();
+        let mut x = if rotations.is_empty() {
+            self.mod_raise(&low, boost)?
+        } else {
+            self.mod_raise_traced(&low, boost, &rotations)?
+        };
         self.eval.set_scale(&mut x, label * boost as f64)?;
-        let mut x = self.trace(&circuit.trace_rotations(), x)?;
         x.slots = layout.view();
         lap("mod_raise", "coeffs_to_slots", &mut phases);
         let c2s_stages = circuit.c2s.len();
@@ -498,6 +502,67 @@ impl Bootstrapper {
     /// prime, 2^6 at N = 2^16; C2S's first diagonals then need 2^60, not 2^66: no i128 encoding).
     fn mod_raise(&self, ct: &Ciphertext, boost: u64) -> Result<Ciphertext, RuntimeError> {
         let params = &self.circuit.params;
+        let (mut r0, r1) = self.raise(ct, boost)?;
+        let top = params.max_level();
+        let (d0, d1) = profile::timed("back to the dense secret (key switch)", top, 1, || {
+            let dec = decompose(params, &r1);
+            switch_key(params, &dec, &self.from_sparse, None)
+        });
+        params.ring().add_assign(&mut r0, &d0);
+        Ok(Ciphertext {
+            polys: vec![r0, d1],
+            level: top,
+            scale: ct.scale,
+            slots: ct.slots,
+            fingerprint: ct.fingerprint,
+        })
+    }
+
+    /// `mod_raise` followed by the trace over `rotations` (`trace`), the back-switch's output kept in the
+    /// extended basis Q_L P for the trace's first rotation (as the trace keeps its running sum): the
+    /// back-switch skips its ModDown of d_0 (P r_0 + d_0 stands for r_0 + ModDown(d_0)), and the first
+    /// rotation, which now brings the sum's c_1 down like the later ones (`keyswitch::image_extended`),
+    /// does without the two lifts of (c_0, c_1) to Q_L P. One ModDown and two lifts fewer a bootstrap,
+    /// and one rounding fewer (the back-switch's is the trace's final ModDown's).
+    fn mod_raise_traced(
+        &self,
+        ct: &Ciphertext,
+        boost: u64,
+        rotations: &[i64],
+    ) -> Result<Ciphertext, RuntimeError> {
+        use crate::ckks::keyswitch::{key_inner_product, lift_by_p, mod_down};
+        let params = &self.circuit.params;
+        let (r0, r1) = self.raise(ct, boost)?;
+        let top = params.max_level();
+        let keys = trace_keys(&self.eval, rotations, top)?;
+        let (mut e0, e1) = profile::timed(
+            "back to the dense secret (key switch, in Q_l P)",
+            top,
+            1,
+            || {
+                let dec = decompose(params, &r1);
+                key_inner_product(params, &dec, &self.from_sparse, None)
+            },
+        );
+        lift_by_p(params, &mut e0, &r0);
+        drop((r0, r1));
+        let (e0, e1) = trace_chain(&self.eval, &keys, top, e0, e1);
+        let (c0, c1) = profile::timed("trace ModDown (Q_l P -> Q_l)", top, 2, || {
+            rayon::join(|| mod_down(params, e0), || mod_down(params, e1))
+        });
+        Ok(Ciphertext {
+            polys: vec![c0, c1],
+            level: top,
+            scale: ct.scale,
+            slots: ct.slots,
+            fingerprint: ct.fingerprint,
+        })
+    }
+
+    /// Encapsulation, ModRaise to the top level and the multiplication by `boost` (`mod_raise`), under
+    /// the sparse secret.
+    fn raise(&self, ct: &Ciphertext, boost: u64) -> Result<(RnsPoly, RnsPoly), RuntimeError> {
+        let params = &self.circuit.params;
         let (c0, c1) = profile::timed("encapsulation (key switch mod q_0 p')", 0, 1, || {
             self.to_sparse
                 .switch(&self.encapsulation_ring, &ct.polys[0], &ct.polys[1])
@@ -524,24 +589,7 @@ impl Bootstrapper {
         check_key_level("bootstrap", &self.from_sparse, top, || {
             "the switch back from the sparse secret".into()
         })?;
-        let (d0, d1) = profile::timed("back to the dense secret (key switch)", top, 1, || {
-            let dec = decompose(params, &r1);
-            switch_key(params, &dec, &self.from_sparse, None)
-        });
-        params.ring().add_assign(&mut r0, &d0);
-        Ok(Ciphertext {
-            polys: vec![r0, d1],
-            level: top,
-            scale: ct.scale,
-            slots: ct.slots,
-            fingerprint: ct.fingerprint,
-        })
-    }
-
-    /// The trace of the sparse packing, x <- x + rot_k(x) for each of `rotations`, in the extended
-    /// basis (`trace_extended`).
-    fn trace(&self, rotations: &[i64], x: Ciphertext) -> Result<Ciphertext, RuntimeError> {
-        trace_extended(&self.eval, rotations, x)
+        Ok((r0, r1))
     }
 
     /// Multiplies by i (or -i) exactly: X^(N/2) evaluates to i in every slot, so no level is used.
@@ -570,10 +618,7 @@ pub fn trace_extended(
     rotations: &[i64],
     x: Ciphertext,
 ) -> Result<Ciphertext, RuntimeError> {
-    use crate::ckks::keyswitch::{
-        hoisted_image_extended, image_extended, lift_to_extended, mod_down,
-    };
-    use crate::ring::automorphism::galois_element_for_rotation;
+    use crate::ckks::keyswitch::{hoisted_image_extended, lift_to_extended, mod_down};
     const OP: &str = "bootstrap trace";
     if rotations.is_empty() {
         return Ok(x);
@@ -587,21 +632,8 @@ pub fn trace_extended(
             degree: x.degree(),
         });
     }
-    let keys = rotations
-        .iter()
-        .map(|&k| {
-            let g = galois_element_for_rotation(k, params.n());
-            let (key, perm) = eval
-                .galois_key(g)
-                .ok_or_else(|| RuntimeError::MissingGaloisKey {
-                    op: OP,
-                    what: format!("rotation by {k}"),
-                })?;
-            check_key_level(OP, key, level, || format!("rotation by {k}"))?;
-            Ok((key, perm))
-        })
-        .collect::<Result<Vec<_>, RuntimeError>>()?;
-    let (mut e0, mut e1) = profile::timed(
+    let keys = trace_keys(eval, rotations, level)?;
+    let (e0, e1) = profile::timed(
         "trace rotation (double-hoisted: in Q_l P)",
         level,
         1,
@@ -621,7 +653,55 @@ pub fn trace_extended(
             (e0, e1)
         },
     );
-    for &(key, perm) in &keys[1..] {
+    let (e0, e1) = trace_chain(eval, &keys[1..], level, e0, e1);
+    let (r0, r1) = profile::timed("trace ModDown (Q_l P -> Q_l)", level, 2, || {
+        rayon::join(|| mod_down(params, e0), || mod_down(params, e1))
+    });
+    Ok(Ciphertext {
+        polys: vec![r0, r1],
+        ..x
+    })
+}
+
+/// The trace's rotation keys (and their NTT permutations) for `rotations`, checked to serve `level`.
+fn trace_keys<'e>(
+    eval: &'e Evaluator,
+    rotations: &[i64],
+    level: usize,
+) -> Result<Vec<(&'e SwitchingKey, &'e [u32])>, RuntimeError> {
+    use crate::ring::automorphism::galois_element_for_rotation;
+    const OP: &str = "bootstrap trace";
+    let params = eval.params();
+    rotations
+        .iter()
+        .map(|&k| {
+            let g = galois_element_for_rotation(k, params.n());
+            let (key, perm) = eval
+                .galois_key(g)
+                .ok_or_else(|| RuntimeError::MissingGaloisKey {
+                    op: OP,
+                    what: format!("rotation by {k}"),
+                })?;
+            check_key_level(OP, key, level, || format!("rotation by {k}"))?;
+            Ok((key, perm))
+        })
+        .collect()
+}
+
+/// x <- x + rot(x) for each of `keys` on (e0, e1) in the extended basis Q_l P (`level` = l): each image
+/// brings only the running sum's c_1 down for its key switch (`keyswitch::image_extended`); the sum
+/// stays in Q_l P.
+fn trace_chain(
+    eval: &Evaluator,
+    keys: &[(&SwitchingKey, &[u32])],
+    level: usize,
+    mut e0: RnsPoly,
+    mut e1: RnsPoly,
+) -> (RnsPoly, RnsPoly) {
+    use crate::ckks::keyswitch::image_extended;
+    let params = eval.params();
+    let ring = params.ring();
+    for &(key, perm) in keys {
         profile::timed(
             "trace rotation (double-hoisted: in Q_l P)",
             level,
@@ -639,13 +719,7 @@ pub fn trace_extended(
             },
         );
     }
-    let (r0, r1) = profile::timed("trace ModDown (Q_l P -> Q_l)", level, 2, || {
-        rayon::join(|| mod_down(params, e0), || mod_down(params, e1))
-    });
-    Ok(Ciphertext {
-        polys: vec![r0, r1],
-        ..x
-    })
+    (e0, e1)
 }
 
 /// Keys for the circuit plus `extra_rotations` for the computation, generated on the client. The

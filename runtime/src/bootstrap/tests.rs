@@ -453,7 +453,7 @@ fn baby_polynomial_combination_matches_the_evaluator() {
     }
 }
 
-/// The sparse packing's trace in the extended basis (`Bootstrapper::trace`: one ModDown per rotation and
+/// The sparse packing's trace in the extended basis (`trace_extended`: one ModDown per rotation and
 /// one at the end) decrypts to the plain trace sum_j rot_(n j)(v) (n = 2^5 slots, gap 32 at N = 2^11,
 /// 5 chained rotations at the top level), as the rotation chain with the evaluator's `rotate` does, and
 /// the two agree to within their noise. Tolerance 2^-16: the trace sums the fresh encryption noise of
@@ -487,7 +487,7 @@ fn extended_basis_trace_matches_the_rotation_chain() {
                 .unwrap(),
         )
         .unwrap();
-    let got = boot.trace(&rotations, ct.clone()).unwrap();
+    let got = crate::bootstrap::trace_extended(eval, &rotations, ct.clone()).unwrap();
     assert_eq!((got.level, got.scale), (ct.level, ct.scale));
     let mut chain = ct;
     for &k in &rotations {
@@ -641,4 +641,69 @@ fn evalmod_relabelled_doublings_match_the_multiplied_ones() {
     }
     let r = outs[1] / outs[0];
     assert!((r - 2.0).abs() < 2e-9, "relabelled / multiplied scale {r}");
+}
+
+/// The back-switch from the sparse secret left in Q_L P for the trace (`Bootstrapper::mod_raise_traced`)
+/// against ModRaise with its ModDown followed by `trace_extended` (the session 8 path), on the same
+/// raised ciphertext at TEST_INSECURE_BOOT_N11_SPARSE (5 trace rotations, gap 32): same level, and the
+/// decryptions, at the bootstrap's label q_0 K gap boost, agree to 2^-30. The two differ only by the
+/// rounding of the back-switch's ModDown of d_0 (a few units a coefficient, summed over the 32 images of
+/// the trace: ~2^8 units against a label of ~2^60 over N = 2^11 slots); a lost key-switch term or lift
+/// is off by ~Delta / label or more. Both also decrypt to the same values as each other's plain
+/// trace only up to q_0 I, so the independent check of the whole is `bootstrap_refresh`'s sparse test.
+#[test]
+fn back_switch_in_the_extended_basis_matches_the_separate_trace() {
+    use crate::bootstrap::params::TEST_INSECURE_BOOT_N11_SPARSE;
+    let preset = BootstrapPreset::named(TEST_INSECURE_BOOT_N11_SPARSE).unwrap();
+    let params = Parameters::new(&preset.literal, AllowInsecure::YesForTestsOnly).unwrap();
+    let circuit = BootstrapCircuit::new(&params, &preset.boot).unwrap();
+    let rotations = circuit.trace_rotations();
+    assert_eq!(rotations.len(), 5);
+    let label = params.q()[0] as f64 * preset.boot.k_range * circuit.gap() as f64;
+    let boost = circuit.scale_boost(label);
+    let mut keygen = KeyGenerator::new(&params).unwrap();
+    let pk = keygen.public_key();
+    let keys = generate_keys(&circuit, &mut keygen, &[], false).unwrap();
+    let boot = Bootstrapper::new(circuit, keys).unwrap();
+    let eval = boot.evaluator();
+    let encoder = Encoder::new(&params);
+    let mut enc = Encryptor::new(&params, pk).unwrap();
+    let dec = Decryptor::new(keygen.into_secret_key()).unwrap();
+    let slots = 1usize << preset.boot.log_slots;
+    let v: Vec<Complex64> = (0..slots)
+        .map(|i| Complex64::new(((i * 37 % 101) as f64 / 50.0) - 1.0, 0.0))
+        .collect();
+    let ct = enc
+        .encrypt(
+            &encoder
+                .encode_complex(&v, slots, 0, params.default_scale())
+                .unwrap(),
+        )
+        .unwrap();
+    let separate = boot.mod_raise(&ct, boost).unwrap();
+    let mut separate = crate::bootstrap::trace_extended(eval, &rotations, separate).unwrap();
+    let mut fused = boot.mod_raise_traced(&ct, boost, &rotations).unwrap();
+    assert_eq!(fused.level, params.max_level());
+    assert_eq!(fused.level, separate.level);
+    for c in [&mut separate, &mut fused] {
+        eval.set_scale(c, label * boost as f64).unwrap();
+        c.slots = params.max_slots();
+    }
+    let decode =
+        |c: &crate::ckks::Ciphertext| encoder.decode_complex(&dec.decrypt(c).unwrap()).unwrap();
+    let (a, b) = (decode(&separate), decode(&fused));
+    let largest = a.iter().map(|z| z.norm()).fold(0.0, f64::max);
+    let worst = a
+        .iter()
+        .zip(&b)
+        .map(|(x, y)| (x - y).norm())
+        .fold(0.0, f64::max);
+    eprintln!("back-switch in Q_L P: largest value {largest:e}, difference {worst:e}");
+    // The values are t / label of size up to ~K: a non-trivial comparison.
+    assert!(largest > 1e-3, "largest decoded value {largest:e}");
+    assert!(
+        worst < 2f64.powi(-30),
+        "fused back-switch and trace off by 2^{:.1}",
+        worst.log2()
+    );
 }
