@@ -769,6 +769,16 @@ fn infer_plan_json_report() {
     assert!(reported < 5e-3, "max abs error {reported}");
     assert!(r["r2"].as_f64().unwrap() > 0.999, "{}", r["r2"]);
     assert!(r["peak_rss_bytes"].as_u64().unwrap() > 0);
+    // The executor's counters are part of the JSON contract (added in sessions 8 and 9).
+    for key in [
+        "fused_sums",
+        "fused_products",
+        "fused_fallbacks",
+        "in_place_ops",
+        "fused_mul_rescales",
+    ] {
+        assert!(r["run"][key].is_u64(), "run.{key} missing in {text}");
+    }
     let params = &r["params"];
     assert_eq!(params["log_n"], 12);
     assert!(

@@ -118,6 +118,7 @@ pub fn run(args: Args) -> Result<(), CliError> {
             "fused_products": s.fused_products,
             "fused_fallbacks": s.fused_fallbacks,
             "in_place_ops": s.in_place_ops,
+            "fused_mul_rescales": s.fused_mul_rescales,
             "op_seconds": s.op_seconds,
             "peak_rss_snapshot": s.peak_rss,
             "schedule": format!("{:?}", args.schedule),

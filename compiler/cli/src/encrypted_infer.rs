@@ -491,11 +491,15 @@ struct RunReport {
     circuit_keys_read: usize,
     /// Multiply-accumulate trees the executor ran fused (one key switch decomposition and one
     /// ModDown per tree), the plaintext products they held, the products that fell back to one
-    /// instruction at a time, and instructions that updated a dying operand in place.
+    /// instruction at a time (also product chains run one by one), and instructions that updated a
+    /// dying operand in place.
     fused_sums: usize,
     fused_products: usize,
     fused_fallbacks: usize,
     in_place_ops: usize,
+    /// Ciphertext products (MulCt -> Relinearize -> [Add] -> Rescale) run as one key switch ending in
+    /// the rescale.
+    fused_mul_rescales: usize,
     /// What the server held right after the batch in which the peak resident memory last grew
     /// (over all frames).
     peak_rss_snapshot: Option<PeakSnapshot>,
@@ -848,6 +852,7 @@ pub fn run(target: InferTarget<'_>, settings: &InferSettings<'_>) -> Result<(), 
             fused_products: st.fused_products,
             fused_fallbacks: st.fused_fallbacks,
             in_place_ops: st.in_place_ops,
+            fused_mul_rescales: st.fused_mul_rescales,
             peak_rss_snapshot: st.peak_rss.clone().or(run_report.peak_rss_snapshot.take()),
             instructions: st.instructions,
             rotations: st.rotations,
