@@ -332,47 +332,6 @@ impl Source {
         self.read_at(offset, &mut buf)?;
         Ok(buf)
     }
-
-    /// `read_vec` into a pooled word buffer (`ring::scratch`; its first `len` bytes, in memory order,
-    /// hold the bytes read; give it back when done): a key is tens of MB, and a fresh buffer costs a
-    /// page fault and the kernel's zeroing per 4 KiB before the read overwrites it.
-    fn read_pooled(&self, offset: u64, len: u64) -> std::io::Result<Vec<u64>> {
-        let len = usize::try_from(len).map_err(|_| std::io::ErrorKind::InvalidData)?;
-        let mut words = crate::ring::scratch::take(len.div_ceil(8));
-        if let Err(e) = self.read_at(offset, &mut words_as_bytes_mut(&mut words)[..len]) {
-            crate::ring::scratch::give(words);
-            return Err(e);
-        }
-        Ok(words)
-    }
-}
-
-/// The bytes of a word buffer, in memory order.
-fn words_as_bytes(words: &[u64]) -> &[u8] {
-    // SAFETY: u8 has alignment 1 and no invalid bit patterns; the view covers exactly the words'
-    // memory and borrows them for its lifetime.
-    #[expect(
-        unsafe_code,
-        reason = "a byte view of a word buffer (no bytemuck in this crate)"
-    )]
-    unsafe {
-        std::slice::from_raw_parts(words.as_ptr().cast::<u8>(), std::mem::size_of_val(words))
-    }
-}
-
-/// The bytes of a word buffer, in memory order, mutably.
-fn words_as_bytes_mut(words: &mut [u64]) -> &mut [u8] {
-    // SAFETY: as `words_as_bytes`; any byte values make valid words.
-    #[expect(
-        unsafe_code,
-        reason = "a byte view of a word buffer (no bytemuck in this crate)"
-    )]
-    unsafe {
-        std::slice::from_raw_parts_mut(
-            words.as_mut_ptr().cast::<u8>(),
-            std::mem::size_of_val(words),
-        )
-    }
 }
 
 /// Where one item lies.
@@ -1003,15 +962,12 @@ impl EvalKeyFile {
                 ),
             )
         })?;
-        let words = self
+        let bytes = self
             .src
-            .read_pooled(entry.offset, entry.len)
+            .read_vec(entry.offset, entry.len)
             .map_err(io_err(&self.name))?;
-        // `read_pooled` read exactly `entry.len` bytes (a length that did not fit a usize failed there).
-        let bytes = &words_as_bytes(&words)[..entry.len as usize];
-        let parsed = EvaluationKeys::from_bytes_up_to(&self.params, bytes, level);
-        crate::ring::scratch::give(words);
-        let mut one = parsed.map_err(ckks_err(&self.name))?;
+        let mut one = EvaluationKeys::from_bytes_up_to(&self.params, &bytes, level)
+            .map_err(ckks_err(&self.name))?;
         let key = if tag == RELINEARIZATION_TAG {
             one.galois.is_empty().then_some(one.relin.take()).flatten()
         } else {
