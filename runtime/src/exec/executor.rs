@@ -1209,13 +1209,7 @@ impl<'p> PlanExecutor<'p> {
             node: node_label(plan, ins),
             source,
         };
-        let get = |v: CtId| {
-            values.get(&v).ok_or_else(|| ExecError::Malformed {
-                index,
-                op,
-                what: format!("value {v} is used before it is defined or after it was freed"),
-            })
-        };
+        let get = |v: CtId| live_value(values, v, index, op);
         let mut counts = StepCounts::default();
         let mut hoisted = Vec::new();
         let eval = engine.eval();
@@ -1530,11 +1524,7 @@ impl<'p> PlanExecutor<'p> {
                     what: "a fused sum's leaf is not a plaintext product".into(),
                 });
             };
-            let xv = values.get(&x).ok_or_else(|| ExecError::Malformed {
-                index: l,
-                op,
-                what: format!("value {x} is used before it is defined or after it was freed"),
-            })?;
+            let xv = live_value(values, x, l, op)?;
             let pt = self
                 .plain_key(l, ins, values)
                 .and_then(|k| cache.get(&k))
@@ -1648,13 +1638,8 @@ impl<'p> PlanExecutor<'p> {
         counts: &mut StepCounts,
     ) -> Result<Ciphertext, ExecError> {
         let plan = self.plan;
-        let get = |index: usize, v: CtId| {
-            values.get(&v).ok_or_else(|| ExecError::Malformed {
-                index,
-                op: plan.instrs[index].op.name(),
-                what: format!("value {v} is used before it is defined or after it was freed"),
-            })
-        };
+        let get =
+            |index: usize, v: CtId| live_value(values, v, index, plan.instrs[index].op.name());
         let malformed = |index: usize, what: &str| ExecError::Malformed {
             index,
             op: plan.instrs[index].op.name(),
@@ -1754,13 +1739,7 @@ impl<'p> PlanExecutor<'p> {
                 node: node_label(plan, ins),
                 source,
             };
-            let get = |v: CtId| {
-                values.get(&v).ok_or_else(|| ExecError::Malformed {
-                    index,
-                    op,
-                    what: format!("value {v} is used before it is defined or after it was freed"),
-                })
-            };
+            let get = |v: CtId| live_value(values, v, index, op);
             let missing = || ExecError::Malformed {
                 index,
                 op,
@@ -2156,4 +2135,19 @@ fn recompute(
     if let Some(new) = new {
         scale.insert(ins.out, new);
     }
+}
+
+/// The live value `v` read by instruction `index` (`op`), or the error that names the use of a value
+/// not yet defined or already freed (a malformed plan or a liveness bug).
+fn live_value<'v>(
+    values: &'v HashMap<CtId, Ciphertext>,
+    v: CtId,
+    index: usize,
+    op: &'static str,
+) -> Result<&'v Ciphertext, ExecError> {
+    values.get(&v).ok_or_else(|| ExecError::Malformed {
+        index,
+        op,
+        what: format!("value {v} is used before it is defined or after it was freed"),
+    })
 }
