@@ -117,4 +117,9 @@ pub enum RuntimeError {
     Random(String),
     #[error("internal invariant broken: {what}")]
     Internal { what: &'static str },
+    #[error("{op}: {what}")]
+    Unsupported {
+        op: &'static str,
+        what: &'static str,
+    },
 }

@@ -953,6 +953,89 @@ impl BsgsPlan {
         })
     }
 
+    /// `apply` of `ct` and the complex conjugate c of that, as the two sums x + c and x - c, each
+    /// rescaled once to `target_scale`: one conjugation on the extended-basis sum (as
+    /// `apply_plus_conjugate`, where its key-switch noise is negligible) serves both, and four ModDown +
+    /// rescales end them. x + c is twice the real part of the transform, x - c 2i times its imaginary
+    /// part: the paired bootstrap's splits of one complex message into two real ones.
+    pub fn apply_conjugate_split(
+        &self,
+        eval: &Evaluator,
+        encoder: &Encoder,
+        ct: &Ciphertext,
+        target_scale: f64,
+    ) -> Result<(Ciphertext, Ciphertext), RuntimeError> {
+        use crate::ckks::keyswitch::{check_key_level, image_extended, mod_down_rescale};
+        use crate::ring::automorphism::galois_element_for_conjugation;
+        const OP: &str = "linear transform + conjugate split";
+        self.check_input(ct)?;
+        let params = eval.params();
+        let ring = params.ring();
+        let level = ct.level;
+        let g = galois_element_for_conjugation(params.n());
+        let (key, perm) = eval
+            .galois_key(g)
+            .ok_or_else(|| RuntimeError::MissingGaloisKey {
+                op: OP,
+                what: "conjugation".into(),
+            })?;
+        check_key_level(OP, key, level, || "conjugation".into())?;
+        let pt_scale = target_scale * params.q()[level] as f64 / ct.scale;
+        let Some((mut x0, mut x1)) = self.apply_extended(eval, encoder, ct, pt_scale)? else {
+            // The zero map: both sums are zero.
+            let zero = self.apply(eval, encoder, ct, target_scale)?;
+            return Ok((zero.clone(), zero));
+        };
+        let pooled_copy = |x: &RnsPoly| {
+            let mut copy =
+                RnsPoly::pooled_uninit(params.n(), level + 1, params.p().len(), x.form());
+            copy.data_mut().copy_from_slice(x.data());
+            copy
+        };
+        let (c0, c1) = profile::timed("conjugation (double-hoisted: in Q_l P)", level, 1, || {
+            // x1 is kept for the sums: its ModDown works on a (pooled) copy.
+            image_extended(params, &x0, pooled_copy(&x1), key, perm)
+        });
+        let mut y0 = pooled_copy(&x0);
+        let mut y1 = pooled_copy(&x1);
+        ring.add_assign(&mut x0, &c0);
+        ring.add_assign(&mut x1, &c1);
+        ring.sub_assign(&mut y0, &c0);
+        ring.sub_assign(&mut y1, &c1);
+        crate::ring::scratch::give(c0.into_data());
+        crate::ring::scratch::give(c1.into_data());
+        let ((s0, s1), (d0, d1)) =
+            profile::timed("ModDown + rescale (Q_l P -> Q_(l-1))", level, 4, || {
+                rayon::join(
+                    || {
+                        rayon::join(
+                            || mod_down_rescale(params, x0),
+                            || mod_down_rescale(params, x1),
+                        )
+                    },
+                    || {
+                        rayon::join(
+                            || mod_down_rescale(params, y0),
+                            || mod_down_rescale(params, y1),
+                        )
+                    },
+                )
+            });
+        let missing = RuntimeError::Internal {
+            what: "no ModDown+rescale tables at this level",
+        };
+        let out = |p0: Option<RnsPoly>, p1: Option<RnsPoly>| -> Result<Ciphertext, RuntimeError> {
+            Ok(Ciphertext {
+                polys: vec![p0.ok_or(missing.clone())?, p1.ok_or(missing.clone())?],
+                level: level - 1,
+                scale: target_scale,
+                slots: ct.slots,
+                fingerprint: ct.fingerprint,
+            })
+        };
+        Ok((out(s0, s1)?, out(d0, d1)?))
+    }
+
     /// The slot count and level checks of every `apply`.
     fn check_input(&self, ct: &Ciphertext) -> Result<(), RuntimeError> {
         if ct.slots != self.slots {

@@ -50,6 +50,12 @@ pub struct BootstrapCircuit {
     layout: SlotLayout,
     c2s: Vec<BsgsPlan>,
     s2c: Vec<BsgsPlan>,
+    /// SlotsToCoeffs' first stage for a complex message (`Bootstrapper::bootstrap_pair_with`): without
+    /// the real-slot halving of the constant coefficient, and with a factor 1/2 so that the final split
+    /// z +- conj z gives the two messages, not twice them. Same offsets, giant step and scheme as
+    /// `s2c[0]`, hence the same rotations; its diagonals keep their short periods (the halving of one
+    /// entry made `s2c[0]`'s full-length), so it holds little memory. Full real-slot circuits only.
+    s2c_pair_first: Option<BsgsPlan>,
     evalmod: EvalModPoly,
 }
 
@@ -91,20 +97,59 @@ impl BootstrapCircuit {
         // SlotsToCoeffs input: sin(2 pi t / q_0) ≈ 2 pi Delta m / q_0, at the reference Delta.
         let factor = params.q()[0] as f64 / (2.0 * std::f64::consts::PI * params.default_scale());
         let mut s2c_maps = dft::slots_to_coeffs(layout, boot.s2c_levels, factor);
+        let pair_first = (boot.real_slots && layout.is_full())
+            .then(|| s2c_maps.first().cloned())
+            .flatten()
+            .map(|first| first.scaled(Complex64::new(0.5, 0.0)));
         if boot.real_slots && layout.is_full() {
             if let Some(first) = s2c_maps.first_mut() {
                 *first = first.after(&dft::halve_constant_coefficient(layout));
             }
         }
-        let s2c = s2c_maps.iter().map(prepare).collect::<Result<_, _>>()?;
+        let s2c: Vec<BsgsPlan> = s2c_maps.iter().map(prepare).collect::<Result<_, _>>()?;
+        let s2c_pair_first = match (pair_first, s2c.first()) {
+            (Some(t), Some(real)) => Some(
+                t.bsgs_plan_with(real.giant_step(), real.scheme())
+                    .with_slot_coefficients(&encoder)?,
+            ),
+            _ => None,
+        };
         Ok(Self {
             params: params.clone(),
             boot: boot.clone(),
             layout,
             c2s,
             s2c,
+            s2c_pair_first,
             evalmod,
         })
+    }
+
+    /// Whether `Bootstrapper::bootstrap_pair_with` accepts this circuit (full packing, real slots).
+    pub fn can_pair(&self) -> bool {
+        self.layout.is_full() && self.boot.real_slots && self.s2c_pair_first.is_some()
+    }
+
+    /// The rotations the paired bootstrap uses (a subset of `rotations()`: the tests check it).
+    pub fn pair_rotations(&self) -> Vec<i64> {
+        let mut v: Vec<i64> = self
+            .c2s
+            .iter()
+            .chain(self.s2c_pair_first.iter())
+            .chain(self.s2c.iter().skip(1))
+            .flat_map(BsgsPlan::rotations)
+            .collect();
+        v.sort_unstable();
+        v.dedup();
+        v
+    }
+
+    /// Bytes of the stored diagonals of the paired bootstrap's own SlotsToCoeffs first stage (held on
+    /// top of `diagonal_bytes`).
+    pub fn pair_diagonal_bytes(&self) -> usize {
+        self.s2c_pair_first
+            .as_ref()
+            .map_or(0, BsgsPlan::diagonal_bytes)
     }
 
     pub fn params(&self) -> &Parameters {
@@ -312,6 +357,221 @@ impl Bootstrapper {
             });
         }
         Ok(self.bootstrap_timed_with(circuit, ct)?.0)
+    }
+
+    /// Refreshes two real full-slot ciphertexts with one bootstrap; same output level and default
+    /// scale as `bootstrap_with(circuit, a)` / `(circuit, b)`.
+    ///
+    /// The real parts of a and b are packed as one complex message z = Re a + i Re b (one conjugation
+    /// at level 0: (a + i b) + conj(a - i b)), which CoeffsToSlots turns into its coefficient vector
+    /// once; EvalMod runs on both halves of it (twice), SlotsToCoeffs once more on the complex result,
+    /// and its last stage splits z into (z + conj z) / 2 and (z - conj z) / 2i with one conjugation
+    /// before the rescale. Rotation keys: the circuit's own (`BootstrapCircuit::pair_rotations`).
+    ///
+    /// `circuit.can_pair()` must hold. a and b: any levels, the circuit's slot count, degree 1. Their
+    /// scales need not be equal: if they differ, the operand at the higher level (a if both are at one
+    /// level >= 1) is first brought to the other's scale exactly by a product with the constant 1 at
+    /// scale q_1 * (ratio) and a rescale to level 0 (the constant's rounding is ~2^-40 relative); two
+    /// level-0 operands with different scales are a `ScaleMismatch` error.
+    pub fn bootstrap_pair_with(
+        &self,
+        circuit: &BootstrapCircuit,
+        a: &Ciphertext,
+        b: &Ciphertext,
+    ) -> Result<(Ciphertext, Ciphertext), RuntimeError> {
+        let (ours, theirs) = (
+            self.circuit.params.fingerprint(),
+            circuit.params.fingerprint(),
+        );
+        if ours != theirs {
+            return Err(RuntimeError::ForeignOperand {
+                expected: ours,
+                found: theirs,
+            });
+        }
+        let (a, b, _) = self.bootstrap_pair_timed_with(circuit, a, b)?;
+        Ok((a, b))
+    }
+
+    /// `bootstrap_pair_with` on this bootstrapper's circuit, also returning the wall time of each phase
+    /// (ModRaise, CoeffsToSlots, both EvalMods, SlotsToCoeffs), for the benchmark.
+    pub fn bootstrap_pair_timed(
+        &self,
+        a: &Ciphertext,
+        b: &Ciphertext,
+    ) -> Result<(Ciphertext, Ciphertext, PhaseTimes), RuntimeError> {
+        self.bootstrap_pair_timed_with(&self.circuit, a, b)
+    }
+
+    /// Both inputs at level 0 with one scale (see `bootstrap_pair_with`).
+    fn pair_at_level_zero(
+        &self,
+        a: &Ciphertext,
+        b: &Ciphertext,
+    ) -> Result<(Ciphertext, Ciphertext), RuntimeError> {
+        const OP: &str = "bootstrap_pair";
+        if a.scale == b.scale {
+            return Ok((self.eval.drop_level(a, 0)?, self.eval.drop_level(b, 0)?));
+        }
+        // Bring `from` to `to`'s scale at level 1 -> 0: a product with round(q_1 ratio) (an integer
+        // ~2^40 times the ratio) and a rescale by q_1.
+        let align = |from: &Ciphertext, to: f64| -> Result<Ciphertext, RuntimeError> {
+            let one = self.eval.drop_level(from, 1)?;
+            let q1 = self.circuit.params.q()[1] as f64;
+            let mut x = self.eval.mul_const_with_scale(
+                &one,
+                Complex64::new(1.0, 0.0),
+                q1 * to / from.scale,
+            )?;
+            self.eval.rescale_assign(&mut x)?;
+            self.eval.set_scale(&mut x, to)?;
+            Ok(x)
+        };
+        if a.level >= b.level && a.level >= 1 {
+            Ok((align(a, b.scale)?, self.eval.drop_level(b, 0)?))
+        } else if b.level >= 1 {
+            Ok((self.eval.drop_level(a, 0)?, align(b, a.scale)?))
+        } else {
+            Err(RuntimeError::ScaleMismatch {
+                op: OP,
+                left_log2: a.scale.log2(),
+                right_log2: b.scale.log2(),
+            })
+        }
+    }
+
+    /// `bootstrap_pair_with` without the parameter check, with the phase times.
+    fn bootstrap_pair_timed_with(
+        &self,
+        circuit: &BootstrapCircuit,
+        a: &Ciphertext,
+        b: &Ciphertext,
+    ) -> Result<(Ciphertext, Ciphertext, PhaseTimes), RuntimeError> {
+        const OP: &str = "bootstrap_pair";
+        let mut phases = Vec::with_capacity(5);
+        let mut clock = std::time::Instant::now();
+        let mut lap = |name: &'static str, next: &'static str, phases: &mut PhaseTimes| {
+            phases.push((name, clock.elapsed().as_secs_f64()));
+            clock = std::time::Instant::now();
+            profile::set_phase(next);
+        };
+        profile::set_phase("mod_raise");
+        let params = &circuit.params;
+        let layout = circuit.layout;
+        let Some(s2c_first) = circuit
+            .s2c_pair_first
+            .as_ref()
+            .filter(|_| circuit.can_pair())
+        else {
+            return Err(RuntimeError::Unsupported {
+                op: OP,
+                what: "needs a full-slot real-slot circuit (BootstrapCircuit::can_pair)",
+            });
+        };
+        for ct in [a, b] {
+            if ct.slots != layout.slots {
+                return Err(RuntimeError::SlotMismatch {
+                    op: OP,
+                    left: ct.slots,
+                    right: layout.slots,
+                });
+            }
+            if ct.degree() != 1 {
+                return Err(RuntimeError::Degree {
+                    op: OP,
+                    degree: ct.degree(),
+                });
+            }
+        }
+        let (a0, b0) = self.pair_at_level_zero(a, b)?;
+        // u = a + i b, v = a - i b; u + conj v = (a + conj a) + i (b + conj b) = 2 Re a + 2 i Re b: the
+        // real-slot projection of both (as the single bootstrap's x + conj x) with one conjugation.
+        let mut ib = b0;
+        self.mul_by_i(&mut ib, false)?;
+        let mut low = self.eval.add(&a0, &ib)?;
+        let v = self.eval.sub(&a0, &ib)?;
+        drop((a0, ib));
+        let conj = profile::timed("conjugation (key switch)", 0, 1, || self.eval.conjugate(&v))?;
+        drop(v);
+        self.eval.add_assign(&mut low, &conj)?;
+        drop(conj);
+        let doubled = 2.0 * low.scale;
+        self.eval.set_scale(&mut low, doubled)?;
+        let input_scale = low.scale;
+        let label = params.q()[0] as f64 * circuit.boot.k_range;
+        let boost = circuit.scale_boost(label);
+        let mut x = self.mod_raise(&low, boost)?;
+        drop(low);
+        self.eval.set_scale(&mut x, label * boost as f64)?;
+        x.slots = layout.view();
+        lap("mod_raise", "coeffs_to_slots", &mut phases);
+        let c2s_stages = circuit.c2s.len();
+        let mut halves: Option<(Ciphertext, Ciphertext)> = None;
+        for (i, plan) in circuit.c2s.iter().enumerate() {
+            let last = i + 1 == c2s_stages;
+            let headroom = if last {
+                EVALMOD_INPUT_RATIO
+            } else {
+                C2S_HEADROOM
+            };
+            let target = params.q()[x.level - 1] as f64 * headroom;
+            if last {
+                // x +- conj x before the last rescale (as the single bootstrap's x + conj x): Re w and
+                // i Im w of the coefficient vector w (the factor 1/2 is in CoeffsToSlots).
+                halves = Some(plan.apply_conjugate_split(&self.eval, &self.encoder, &x, target)?);
+            } else {
+                x = plan.apply(&self.eval, &self.encoder, &x, target)?;
+            }
+        }
+        drop(x);
+        let (re, mut im) = halves.ok_or(RuntimeError::Internal {
+            what: "bootstrap circuit without CoeffsToSlots stages",
+        })?;
+        self.mul_by_i(&mut im, true)?;
+        lap("coeffs_to_slots", "eval_mod_real", &mut phases);
+        let re = circuit.evalmod.eval(&self.eval, &re)?;
+        lap("eval_mod_real", "eval_mod_imag", &mut phases);
+        let mut im = circuit.evalmod.eval(&self.eval, &im)?;
+        self.mul_by_i(&mut im, false)?;
+        let mut z = self.eval.add(&re, &im)?;
+        drop((re, im));
+        lap("eval_mod_imag", "slots_to_coeffs", &mut phases);
+        let stages = circuit.s2c.len();
+        let reference = params.default_scale();
+        let output_scale = reference * reference / input_scale;
+        let mut split: Option<(Ciphertext, Ciphertext)> = None;
+        for (i, real_plan) in circuit.s2c.iter().enumerate() {
+            let plan = if i == 0 { s2c_first } else { real_plan };
+            // The single bootstrap's targets (`bootstrap_timed_with`).
+            let remaining = stages - i;
+            let primes: f64 = (0..remaining)
+                .map(|j| (params.q()[z.level - j] as f64).log2())
+                .sum();
+            let log_share = (output_scale.log2() + primes - z.scale.log2()) / remaining as f64;
+            let target = if remaining == 1 {
+                output_scale
+            } else {
+                (log_share + z.scale.log2() - (params.q()[z.level] as f64).log2()).exp2()
+            };
+            if remaining == 1 {
+                // z = (A + i B) / 2 (the 1/2 is in `s2c_first`): z + conj z = A, z - conj z = i B, with
+                // one conjugation before the rescale.
+                split = Some(plan.apply_conjugate_split(&self.eval, &self.encoder, &z, target)?);
+            } else {
+                z = plan.apply(&self.eval, &self.encoder, &z, target)?;
+            }
+        }
+        drop(z);
+        let (mut out_a, mut out_b) = split.ok_or(RuntimeError::Internal {
+            what: "bootstrap circuit without SlotsToCoeffs stages",
+        })?;
+        self.mul_by_i(&mut out_b, true)?;
+        for out in [&mut out_a, &mut out_b] {
+            self.eval.set_scale(out, reference)?;
+            out.slots = layout.slots;
+        }
+        lap("slots_to_coeffs", "", &mut phases);
+        Ok((out_a, out_b, phases))
     }
 
     /// `bootstrap`, also returning the wall time in seconds of each phase (ModRaise, CoeffsToSlots,

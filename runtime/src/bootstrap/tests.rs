@@ -707,3 +707,210 @@ fn back_switch_in_the_extended_basis_matches_the_separate_trace() {
         worst.log2()
     );
 }
+
+/// Deterministic pseudo-random values in [-1, 1) (xorshift64*), with imaginary parts `imaginary` times
+/// as large (the paired bootstrap keeps the real parts only, as the single real-slot one).
+fn pseudo_random(slots: usize, seed: u64, imaginary: f64) -> Vec<Complex64> {
+    let mut state = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+    let mut next = move || {
+        state ^= state >> 12;
+        state ^= state << 25;
+        state ^= state >> 27;
+        let r = state.wrapping_mul(0x2545_F491_4F6C_DD1D) >> 11;
+        2.0 * r as f64 / (1u64 << 53) as f64 - 1.0
+    };
+    (0..slots)
+        .map(|_| {
+            let re = next();
+            Complex64::new(re, imaginary * next())
+        })
+        .collect()
+}
+
+fn real_parts(x: &[Complex64]) -> Vec<Complex64> {
+    x.iter().map(|c| Complex64::new(c.re, 0.0)).collect()
+}
+
+/// A full-slot test bootstrapper with its encoder, encryptor and decryptor.
+struct PairHarness {
+    params: Parameters,
+    boot: Bootstrapper,
+    encoder: Encoder,
+    enc: Encryptor,
+    dec: Decryptor,
+    slots: usize,
+    compute_levels: usize,
+}
+
+impl PairHarness {
+    fn new(name: &str) -> Self {
+        let preset = BootstrapPreset::named(name).unwrap();
+        let params = Parameters::new(&preset.literal, AllowInsecure::YesForTestsOnly).unwrap();
+        let circuit = BootstrapCircuit::new(&params, &preset.boot).unwrap();
+        let mut keygen = KeyGenerator::new(&params).unwrap();
+        let pk = keygen.public_key();
+        let keys = generate_keys(&circuit, &mut keygen, &[], false).unwrap();
+        let boot = Bootstrapper::new(circuit, keys).unwrap();
+        Self {
+            encoder: Encoder::new(&params),
+            enc: Encryptor::new(&params, pk).unwrap(),
+            dec: Decryptor::new(keygen.into_secret_key()).unwrap(),
+            slots: 1usize << preset.boot.log_slots,
+            compute_levels: preset.compute_levels,
+            params,
+            boot,
+        }
+    }
+
+    fn encrypt(&mut self, x: &[Complex64], level: usize, scale: f64) -> crate::ckks::Ciphertext {
+        let pt = self
+            .encoder
+            .encode_complex(x, self.slots, level, scale)
+            .unwrap();
+        self.enc.encrypt(&pt).unwrap()
+    }
+
+    fn decrypt(&self, ct: &crate::ckks::Ciphertext) -> Vec<Complex64> {
+        self.encoder
+            .decode_complex(&self.dec.decrypt(ct).unwrap())
+            .unwrap()
+    }
+}
+
+/// The paired bootstrap (one CoeffsToSlots, EvalMod on both halves, one SlotsToCoeffs, the split) refreshes
+/// two real messages about as precisely as two single real-slot bootstraps of the same ciphertexts, with
+/// the same level and scale, keeping the real parts only (the inputs carry imaginary parts of 0.3, which a
+/// missing projection would leak into the other output at ~2^-2: far below the bars), and with rotation
+/// keys from the circuit's own set. Bars: 20 bits (the issue's target) mean and 17 bits worst slot for
+/// both outputs, and no more than 1 bit (mean) / 1.5 bits (worst slot, a maximum over 1024 samples is
+/// noisier) below the single bootstrap's: the pair's extra error is EvalMod's on the second half and
+/// the split's rounding, both of the single bootstrap's own size.
+#[test]
+fn paired_bootstrap_matches_two_single_bootstraps() {
+    use crate::bootstrap::worst_slot_precision_bits;
+    for name in [
+        TEST_INSECURE_BOOT_N11,
+        super::params::TEST_INSECURE_BOOT_N11_SINE,
+    ] {
+        let mut h = PairHarness::new(name);
+        let circuit = h.boot.circuit().clone();
+        assert!(circuit.can_pair(), "{name}");
+        let all = circuit.rotations();
+        for k in circuit.pair_rotations() {
+            assert!(all.contains(&k), "{name}: the pair needs rotation {k}");
+        }
+        let xa = pseudo_random(h.slots, 1, 0.3);
+        let xb = pseudo_random(h.slots, 2, 0.3);
+        let scale = h.params.default_scale();
+        let ca = h.encrypt(&xa, 3, scale);
+        let cb = h.encrypt(&xb, 3, scale);
+        let (pa, pb) = h.boot.bootstrap_pair_with(&circuit, &ca, &cb).unwrap();
+        let sa = h.boot.bootstrap_with(&circuit, &ca).unwrap();
+        let sb = h.boot.bootstrap_with(&circuit, &cb).unwrap();
+        for (p, s) in [(&pa, &sa), (&pb, &sb)] {
+            assert_eq!(p.level(), h.compute_levels, "{name}");
+            assert_eq!(p.level(), s.level(), "{name}");
+            assert_eq!(p.scale, s.scale, "{name}");
+            assert_eq!(p.slots, s.slots, "{name}");
+        }
+        for (label, pair, single, want) in [
+            ("a", &pa, &sa, real_parts(&xa)),
+            ("b", &pb, &sb, real_parts(&xb)),
+        ] {
+            let (got_p, got_s) = (h.decrypt(pair), h.decrypt(single));
+            let (mean_p, mean_s) = (precision_bits(&got_p, &want), precision_bits(&got_s, &want));
+            let (worst_p, worst_s) = (
+                worst_slot_precision_bits(&got_p, &want),
+                worst_slot_precision_bits(&got_s, &want),
+            );
+            let im = mean_abs(got_p.iter().map(|c| c.im));
+            eprintln!(
+                "{name} {label}: pair {mean_p:.2} bits mean, {worst_p:.2} worst slot; single \
+                 {mean_s:.2} / {worst_s:.2}; pair mean |imag| 2^{:.1}",
+                im.log2()
+            );
+            assert!(mean_p >= 20.0 && worst_p >= 17.0, "{name} {label}");
+            assert!(mean_p > mean_s - 1.0, "{name} {label}");
+            assert!(worst_p > worst_s - 1.5, "{name} {label}");
+            // z +- conj z are exactly self-conjugate: the outputs are real up to rounding.
+            assert!(im < 2f64.powi(-30), "{name} {label}: imag 2^{}", im.log2());
+        }
+    }
+}
+
+/// Neither output of the paired bootstrap leaks into the other: with B = 0 (and A random, then the swap),
+/// the zero output stays within the noise of a bootstrap of zero (bar: max |slot| < 2^-17, where a leak of
+/// A at even 2^-10 of its size would show; the bootstrap's worst-slot error is ~2^-20 here).
+#[test]
+fn paired_bootstrap_outputs_do_not_leak_into_each_other() {
+    let mut h = PairHarness::new(TEST_INSECURE_BOOT_N11);
+    let circuit = h.boot.circuit().clone();
+    let x = pseudo_random(h.slots, 7, 0.0);
+    let zero = vec![Complex64::new(0.0, 0.0); h.slots];
+    let scale = h.params.default_scale();
+    let cx = h.encrypt(&x, 2, scale);
+    let c0 = h.encrypt(&zero, 2, scale);
+    let max_abs = |v: &[Complex64]| v.iter().map(|c| c.norm()).fold(0.0, f64::max);
+    for swap in [false, true] {
+        let (a, b) = if swap { (&c0, &cx) } else { (&cx, &c0) };
+        let (pa, pb) = h.boot.bootstrap_pair_with(&circuit, a, b).unwrap();
+        let (message, silent) = if swap { (&pb, &pa) } else { (&pa, &pb) };
+        let got = h.decrypt(message);
+        let quiet = h.decrypt(silent);
+        let bits = precision_bits(&got, &x);
+        let leak = max_abs(&quiet);
+        eprintln!(
+            "swap {swap}: message {bits:.2} bits, zero output max 2^{:.1}",
+            leak.log2()
+        );
+        assert!(bits >= 20.0, "swap {swap}: {bits:.2} bits");
+        assert!(leak < 2f64.powi(-17), "swap {swap}: leak 2^{}", leak.log2());
+    }
+}
+
+/// Operands at different scales: the one at the higher level is aligned exactly to the other's scale
+/// (b at 2^41 and level 2, a at the default scale at level 0, then the reverse roles), and both refresh
+/// to 20 bits at the default scale; two level-0 operands with different scales are a clear error, and so
+/// is a sparse circuit (which `can_pair` reports).
+#[test]
+fn paired_bootstrap_aligns_different_scales_and_refuses_what_it_cannot_do() {
+    let mut h = PairHarness::new(TEST_INSECURE_BOOT_N11);
+    let circuit = h.boot.circuit().clone();
+    let xa = pseudo_random(h.slots, 3, 0.0);
+    let xb = pseudo_random(h.slots, 4, 0.0);
+    let scale = h.params.default_scale();
+    let ca = h.encrypt(&xa, 0, scale);
+    let cb = h.encrypt(&xb, 2, 2.0 * scale * 1.001);
+    for (a, b, wa, wb) in [(&ca, &cb, &xa, &xb), (&cb, &ca, &xb, &xa)] {
+        let (pa, pb) = h.boot.bootstrap_pair_with(&circuit, a, b).unwrap();
+        assert_eq!(pa.scale, scale);
+        assert_eq!(pb.scale, scale);
+        let (bits_a, bits_b) = (
+            precision_bits(&h.decrypt(&pa), wa),
+            precision_bits(&h.decrypt(&pb), wb),
+        );
+        eprintln!("different scales: {bits_a:.2} / {bits_b:.2} bits");
+        assert!(
+            bits_a >= 20.0 && bits_b >= 20.0,
+            "{bits_a:.2} / {bits_b:.2}"
+        );
+    }
+    let cb0 = h.encrypt(&xb, 0, 2.0 * scale);
+    let err = h.boot.bootstrap_pair_with(&circuit, &ca, &cb0).unwrap_err();
+    assert!(
+        matches!(err, crate::error::RuntimeError::ScaleMismatch { .. }),
+        "{err}"
+    );
+    let sparse =
+        BootstrapPreset::named(crate::bootstrap::params::TEST_INSECURE_BOOT_N11_SPARSE).unwrap();
+    let sparse_circuit = BootstrapCircuit::new(&h.params, &sparse.boot).unwrap();
+    assert!(!sparse_circuit.can_pair());
+    let err = h
+        .boot
+        .bootstrap_pair_with(&sparse_circuit, &ca, &ca)
+        .unwrap_err();
+    assert!(
+        matches!(err, crate::error::RuntimeError::Unsupported { .. }),
+        "{err}"
+    );
+}
