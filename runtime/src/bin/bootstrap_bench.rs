@@ -7,6 +7,8 @@
 //! `--ab-evalmod` times EvalMod with its doublings multiplied (input at q_l, session 8) against
 //! relabelled (input at 2 q_l, session 9), and (sparse presets) the trace against its session 7 chain, in
 //! one process, alternating, on the first thread count (`bench::evalmod_trace_ab`; ~1.3 GiB at 2^16).
+//! `--pair` times the paired bootstrap of two ciphertexts against two single bootstraps of them in one
+//! process, alternating, on the first thread count, with both outputs' precision (`bench::pair_ab`).
 //! `--plan` prints the circuit (depth, rotations, diagonals, key size) without generating keys. Test-only
 //! presets (`TEST_INSECURE_*`) are accepted here because a benchmark never protects data.
 //! The timed rows run the server side in a second process of this executable (`--serve DIR`, which
@@ -16,6 +18,7 @@
 use fhec_ir::ckks_params::AllowInsecure;
 use fhec_runtime::bootstrap::bench::{
     bootstrap_one_process, bootstrap_ours, bootstrap_profile, peak_rss_bytes, rss_bytes, serve,
+    ServerCommand,
 };
 use fhec_runtime::bootstrap::profile::totals;
 use fhec_runtime::bootstrap::{BootstrapCircuit, BootstrapPreset};
@@ -30,12 +33,14 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mut encode = false;
     let mut ab_evalmod = false;
     let mut one_process = false;
+    let mut pair = false;
     let mut serve_dir: Option<std::path::PathBuf> = None;
     let mut args = std::env::args().skip(1);
     while let Some(flag) = args.next() {
         match flag.as_str() {
             "--plan" => plan_only = true,
             "--one-process" => one_process = true,
+            "--pair" => pair = true,
             "--serve" => serve_dir = Some(args.next().ok_or("--serve needs a directory")?.into()),
             "--profile" => profile = true,
             "--encode" => encode = true,
@@ -155,6 +160,38 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         }
         return Ok(());
     }
+    if pair {
+        let t = threads.first().copied().unwrap_or(1);
+        let ab = fhec_runtime::bootstrap::bench::pair_ab(&preset, t, reps, allow, true)?;
+        let gib = |b: u64| b as f64 / (1u64 << 30) as f64;
+        println!(
+            "{preset}, {t} thread(s), {reps} alternating repetitions (medians); peak RSS of a warm-up \
+             round: two singles {:.2} GiB, pair {:.2} GiB; the pair's own diagonals {:.1} MiB",
+            gib(ab.peak_singles),
+            gib(ab.peak_pair),
+            ab.pair_diagonal_bytes as f64 / f64::from(1u32 << 20)
+        );
+        for s in &ab.sides {
+            println!(
+                "{:<24} wall {:>9.1} ms  cpu {:>9.1} ms  ({} runs)",
+                s.name, s.wall_ms, s.cpu_ms, s.runs
+            );
+        }
+        if let [singles, paired] = &ab.sides[..] {
+            println!(
+                "pair / two singles: wall {:.3}, cpu {:.3}",
+                paired.wall_ms / singles.wall_ms,
+                paired.cpu_ms / singles.cpu_ms
+            );
+        }
+        for (side, out, mean, worst) in &ab.precision {
+            println!("{side:<24} output {out}: {mean:.2} bits mean, {worst:.2} bits worst slot");
+        }
+        for (name, s) in &ab.pair_phases {
+            println!("pair phase {name:<16} {:>9.1} ms", s * 1e3);
+        }
+        return Ok(());
+    }
     if encode {
         return encode_costs(&preset, allow, threads.first().copied().unwrap_or(1));
     }
@@ -197,7 +234,13 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let rows = if one_process {
         bootstrap_one_process(&preset, &threads, reps, allow, true)?
     } else {
-        bootstrap_ours(&preset, &threads, reps, allow, true, None)?
+        // The server half is this very executable (not a `bootstrap_bench` beside it: a renamed copy,
+        // such as a baseline binary, must time its own server).
+        let server = std::env::current_exe().ok().map(|program| ServerCommand {
+            program,
+            args: Vec::new(),
+        });
+        bootstrap_ours(&preset, &threads, reps, allow, true, server)?
     };
     println!("{}", serde_json::to_string(&rows)?);
     Ok(())

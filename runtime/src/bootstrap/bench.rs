@@ -163,6 +163,9 @@ struct Setup {
     dec: Decryptor,
     x: Vec<Complex64>,
     ct: Ciphertext,
+    /// A second input (other uniform reals), for the paired bootstrap.
+    x2: Vec<Complex64>,
+    ct2: Ciphertext,
 }
 
 impl Setup {
@@ -191,6 +194,8 @@ impl Setup {
         let slots = 1usize << preset.boot.log_slots;
         let x = uniform_reals(slots)?;
         let ct = enc.encrypt(&encoder.encode_complex(&x, slots, 0, params.default_scale())?)?;
+        let x2 = uniform_reals(slots)?;
+        let ct2 = enc.encrypt(&encoder.encode_complex(&x2, slots, 0, params.default_scale())?)?;
         Ok(Self {
             params,
             levels,
@@ -202,6 +207,8 @@ impl Setup {
             dec,
             x,
             ct,
+            x2,
+            ct2,
         })
     }
 }
@@ -311,6 +318,7 @@ pub fn bootstrap_one_process(
         dec,
         x,
         ct,
+        ..
     } = Setup::new(preset_name, max_threads, allow, progress)?;
     let mut rows = Vec::new();
     for &t in threads {
@@ -931,4 +939,114 @@ pub fn evalmod_trace_ab(
         })
         .collect();
     Ok((sides, evalmod_diff, trace_diff))
+}
+
+/// What `pair_ab` measured: the sides' medians, the precision of each output (side, output, mean bits,
+/// worst-slot bits), the pair's phase times (last run), the peak RSS of a warm-up round of each side
+/// (0 where the peak cannot be reset) and the pair's extra stored diagonals.
+#[derive(Debug)]
+pub struct PairAb {
+    pub sides: Vec<AbSide>,
+    pub precision: Vec<(&'static str, &'static str, f64, f64)>,
+    pub pair_phases: crate::bootstrap::PhaseTimes,
+    pub peak_singles: u64,
+    pub peak_pair: u64,
+    pub pair_diagonal_bytes: usize,
+}
+
+/// The paired bootstrap (`bootstrap_pair_with`) against two single bootstraps of the same two
+/// ciphertexts (uniform reals in [-1, 1] at level 0), in one process, alternating (singles, pair, ...)
+/// after one warm-up round of each, `reps` times in a pool of `threads`; wall and process CPU per side
+/// (a side is two refreshed ciphertexts either way). `reps` must be at least 1 for the precision.
+pub fn pair_ab(
+    preset_name: &str,
+    threads: usize,
+    reps: usize,
+    allow: AllowInsecure,
+    progress: bool,
+) -> Result<PairAb, RuntimeError> {
+    let s = Setup::new(preset_name, threads, allow, progress)?;
+    let circuit = s.boot.circuit().clone();
+    if !circuit.can_pair() {
+        return Err(RuntimeError::Unsupported {
+            op: "pair benchmark",
+            what: "the preset's circuit cannot pair (sparse or complex slots)",
+        });
+    }
+    let pool = pool(threads)?;
+    let singles = || -> Result<(Ciphertext, Ciphertext), RuntimeError> {
+        Ok((
+            s.boot.bootstrap_with(&circuit, &s.ct)?,
+            s.boot.bootstrap_with(&circuit, &s.ct2)?,
+        ))
+    };
+    let pair = || s.boot.bootstrap_pair_with(&circuit, &s.ct, &s.ct2);
+    let timed = |f: &(dyn Fn() -> Result<(Ciphertext, Ciphertext), RuntimeError> + Sync)| {
+        pool.install(
+            || -> Result<(f64, f64, (Ciphertext, Ciphertext)), RuntimeError> {
+                let cpu = cpu_time::ProcessTime::try_now().ok();
+                let start = Instant::now();
+                let out = f()?;
+                let wall = start.elapsed().as_secs_f64() * 1e3;
+                let cpu = cpu.map_or(0.0, |c| c.elapsed().as_secs_f64() * 1e3);
+                Ok((wall, cpu, out))
+            },
+        )
+    };
+    let mut peaks = [0u64; 2];
+    let mut samples: Vec<(Vec<f64>, Vec<f64>)> = vec![(Vec::new(), Vec::new()); 2];
+    let mut outputs: Vec<Option<(Ciphertext, Ciphertext)>> = vec![None, None];
+    for rep in 0..=reps {
+        for side in 0..2 {
+            let reset = rep == 0 && reset_peak_rss();
+            let (wall, cpu, out) = if side == 0 {
+                timed(&singles)?
+            } else {
+                timed(&pair)?
+            };
+            if reset {
+                peaks[side] = peak_rss_bytes();
+            }
+            // The warm-up round keeps no output, so that each side's peak holds its own work only.
+            if rep > 0 {
+                samples[side].0.push(wall);
+                samples[side].1.push(cpu);
+                outputs[side] = Some(out);
+            }
+        }
+    }
+    let mut precision = Vec::new();
+    let names = ["two single bootstraps", "one paired bootstrap"];
+    for (side, out) in outputs.iter().enumerate() {
+        if let Some((a, b)) = out {
+            for (label, ct, want) in [("a", a, &s.x), ("b", b, &s.x2)] {
+                let got = s.encoder.decode_complex(&s.dec.decrypt(ct)?)?;
+                precision.push((
+                    names[side],
+                    label,
+                    precision_bits(&got, want),
+                    worst_slot_precision_bits(&got, want),
+                ));
+            }
+        }
+    }
+    let (_, _, pair_phases) = pool.install(|| s.boot.bootstrap_pair_timed(&s.ct, &s.ct2))?;
+    let sides = samples
+        .into_iter()
+        .zip(names)
+        .map(|((w, c), name)| AbSide {
+            name: name.to_string(),
+            runs: w.len(),
+            wall_ms: median(w),
+            cpu_ms: median(c),
+        })
+        .collect();
+    Ok(PairAb {
+        sides,
+        precision,
+        pair_phases,
+        peak_singles: peaks[0],
+        peak_pair: peaks[1],
+        pair_diagonal_bytes: circuit.pair_diagonal_bytes(),
+    })
 }
