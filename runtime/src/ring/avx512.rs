@@ -435,6 +435,15 @@ unsafe fn redc_split(d: [__m512i; 3], k: &RedcConsts) -> __m512i {
     let hi = _mm512_add_epi64(_mm512_srli_epi64::<34>(d[1]), _mm512_srli_epi64::<4>(d[2]));
     let hi = _mm512_mask_add_epi64(hi, c1, hi, one);
     let hi = _mm512_mask_add_epi64(hi, c2, hi, one);
+    redc128(lo, hi, k)
+}
+
+/// T 2^-64 mod p, fully reduced, for T = hi 2^64 + lo below p 2^64 (Montgomery's REDC: m = T (-p^-1) mod
+/// 2^64, (T + m p) / 2^64 lies in [0, 2p)). Shared by `redc_split` and the IFMA wide dot product
+/// (`ifma::dot_block_wide`).
+#[inline(always)]
+pub(crate) unsafe fn redc128(lo: __m512i, hi: __m512i, k: &RedcConsts) -> __m512i {
+    let one = _mm512_set1_epi64(1);
     let pv = _mm512_set1_epi64(k.p as i64);
     let m = _mm512_mullo_epi64(lo, _mm512_set1_epi64(k.p_neg_inv as i64));
     // lo + (m p mod 2^64) is 0 mod 2^64: it carries exactly when lo is not 0.

@@ -50,6 +50,15 @@ struct WideTables {
     /// compute primes) costs two 52-bit multiply-adds per term instead of four 32-bit products.
     #[cfg(target_arch = "x86_64")]
     ifma: Vec<Option<IfmaRow>>,
+    /// Per target prime that `ifma` does not serve (60-bit ones), the IFMA wide dot product
+    /// (`ifma::dot_block_wide`, over the same rows as `ifma`: y itself, or y's 52-bit halves and the
+    /// high sources' tops); `None` (no IFMA, or a bound that fails): the split product. A 60-bit target
+    /// of a conversion from 40-50-bit primes (ModUp's P limbs, the bootstrap's 60-bit q limbs) costs
+    /// three or four 52-bit multiply-adds per term instead of four 32-bit products and four additions;
+    /// from 60-bit sources (ModDown), four per row of y52 (twice as many rows) and no 30-bit split pass.
+    /// Session 10.
+    #[cfg(target_arch = "x86_64")]
+    ifma_wide: Vec<Option<IfmaWideRow>>,
     /// The sources at or above 2^52, whose y_i = y_lo + 2^52 y_hi take two rows of the IFMA products
     /// (the other sources' y fit the 52-bit multiplier whole).
     high_sources: Vec<usize>,
@@ -68,6 +77,17 @@ struct WideTables {
 struct IfmaRow {
     row: Vec<u64>,
     fold: crate::ring::ifma::FoldConsts,
+}
+
+/// One target's row of the IFMA wide dot product (`ifma::dot_block_wide`): the row of `hat_mod_to` in
+/// Montgomery form (w 2^64 mod p_j, as the split product's), cut into its low 52 bits and the rest.
+#[cfg(target_arch = "x86_64")]
+#[derive(Clone, Debug)]
+struct IfmaWideRow {
+    lo: Vec<u64>,
+    hi: Vec<u64>,
+    /// Whether the products y w_hi may reach 2^52 (the kernel's fourth multiply-add per term).
+    high: bool,
 }
 
 /// Shoup companions (beta = 2^52) of the conversion constants, for `ring/ifma.rs`.
@@ -151,7 +171,7 @@ impl BasisConverter {
                 (1 << 52) - 1
             };
             let ifma_ok = crate::ring::ifma::available();
-            let ifma =
+            let ifma: Vec<Option<IfmaRow>> =
                 self.to
                     .iter()
                     .zip(&self.hat_mod_to)
@@ -171,11 +191,46 @@ impl BasisConverter {
                         )
                     })
                     .collect();
+            let ifma_wide =
+                self.to
+                    .iter()
+                    .zip(&self.hat_mod_to)
+                    .zip(&folds)
+                    .zip(&ifma)
+                    .map(|(((p, plain), redc), fold)| {
+                        let terms = plain.len() + high_sources.len();
+                        (ifma_ok
+                            && fold.is_none()
+                            && crate::ring::ifma::dot_wide_fits(terms, max_y, p.value()))
+                        .then(|| {
+                            // The rows of y (or of y's 52-bit halves and the high sources' tops, whose
+                            // constants are 2^52 w mod p_j), in Montgomery form.
+                            let row: Vec<u64> = plain
+                                .iter()
+                                .copied()
+                                .chain(high_sources.iter().map(|&i| {
+                                    (((plain[i] as u128) << 52) % p.value() as u128) as u64
+                                }))
+                                .map(|w| redc.to_montgomery(w))
+                                .collect();
+                            let hi: Vec<u64> = row.iter().map(|&w| w >> 52).collect();
+                            IfmaWideRow {
+                                lo: row.iter().map(|&w| w & ((1 << 52) - 1)).collect(),
+                                high: crate::ring::ifma::dot_wide_needs_high(
+                                    max_y,
+                                    hi.iter().copied().max().unwrap_or(0),
+                                ),
+                                hi,
+                            }
+                        })
+                    })
+                    .collect();
             Some(WideTables {
                 rows_lo: half(|w| w & ((1 << 30) - 1)),
                 rows_hi: half(|w| w >> 30),
                 folds,
                 ifma,
+                ifma_wide,
                 high_sources,
                 hat_inv_shoup52: self
                     .from
@@ -326,6 +381,22 @@ impl BasisConverter {
         self.simd = self.simd_tables();
         self.wide = self.wide_tables();
         self
+    }
+
+    /// How many targets the wide path serves by the IFMA wide dot product (tests: the 60-bit targets
+    /// take it where IFMA exists).
+    #[cfg(test)]
+    fn wide_ifma_wide_targets(&self) -> usize {
+        #[cfg(target_arch = "x86_64")]
+        {
+            self.wide
+                .as_ref()
+                .map_or(0, |w| w.ifma_wide.iter().filter(|r| r.is_some()).count())
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            0
+        }
     }
 
     /// How many targets the wide path serves by the IFMA folded dot product (tests: the mixed path is
@@ -561,39 +632,57 @@ impl BasisConverter {
             // SAFETY: as above.
             unsafe { avx512::round_quotient_exact(ys, inv, &mut u[..block]) };
         }
-        if wide.ifma.iter().any(Option::is_none) {
+        if wide
+            .ifma
+            .iter()
+            .zip(&wide.ifma_wide)
+            .any(|(f, w)| f.is_none() && w.is_none())
+        {
             // SAFETY: as above; every y is below its prime (< 2^60) or is the quotient u <= k.
             unsafe { avx512::split_rows(y, block, split) };
         }
-        let ifma_rows: &[u64] =
-            if wide.high_sources.is_empty() || wide.ifma.iter().all(Option::is_none) {
-                y
-            } else {
-                let (low, high) = y52.split_at_mut(y.len());
-                for (o, &v) in low.iter_mut().zip(y.iter()) {
-                    *o = v & ((1 << 52) - 1);
+        let ifma_rows: &[u64] = if wide.high_sources.is_empty()
+            || (wide.ifma.iter().all(Option::is_none) && wide.ifma_wide.iter().all(Option::is_none))
+        {
+            y
+        } else {
+            let (low, high) = y52.split_at_mut(y.len());
+            for (o, &v) in low.iter_mut().zip(y.iter()) {
+                *o = v & ((1 << 52) - 1);
+            }
+            for (rows, &i) in high.chunks_exact_mut(block).zip(&wide.high_sources) {
+                for (o, &v) in rows.iter_mut().zip(&y[i * block..(i + 1) * block]) {
+                    *o = v >> 52;
                 }
-                for (rows, &i) in high.chunks_exact_mut(block).zip(&wide.high_sources) {
-                    for (o, &v) in rows.iter_mut().zip(&y[i * block..(i + 1) * block]) {
-                        *o = v >> 52;
-                    }
-                }
-                y52
-            };
-        for ((((lo, hi), fold), row), out) in wide
+            }
+            y52
+        };
+        for (((((lo, hi), fold), row), wide_row), out) in wide
             .rows_lo
             .iter()
             .zip(&wide.rows_hi)
             .zip(&wide.folds)
             .zip(&wide.ifma)
+            .zip(&wide.ifma_wide)
             .zip(outs.iter_mut())
         {
-            match row {
+            match (row, wide_row) {
                 // SAFETY: `ifma` rows exist only where `ifma::available()` and `dot_fold_fits` held for
                 // these terms and this bound on the rows (below 2^52); row constants below p_j.
-                Some(r) => unsafe { ifma::dot_block_fold(ifma_rows, &r.row, &r.fold, out) },
+                (Some(r), _) => unsafe { ifma::dot_block_fold(ifma_rows, &r.row, &r.fold, out) },
+                // SAFETY: `ifma_wide` rows exist only where `ifma::available()` and `dot_wide_fits` held
+                // for these terms and this bound on the rows (below 2^52: y itself, or y52 when some
+                // source is split); `high` is set wherever y w_hi may reach 2^52; the halves are those
+                // of Montgomery constants below p_j < 2^60.
+                (None, Some(w)) if w.high => unsafe {
+                    ifma::dot_block_wide::<true>(ifma_rows, &w.lo, &w.hi, fold, out)
+                },
+                // SAFETY: as above, and every y w_hi is below 2^52.
+                (None, Some(w)) => unsafe {
+                    ifma::dot_block_wide::<false>(ifma_rows, &w.lo, &w.hi, fold, out)
+                },
                 // SAFETY: as above; the rows' constants are below their target prime (< 2^60).
-                None => unsafe { avx512::dot_block_split(split, lo, hi, fold, out) },
+                (None, None) => unsafe { avx512::dot_block_split(split, lo, hi, fold, out) },
             }
         }
     }
@@ -770,11 +859,81 @@ mod tests {
                     return Ok(());
                 }
                 prop_assert_eq!(conv.wide_ifma_targets(), small_to, "40-bit targets on the IFMA product");
+                prop_assert_eq!(conv.wide_ifma_wide_targets(), high_to, "60-bit targets on the wide IFMA product");
                 let mut simd = vec![0u64; n * ps.len()];
                 conv.convert(n, &input, simd.chunks_mut(n).collect());
                 let mut scalar = vec![0u64; n * ps.len()];
                 conv.scalar_only().convert(n, &input, scalar.chunks_mut(n).collect());
                 prop_assert_eq!(simd, scalar);
+            }
+        }
+    }
+
+    /// `ifma::dot_block_wide` at its bounds, against u128 arithmetic: the largest 60-bit NTT primes, up
+    /// to 2^11 - 1 terms of rows 2^52 - 1 (or below 2^44 without the fourth product) and constants p - 1,
+    /// next to random rows and constants and an all-zero column (T = 0, the REDC's carry edge). The sum
+    /// T reaches 2047 (2^52 - 1)(p - 1) < p 2^64, the kernel's bound.
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    #[expect(
+        unsafe_code,
+        reason = "calls the IFMA kernel after the run-time feature check"
+    )]
+    fn wide_ifma_dot_product_is_exact_at_its_bound() {
+        use crate::ring::{avx512::RedcConsts, ifma};
+        if !ifma::available() {
+            return;
+        }
+        let block = 40; // one pass of 32 coefficients and a tail of 8
+        for p in ntt_primes(60, 256, 2, &[]).unwrap() {
+            let redc = RedcConsts::new(p);
+            for (terms, high) in [
+                (1usize, true),
+                (7, true),
+                (13, false),
+                (2047, true),
+                (2047, false),
+            ] {
+                let max_y: u64 = if high { (1 << 52) - 1 } else { (1 << 44) - 1 };
+                let mut s = p ^ terms as u64;
+                let mut next = || {
+                    s ^= s << 13;
+                    s ^= s >> 7;
+                    s ^= s << 17;
+                    s
+                };
+                let w: Vec<u64> = (0..terms)
+                    .map(|i| if i % 2 == 0 { p - 1 } else { next() % p })
+                    .collect();
+                let y: Vec<u64> = (0..terms * block)
+                    .map(|idx| match idx % block {
+                        0 => 0,
+                        c if c < block / 2 => max_y,
+                        _ => next() % (max_y + 1),
+                    })
+                    .collect();
+                let wm: Vec<u64> = w.iter().map(|&x| redc.to_montgomery(x)).collect();
+                let w_lo: Vec<u64> = wm.iter().map(|&x| x & ((1 << 52) - 1)).collect();
+                let w_hi: Vec<u64> = wm.iter().map(|&x| x >> 52).collect();
+                let needs = ifma::dot_wide_needs_high(max_y, w_hi.iter().copied().max().unwrap());
+                assert!(ifma::dot_wide_fits(terms, max_y, p));
+                assert!(high || !needs, "the bound without the fourth product holds");
+                let mut out = vec![0u64; block];
+                // SAFETY: IFMA checked above; rows below 2^52, halves of Montgomery constants below
+                // p < 2^60, terms < 2^11, block % 8 == 0, and y w_hi < 2^52 where `high` is false.
+                unsafe {
+                    if high {
+                        ifma::dot_block_wide::<true>(&y, &w_lo, &w_hi, &redc, &mut out);
+                    } else {
+                        ifma::dot_block_wide::<false>(&y, &w_lo, &w_hi, &redc, &mut out);
+                    }
+                }
+                for (c, &got) in out.iter().enumerate() {
+                    let want = (0..terms).fold(0u128, |acc, i| {
+                        acc + y[i * block + c] as u128 * w[i] as u128
+                    }) % p as u128;
+                    assert_eq!(got as u128, want, "p {p}, {terms} terms, coefficient {c}");
+                }
             }
         }
     }

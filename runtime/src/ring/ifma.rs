@@ -529,3 +529,103 @@ pub unsafe fn dot_block_fold(y: &[u64], w: &[u64], k: &FoldConsts, out: &mut [u6
         c += 8;
     }
 }
+
+/// Whether `dot_block_wide` may sum `k` products y w (y < max_y, w < p) for a target p that the folded
+/// product does not serve (p at or above 2^51, e.g. P's 60-bit primes in ModUp): rows below 2^52 (the
+/// multiplier's width), p below 2^60 (the constants' high halves below 2^8) and a sum below p 2^64 for
+/// the REDC (k 2^52 p < p 2^64).
+pub fn dot_wide_fits(k: usize, max_y: u64, p: u64) -> bool {
+    p < 1 << 60 && max_y < 1 << 52 && k < 1 << 11
+}
+
+/// Whether `dot_block_wide` needs the fourth product per term: y w_hi (w_hi < 2^(bits(p) - 52)) must fit
+/// 52 bits for its low half alone to be exact.
+pub fn dot_wide_needs_high(max_y: u64, max_w_hi: u64) -> bool {
+    (max_y as u128) * (max_w_hi as u128) >= 1 << 52
+}
+
+/// out[c] = sum_i y_i[c] * w[i] mod p for a block, for a target p below 2^60 and rows y below 2^52:
+/// each constant, in Montgomery form w' = w 2^64 mod p, is cut into w'_lo = w' mod 2^52 and w'_hi =
+/// w' >> 52 < 2^8, and the products are summed as 52-bit pieces, A = sum lo52(y w'_lo) (weight 1),
+/// B = sum hi52(y w'_lo) + lo52(y w'_hi) (weight 2^52) and, with `HIGH`, C = sum hi52(y w'_hi) (weight
+/// 2^104; without it y w'_hi < 2^52 by `dot_wide_needs_high`). One REDC of T = A + 2^52 B + 2^104 C
+/// (below k 2^52 p < p 2^64) gives sum y_i w_i mod p, fully reduced: the residue `dot_block_split` gives,
+/// with three or four 52-bit multiply-adds per term instead of four 32-bit products and four additions.
+///
+/// # Safety
+/// As `scale_block`; `y.len() == w_lo.len() * out.len()`, `w_hi.len() == w_lo.len()`, `out.len()` a
+/// multiple of 8; rows below 2^52, w_lo below 2^52, w_hi below 2^8, `w_lo.len() < 2^11`, and (without
+/// `HIGH`) every y w_hi below 2^52; `k` built for p < 2^60.
+#[target_feature(enable = "avx512f,avx512dq,avx512ifma")]
+pub unsafe fn dot_block_wide<const HIGH: bool>(
+    y: &[u64],
+    w_lo: &[u64],
+    w_hi: &[u64],
+    k: &crate::ring::avx512::RedcConsts,
+    out: &mut [u64],
+) {
+    let block = out.len();
+    let terms = w_lo.len();
+    assert!(
+        y.len() == terms * block
+            && w_hi.len() == terms
+            && block.is_multiple_of(8)
+            && terms < 1 << 11
+            && w_lo.iter().all(|&w| w < 1 << 52)
+            && w_hi.iter().all(|&w| w < 1 << 8)
+    );
+    let zero = _mm512_setzero_si512();
+    // T = A + 2^52 B + 2^104 C as hi 2^64 + lo, then the REDC.
+    let finish = |a: __m512i, b: __m512i, c: __m512i| -> __m512i {
+        // A < k 2^52 and B < 2k 2^52 (k < 2^11): no overflow; lo = A + (B mod 2^12) 2^52 carries at most
+        // once.
+        let lo = _mm512_add_epi64(a, _mm512_slli_epi64::<52>(b));
+        let carry = _mm512_cmplt_epu64_mask(lo, a);
+        let hi = _mm512_add_epi64(_mm512_srli_epi64::<12>(b), _mm512_slli_epi64::<40>(c));
+        let hi = _mm512_mask_add_epi64(hi, carry, hi, _mm512_set1_epi64(1));
+        crate::ring::avx512::redc128(lo, hi, k)
+    };
+    let mut c = 0;
+    while c + 32 <= block {
+        let mut a = [zero; 4];
+        let mut b = [zero; 4];
+        let mut h = [zero; 4];
+        for i in 0..terms {
+            let wl = _mm512_set1_epi64(*w_lo.get_unchecked(i) as i64);
+            let wh = _mm512_set1_epi64(*w_hi.get_unchecked(i) as i64);
+            let row = y.as_ptr().add(i * block + c) as *const i64;
+            for v in 0..4 {
+                let yv = _mm512_loadu_epi64(row.add(8 * v));
+                a[v] = _mm512_madd52lo_epu64(a[v], yv, wl);
+                b[v] = _mm512_madd52hi_epu64(b[v], yv, wl);
+                b[v] = _mm512_madd52lo_epu64(b[v], yv, wh);
+                if HIGH {
+                    h[v] = _mm512_madd52hi_epu64(h[v], yv, wh);
+                }
+            }
+        }
+        for v in 0..4 {
+            _mm512_storeu_epi64(
+                out.as_mut_ptr().add(c + 8 * v) as *mut i64,
+                finish(a[v], b[v], h[v]),
+            );
+        }
+        c += 32;
+    }
+    while c < block {
+        let (mut a, mut b, mut h) = (zero, zero, zero);
+        for i in 0..terms {
+            let wl = _mm512_set1_epi64(*w_lo.get_unchecked(i) as i64);
+            let wh = _mm512_set1_epi64(*w_hi.get_unchecked(i) as i64);
+            let yv = _mm512_loadu_epi64(y.as_ptr().add(i * block + c) as *const i64);
+            a = _mm512_madd52lo_epu64(a, yv, wl);
+            b = _mm512_madd52hi_epu64(b, yv, wl);
+            b = _mm512_madd52lo_epu64(b, yv, wh);
+            if HIGH {
+                h = _mm512_madd52hi_epu64(h, yv, wh);
+            }
+        }
+        _mm512_storeu_epi64(out.as_mut_ptr().add(c) as *mut i64, finish(a, b, h));
+        c += 8;
+    }
+}
