@@ -190,6 +190,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         for (name, s) in &ab.pair_phases {
             println!("pair phase {name:<16} {:>9.1} ms", s * 1e3);
         }
+        for (name, s) in &ab.single_phases {
+            println!("single phase {name:<16} {:>9.1} ms", s * 1e3);
+        }
         return Ok(());
     }
     if encode {

@@ -942,13 +942,14 @@ pub fn evalmod_trace_ab(
 }
 
 /// What `pair_ab` measured: the sides' medians, the precision of each output (side, output, mean bits,
-/// worst-slot bits), the pair's phase times (last run), the peak RSS of a warm-up round of each side
+/// worst-slot bits), the phase times of one more pair and one more single, the peak RSS of a warm-up round of each side
 /// (0 where the peak cannot be reset) and the pair's extra stored diagonals.
 #[derive(Debug)]
 pub struct PairAb {
     pub sides: Vec<AbSide>,
     pub precision: Vec<(&'static str, &'static str, f64, f64)>,
     pub pair_phases: crate::bootstrap::PhaseTimes,
+    pub single_phases: crate::bootstrap::PhaseTimes,
     pub peak_singles: u64,
     pub peak_pair: u64,
     pub pair_diagonal_bytes: usize,
@@ -1031,6 +1032,7 @@ pub fn pair_ab(
         }
     }
     let (_, _, pair_phases) = pool.install(|| s.boot.bootstrap_pair_timed(&s.ct, &s.ct2))?;
+    let (_, single_phases) = pool.install(|| s.boot.bootstrap_timed(&s.ct))?;
     let sides = samples
         .into_iter()
         .zip(names)
@@ -1045,6 +1047,7 @@ pub fn pair_ab(
         sides,
         precision,
         pair_phases,
+        single_phases,
         peak_singles: peaks[0],
         peak_pair: peaks[1],
         pair_diagonal_bytes: circuit.pair_diagonal_bytes(),

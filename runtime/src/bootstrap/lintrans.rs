@@ -996,14 +996,16 @@ impl BsgsPlan {
             // x1 is kept for the sums: its ModDown works on a (pooled) copy.
             image_extended(params, &x0, pooled_copy(&x1), key, perm)
         });
-        let mut y0 = pooled_copy(&x0);
-        let mut y1 = pooled_copy(&x1);
-        ring.add_assign(&mut x0, &c0);
-        ring.add_assign(&mut x1, &c1);
-        ring.sub_assign(&mut y0, &c0);
-        ring.sub_assign(&mut y1, &c1);
-        crate::ring::scratch::give(c0.into_data());
-        crate::ring::scratch::give(c1.into_data());
+        // In place, without copies of x (two extended polynomials, ~14 MiB each at N = 2^16): c <- x - c
+        // (the difference), then x <- 2 x - (x - c) = x + c (the sum); exact mod every prime.
+        let twos = vec![2u64; level + 1 + params.p().len()];
+        let (mut y0, mut y1) = (c0, c1);
+        for (x, y) in [(&mut x0, &mut y0), (&mut x1, &mut y1)] {
+            ring.neg_assign(y);
+            ring.add_assign(y, x);
+            ring.mul_rns_scalar_assign(x, &twos);
+            ring.sub_assign(x, y);
+        }
         let ((s0, s1), (d0, d1)) =
             profile::timed("ModDown + rescale (Q_l P -> Q_(l-1))", level, 4, || {
                 rayon::join(

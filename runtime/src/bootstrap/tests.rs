@@ -782,9 +782,12 @@ impl PairHarness {
 /// the same level and scale, keeping the real parts only (the inputs carry imaginary parts of 0.3, which a
 /// missing projection would leak into the other output at ~2^-2: far below the bars), and with rotation
 /// keys from the circuit's own set. Bars: 20 bits (the target) mean and 17 bits worst slot for
-/// both outputs, and no more than 1 bit (mean) / 1.5 bits (worst slot, a maximum over 1024 samples is
-/// noisier) below the single bootstrap's: the pair's extra error is EvalMod's on the second half and
-/// the split's rounding, both of the single bootstrap's own size.
+/// both outputs, and, below the single bootstrap's, no more than (mean / worst slot, a maximum over 1024
+/// samples being noisier): 0.5 / 1.0 bit with the arcsine (TEST_INSECURE_BOOT_N11: measured within
+/// +-0.1); 1.5 / 2.0 bits without it (TEST_INSECURE_BOOT_N11_SINE, BOOT_N16_L14's EvalMod: the sine's
+/// cubic error is 2^1.5 larger on the complex coefficient vector of A + iB, whose entries are sums of
+/// two messages' coefficients, and averages over N instead of N/2 errors in the output: 1 bit expected,
+/// measured 0.7-1.0; at N = 2^16 it does not show, docs/bootstrapping.md session 10).
 #[test]
 fn paired_bootstrap_matches_two_single_bootstraps() {
     use crate::bootstrap::worst_slot_precision_bits;
@@ -799,6 +802,11 @@ fn paired_bootstrap_matches_two_single_bootstraps() {
         for k in circuit.pair_rotations() {
             assert!(all.contains(&k), "{name}: the pair needs rotation {k}");
         }
+        let (mean_bar, worst_bar) = if name == TEST_INSECURE_BOOT_N11 {
+            (0.5, 1.0)
+        } else {
+            (1.5, 2.0)
+        };
         let xa = pseudo_random(h.slots, 1, 0.3);
         let xb = pseudo_random(h.slots, 2, 0.3);
         let scale = h.params.default_scale();
@@ -830,8 +838,8 @@ fn paired_bootstrap_matches_two_single_bootstraps() {
                 im.log2()
             );
             assert!(mean_p >= 20.0 && worst_p >= 17.0, "{name} {label}");
-            assert!(mean_p > mean_s - 1.0, "{name} {label}");
-            assert!(worst_p > worst_s - 1.5, "{name} {label}");
+            assert!(mean_p > mean_s - mean_bar, "{name} {label}");
+            assert!(worst_p > worst_s - worst_bar, "{name} {label}");
             // z +- conj z are exactly self-conjugate: the outputs are real up to rounding.
             assert!(im < 2f64.powi(-30), "{name} {label}: imag 2^{}", im.log2());
         }
