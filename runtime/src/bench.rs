@@ -633,11 +633,27 @@ pub fn conversion_comparison(
     preset: &str,
     reps: usize,
 ) -> Result<Vec<(String, f64, f64)>, RuntimeError> {
+    Ok(conversion_comparison_ab(preset, reps)?
+        .into_iter()
+        .map(|(name, scalar, simd, _)| (name, scalar, simd))
+        .collect())
+}
+
+/// `conversion_comparison` with a third path in the same alternation, the vector path with the 60-bit
+/// targets on the 30-bit split product (`BasisConverter::without_wide_ifma`, the kernels before session
+/// 10), and a third row, the ModUp of the top level's last digit (60-bit sources on the bootstrap
+/// presets). Rows: (conversion, scalar_ms, simd_ms, split_ms), NaN where a path does not run.
+pub fn conversion_comparison_ab(
+    preset: &str,
+    reps: usize,
+) -> Result<Vec<(String, f64, f64, f64)>, RuntimeError> {
     use cpu_time::ThreadTime;
     let params = bench_parameters(preset)?;
     let n = params.n();
     let level = params.max_level();
     let modup = params.modup(level, 0).clone();
+    let last = params.digits_at(level) - 1;
+    let modup_last = params.modup(level, last).clone();
     let moddown = params.moddown(level).clone();
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(1)
@@ -662,6 +678,14 @@ pub fn conversion_comparison(
             ),
             (
                 format!(
+                    "modup digit {last} {}->{}",
+                    modup_last.from_len(),
+                    modup_last.to_len()
+                ),
+                modup_last,
+            ),
+            (
+                format!(
                     "moddown {}->{} centred",
                     moddown.from_len(),
                     moddown.to_len()
@@ -675,7 +699,8 @@ pub fn conversion_comparison(
                 .collect();
             let mut out = vec![0u64; n * conv.to_len()];
             let scalar = conv.scalar_only();
-            let (mut t_scalar, mut t_simd) = (Vec::new(), Vec::new());
+            let split = conv.without_wide_ifma();
+            let (mut t_scalar, mut t_simd, mut t_split) = (Vec::new(), Vec::new(), Vec::new());
             for _ in 0..reps.max(1) + 1 {
                 let t = ThreadTime::try_now().ok();
                 scalar.convert(n, &input, out.chunks_mut(n).collect());
@@ -684,14 +709,18 @@ pub fn conversion_comparison(
                     let t = ThreadTime::try_now().ok();
                     conv.convert(n, &input, out.chunks_mut(n).collect());
                     t_simd.push(ms(t));
+                    let t = ThreadTime::try_now().ok();
+                    split.convert(n, &input, out.chunks_mut(n).collect());
+                    t_split.push(ms(t));
                 }
             }
             // The first repetition warms up.
-            t_scalar.remove(0);
-            if !t_simd.is_empty() {
-                t_simd.remove(0);
+            for t in [&mut t_scalar, &mut t_simd, &mut t_split] {
+                if !t.is_empty() {
+                    t.remove(0);
+                }
             }
-            rows.push((name, median(t_scalar), median(t_simd)));
+            rows.push((name, median(t_scalar), median(t_simd), median(t_split)));
         }
         Ok(rows)
     })
@@ -756,6 +785,33 @@ pub fn keygen_times(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The paired conversion bench runs its three conversions (digit 0, the top level's last digit, the
+    /// centred ModDown) on every path it names: finite times wherever the path exists on this CPU.
+    #[test]
+    fn conversion_ab_times_every_conversion_on_every_path() {
+        let rows = conversion_comparison_ab("BOOT_N16_L14", 1).unwrap();
+        let names: Vec<&str> = rows.iter().map(|r| r.0.as_str()).collect();
+        assert_eq!(names.len(), 3, "{names:?}");
+        assert!(names[0].starts_with("modup ") && names[1].starts_with("modup digit 4 "));
+        assert!(names[2].starts_with("moddown ") && names[2].ends_with(" centred"));
+        #[cfg(target_arch = "x86_64")]
+        let vector = crate::ring::avx512::available();
+        #[cfg(not(target_arch = "x86_64"))]
+        let vector = false;
+        for (name, scalar, simd, split) in &rows {
+            assert!(
+                scalar.is_finite() && *scalar >= 0.0,
+                "{name}: scalar {scalar}"
+            );
+            if vector {
+                assert!(
+                    simd.is_finite() && split.is_finite(),
+                    "{name}: {simd} / {split}"
+                );
+            }
+        }
+    }
 
     #[test]
     fn merge_fills_ratios_against_single_thread_openfhe() {

@@ -43,10 +43,15 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     }
     if std::env::args().nth(1).as_deref() == Some("--conversions") {
         let preset = std::env::args().nth(2).unwrap_or_else(|| "N16_L30".into());
-        for (name, scalar, simd) in fhec_runtime::bench::conversion_comparison(&preset, 9)? {
+        // `vector` is the dispatch the key switches run; `split` the same with the 60-bit targets on
+        // the 30-bit split product (before session 10's IFMA wide product), alternated in one process.
+        for (name, scalar, simd, split) in
+            fhec_runtime::bench::conversion_comparison_ab(&preset, 9)?
+        {
             println!(
-                "{name:<26} scalar {scalar:>8.2} ms  vector {simd:>8.2} ms  ({:.2}x, thread CPU time)",
-                scalar / simd
+                "{name:<26} scalar {scalar:>8.2} ms  vector {simd:>8.2} ms  ({:.2}x, thread CPU time)  split {split:>8.2} ms (vector/split {:.3})",
+                scalar / simd,
+                simd / split
             );
         }
         return Ok(());

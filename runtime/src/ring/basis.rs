@@ -322,6 +322,17 @@ impl BasisConverter {
         }
     }
 
+    /// The same converter with the 60-bit targets back on the 30-bit split product (the path before
+    /// session 10's `ifma::dot_block_wide`), for paired benchmarks in one process; the same residues.
+    pub fn without_wide_ifma(&self) -> Self {
+        let mut conv = self.clone();
+        #[cfg(target_arch = "x86_64")]
+        if let Some(w) = conv.wide.as_mut() {
+            w.ifma_wide.iter_mut().for_each(|r| *r = None);
+        }
+        conv
+    }
+
     pub fn new(from: &[Modulus], to: &[Modulus]) -> Self {
         let hat_inv = from
             .iter()
@@ -862,6 +873,12 @@ mod tests {
                 prop_assert_eq!(conv.wide_ifma_wide_targets(), high_to, "60-bit targets on the wide IFMA product");
                 let mut simd = vec![0u64; n * ps.len()];
                 conv.convert(n, &input, simd.chunks_mut(n).collect());
+                // The split product (the bench's reference path) gives the same residues too.
+                let split_only = conv.without_wide_ifma();
+                prop_assert_eq!(split_only.wide_ifma_wide_targets(), 0);
+                let mut split = vec![0u64; n * ps.len()];
+                split_only.convert(n, &input, split.chunks_mut(n).collect());
+                prop_assert_eq!(&split, &simd);
                 let mut scalar = vec![0u64; n * ps.len()];
                 conv.scalar_only().convert(n, &input, scalar.chunks_mut(n).collect());
                 prop_assert_eq!(simd, scalar);
