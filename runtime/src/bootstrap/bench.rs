@@ -755,6 +755,47 @@ mod tests {
     use super::*;
     use crate::bootstrap::params::TEST_INSECURE_BOOT_N11;
 
+    /// The pair benchmark times both sides `reps` times and decrypts all four outputs (two per side) to
+    /// real bootstraps of their own inputs (20 bits mean, the bar of the other bootstrapping tests);
+    /// a sparse preset, which cannot pair, is refused.
+    #[test]
+    fn pair_benchmark_times_both_sides_and_checks_all_outputs() {
+        let ab = pair_ab(
+            TEST_INSECURE_BOOT_N11,
+            1,
+            1,
+            AllowInsecure::YesForTestsOnly,
+            false,
+        )
+        .unwrap();
+        assert_eq!(ab.sides.len(), 2);
+        assert!(ab.sides.iter().all(|s| s.runs == 1 && s.wall_ms > 0.0));
+        assert_eq!(ab.precision.len(), 4);
+        for (side, out, mean, worst) in &ab.precision {
+            assert!(*mean >= 20.0, "{side} {out}: {mean:.2} bits");
+            assert!(worst < mean, "{side} {out}");
+        }
+        let phases: Vec<&str> = ab.pair_phases.iter().map(|(n, _)| *n).collect();
+        assert_eq!(
+            phases,
+            [
+                "mod_raise",
+                "coeffs_to_slots",
+                "eval_mod_real",
+                "eval_mod_imag",
+                "slots_to_coeffs"
+            ]
+        );
+        let sparse = pair_ab(
+            crate::bootstrap::params::TEST_INSECURE_BOOT_N11_SPARSE,
+            1,
+            1,
+            AllowInsecure::YesForTestsOnly,
+            false,
+        );
+        assert!(matches!(sparse, Err(RuntimeError::Unsupported { .. })));
+    }
+
     /// The split benchmark's exchange: keys written one by one, read back by the server side, its
     /// outputs decrypted on the client side to a real bootstrap (20 bits, the bar of the other
     /// bootstrapping tests), with the server's memory figures filled in. (`serve` is called in this
