@@ -119,6 +119,7 @@ pub fn run(args: Args) -> Result<(), CliError> {
             "fused_fallbacks": s.fused_fallbacks,
             "in_place_ops": s.in_place_ops,
             "fused_mul_rescales": s.fused_mul_rescales,
+            "paired_bootstraps": s.paired_bootstraps,
             "op_seconds": s.op_seconds,
             "peak_rss_snapshot": s.peak_rss,
             "schedule": format!("{:?}", args.schedule),

@@ -500,6 +500,9 @@ struct RunReport {
     /// Ciphertext products (MulCt -> Relinearize -> [Add] -> Rescale) run as one key switch ending in
     /// the rescale.
     fused_mul_rescales: usize,
+    /// Pairs of independent full-slot bootstraps run as one paired bootstrap (each pair also counts
+    /// 2 in `bootstraps`).
+    paired_bootstraps: usize,
     /// What the server held right after the batch in which the peak resident memory last grew
     /// (over all frames).
     peak_rss_snapshot: Option<PeakSnapshot>,
@@ -853,6 +856,7 @@ pub fn run(target: InferTarget<'_>, settings: &InferSettings<'_>) -> Result<(), 
             fused_fallbacks: st.fused_fallbacks,
             in_place_ops: st.in_place_ops,
             fused_mul_rescales: st.fused_mul_rescales,
+            paired_bootstraps: st.paired_bootstraps,
             peak_rss_snapshot: st.peak_rss.clone().or(run_report.peak_rss_snapshot.take()),
             instructions: st.instructions,
             rotations: st.rotations,

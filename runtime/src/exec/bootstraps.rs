@@ -312,6 +312,238 @@ impl PlanBootstraps {
         out.slots = ct.slots;
         Ok(out)
     }
+
+    /// Refreshes `a` and `b` (the plan's full-slot ciphertexts) with one paired bootstrap of the
+    /// full circuit (see [`BootstrapPairs`]): the same levels and scales as two `bootstrap` calls.
+    pub fn bootstrap_pair(
+        &self,
+        boot: &Bootstrapper,
+        a: &Ciphertext,
+        b: &Ciphertext,
+    ) -> Result<(Ciphertext, Ciphertext), ExecError> {
+        let n = self.full_slots;
+        let own = (self.moved == Some(n)).then(|| boot.circuit());
+        let circuit = self.circuits.get(&n).or(own).ok_or(ExecError::Inputs {
+            what: format!(
+                "no full-slot bootstrapping circuit was built for this plan (built: {:?})",
+                self.slot_counts()
+            ),
+        })?;
+        Ok(boot.bootstrap_pair_with(circuit, a, b)?)
+    }
+}
+
+/// Independent full-slot bootstraps the executor runs two at a time (`Bootstrapper`'s paired
+/// bootstrap: two real ciphertexts as one complex message, one CoeffsToSlots and SlotsToCoeffs for
+/// both). Found once per plan, greedily, earliest first: a bootstrap pairs with the first later one
+/// of the same circuit that it does not depend on, in the same circuit phase, whose input has the
+/// same plan scale (two level-0 inputs of different labels cannot be brought together exactly: a
+/// relabelling would change one message by their ratio) or is above level 0 (the paired bootstrap
+/// then aligns it with a product by one and a rescale).
+#[derive(Clone, Debug, Default)]
+pub(crate) struct BootstrapPairs {
+    /// Per instruction, the later bootstrap it runs with (set on the pair's first, the lead).
+    partner: Vec<Option<usize>>,
+    /// Per instruction, whether it is a pair's second (computed by its lead, never scheduled alone).
+    second: Vec<bool>,
+    /// The pairs, in plan order of their leads.
+    pub pairs: Vec<(usize, usize)>,
+    /// Plan labels lowered for a pair (instruction -> log2 shift, negative): the cone of the
+    /// higher-labelled of two level-0 inputs, relabelled down onto the other's scale.
+    pub shifts: std::collections::HashMap<usize, f64>,
+}
+
+impl BootstrapPairs {
+    /// No pairs (pairing off, or a plan without any).
+    pub fn none(n: usize) -> Self {
+        Self {
+            partner: vec![None; n],
+            second: vec![false; n],
+            pairs: Vec::new(),
+            shifts: std::collections::HashMap::new(),
+        }
+    }
+
+    /// The pairs of `plan` whose bootstraps `set` can pair, with `deps` the instructions each waits
+    /// for (`Dataflow::deps`, all earlier). None unless `single_assignment` (pairing runs the
+    /// second's cone before the first: out of order).
+    pub fn find(
+        plan: &Plan,
+        set: &PlanBootstraps,
+        deps: &[Vec<usize>],
+        single_assignment: bool,
+    ) -> Self {
+        let n = plan.instrs.len();
+        let mut out = Self::none(n);
+        if !single_assignment || deps.len() != n {
+            return out;
+        }
+        let def: std::collections::HashMap<fhec_ir::plan::CtId, usize> = plan
+            .instrs
+            .iter()
+            .enumerate()
+            .map(|(i, ins)| (ins.out, i))
+            .collect();
+        let readers = reader_counts(plan);
+        // Per candidate: (index, slot count, the input's plan level and log-scale).
+        let candidates: Vec<(usize, usize, u32, f64)> = plan
+            .instrs
+            .iter()
+            .enumerate()
+            .filter_map(|(i, ins)| match ins.op {
+                CtOp::Bootstrap { x, slots } => {
+                    let count = slots.unwrap_or(plan.slots);
+                    let input = def.get(&x).map(|&d| &plan.instrs[d])?;
+                    pairable(set, count).then_some((i, count, input.level, input.log_scale))
+                }
+                _ => None,
+            })
+            .collect();
+        let mut taken = vec![false; candidates.len()];
+        for (k, &(a, na, la, sa)) in candidates.iter().enumerate() {
+            if taken[k] {
+                continue;
+            }
+            for (m, &(b, nb, lb, sb)) in candidates.iter().enumerate().skip(k + 1) {
+                if taken[m] || na != nb || set.phase_at(a) != set.phase_at(b) || in_cone(deps, b, a)
+                {
+                    continue;
+                }
+                // Two level-0 inputs of different labels: the higher one's label is lowered onto
+                // the other's, if its cone allows (`relabel_cone`), else they do not pair.
+                let mut shift = Vec::new();
+                if sa != sb && la.max(lb) == 0 {
+                    let (high, k) = if sa > sb { (a, sa - sb) } else { (b, sb - sa) };
+                    let CtOp::Bootstrap { x, .. } = plan.instrs[high].op else {
+                        continue;
+                    };
+                    if !relabel_cone(plan, &def, &readers, x, k, &mut shift) {
+                        continue;
+                    }
+                    out.shifts.extend(shift.iter().map(|&i| (i, -k)));
+                }
+                taken[k] = true;
+                taken[m] = true;
+                out.partner[a] = Some(b);
+                out.second[b] = true;
+                out.pairs.push((a, b));
+                break;
+            }
+        }
+        out
+    }
+
+    /// The bootstrap instruction `index` runs with, if it leads a pair.
+    pub fn partner(&self, index: usize) -> Option<usize> {
+        self.partner.get(index).copied().flatten()
+    }
+
+    /// Whether `index` is a pair's second (its lead computes it).
+    pub fn is_second(&self, index: usize) -> bool {
+        self.second.get(index).copied().unwrap_or(false)
+    }
+}
+
+/// Per value, its readers: operand slots, plan outputs and block markers.
+fn reader_counts(plan: &Plan) -> std::collections::HashMap<fhec_ir::plan::CtId, usize> {
+    let mut uses = std::collections::HashMap::new();
+    for ins in &plan.instrs {
+        for v in ins.op.operands() {
+            *uses.entry(v).or_insert(0) += 1;
+        }
+    }
+    for sig in plan
+        .outputs
+        .iter()
+        .chain(plan.blocks.iter().map(|b| &b.tensor))
+    {
+        for c in &sig.cts {
+            *uses.entry(c.value).or_insert(0) += 2;
+        }
+    }
+    uses
+}
+
+/// A plaintext or constant factor is not encoded below 2^24 (the compiler's bound for the same fold).
+const MIN_FACTOR_LOG_SCALE: f64 = 24.0;
+
+/// The instructions whose label drops by `k` bits when `v`'s does without changing any message: `v`'s
+/// cone of single-reader, scale-linear ops down to plaintext or constant products, whose factors are
+/// then encoded `k` bits lower (the compiler's bootstrap-input fold, `scale_bootstrap_inputs`, done at
+/// plan load: the bootstrap returns the message at the default scale whatever its input's label, so
+/// nothing after it changes). False when some path ends elsewhere.
+fn relabel_cone(
+    plan: &Plan,
+    def: &std::collections::HashMap<fhec_ir::plan::CtId, usize>,
+    readers: &std::collections::HashMap<fhec_ir::plan::CtId, usize>,
+    v: fhec_ir::plan::CtId,
+    k: f64,
+    out: &mut Vec<usize>,
+) -> bool {
+    let Some(&i) = def.get(&v) else {
+        return false;
+    };
+    if readers.get(&v).copied().unwrap_or(0) != 1 {
+        return false;
+    }
+    let mark = out.len();
+    let ok = match plan.instrs[i].op {
+        CtOp::MulPlain { pt_log_scale, .. } | CtOp::MulConst { pt_log_scale, .. } => {
+            pt_log_scale - k >= MIN_FACTOR_LOG_SCALE
+        }
+        CtOp::MulCt { a, b } => {
+            a != b
+                && (relabel_cone(plan, def, readers, a, k, out) || {
+                    out.truncate(mark);
+                    relabel_cone(plan, def, readers, b, k, out)
+                })
+        }
+        CtOp::Add { a, b } | CtOp::Sub { a, b } => {
+            a != b
+                && relabel_cone(plan, def, readers, a, k, out)
+                && relabel_cone(plan, def, readers, b, k, out)
+        }
+        CtOp::Rescale { x }
+        | CtOp::DropLevel { x, .. }
+        | CtOp::Relinearize { x }
+        | CtOp::Neg { x }
+        | CtOp::Conjugate { x }
+        | CtOp::AddConst { x, .. }
+        | CtOp::AddPlain { x, .. }
+        | CtOp::Rotate { x, hoist: None, .. } => relabel_cone(plan, def, readers, x, k, out),
+        _ => false,
+    };
+    if ok {
+        out.push(i);
+    } else {
+        out.truncate(mark);
+    }
+    ok
+}
+
+/// Whether the circuit of `n` slots takes two ciphertexts at once (full packing, real slots).
+fn pairable(set: &PlanBootstraps, n: usize) -> bool {
+    set.circuits
+        .get(&n)
+        .is_some_and(|c| n == set.full_slots && c.can_pair())
+}
+
+/// Whether instruction `target` is in the dependency cone of `from` (all deps are earlier).
+fn in_cone(deps: &[Vec<usize>], from: usize, target: usize) -> bool {
+    let mut seen = vec![false; from + 1];
+    let mut stack = vec![from];
+    while let Some(i) = stack.pop() {
+        for &d in &deps[i] {
+            if d == target {
+                return true;
+            }
+            if d > target && d < seen.len() && !seen[d] {
+                seen[d] = true;
+                stack.push(d);
+            }
+        }
+    }
+    false
 }
 
 #[cfg(test)]

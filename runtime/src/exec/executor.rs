@@ -19,7 +19,7 @@ use rayon::prelude::*;
 use crate::bootstrap::{BootstrapCircuit, Bootstrapper};
 use crate::ckks::{Ciphertext, Encoder, EvaluationKeys, Evaluator, Parameters, Plaintext};
 use crate::error::RuntimeError;
-use crate::exec::bootstraps::PlanBootstraps;
+use crate::exec::bootstraps::{BootstrapPairs, PlanBootstraps};
 use crate::exec::client::{key_set, EncapsulationKeys};
 use crate::exec::dataflow::Dataflow;
 use crate::exec::error::ExecError;
@@ -86,6 +86,9 @@ pub struct ExecStats {
     /// Fused products run (`exec::fusion::FusedProduct`: a ciphertext product, its relinearisation,
     /// optionally an addition, and the rescale, as one key switch ending in a ModDown + rescale).
     pub fused_mul_rescales: usize,
+    /// Pairs of independent full-slot bootstraps run as one paired bootstrap
+    /// (`PlanExecutor::set_bootstrap_pairing`; each pair also counts 2 in `bootstraps`).
+    pub paired_bootstraps: usize,
     /// Instructions that updated their operand in place because it died there (a relinearisation, an
     /// addition into its left operand, a plaintext product...) instead of copying it first.
     pub in_place_ops: usize,
@@ -207,6 +210,7 @@ impl ExecStats {
         self.fused_products += c.fused_products;
         self.fused_fallbacks += c.fused_fallbacks;
         self.fused_mul_rescales += c.fused_mul_rescales;
+        self.paired_bootstraps += c.paired_bootstraps;
         self.in_place_ops += c.in_place_ops;
     }
 }
@@ -223,6 +227,7 @@ struct StepCounts {
     fused_products: usize,
     fused_fallbacks: usize,
     fused_mul_rescales: usize,
+    paired_bootstraps: usize,
     in_place_ops: usize,
 }
 
@@ -235,6 +240,8 @@ struct Step {
     result: Ciphertext,
     /// Results of the hoist group's later rotations, by instruction.
     hoisted: Vec<(usize, Ciphertext)>,
+    /// A paired bootstrap's second result, by instruction (stored and retired with this one).
+    paired: Option<(usize, Ciphertext)>,
     counts: StepCounts,
 }
 
@@ -378,6 +385,8 @@ pub struct PlanExecutor<'p> {
     /// Scale of the factor of each plaintext/constant product (by instruction index), from
     /// [`exact_product_scales`].
     product_scales: HashMap<usize, f64>,
+    /// The same with the labels a bootstrap pair lowers (`BootstrapPairs::shifts`; empty if none).
+    paired_product_scales: HashMap<usize, f64>,
     /// Which instructions wait for which (for parallel batches and out-of-order freeing), with the
     /// plan's multiply-accumulate trees fused.
     flow: Dataflow,
@@ -396,6 +405,11 @@ pub struct PlanExecutor<'p> {
     bootstraps: Option<PlanBootstraps>,
     /// Whether the engine's keys follow the circuit phases (a key file and more than one phase).
     phased: bool,
+    /// The plan's independent full-slot bootstraps run two at a time, and whether runs pair them
+    /// (`set_bootstrap_pairing`), with the empty set used when they do not.
+    pairs: BootstrapPairs,
+    no_pairs: BootstrapPairs,
+    pair_bootstraps: bool,
 }
 
 /// What evaluates: an evaluator, or a bootstrapper (which holds the evaluator over the same keys).
@@ -529,6 +543,12 @@ impl<'p> PlanExecutor<'p> {
         let key_bytes = crate::exec::client::held_key_bytes(&keys);
         let phased = lazy.is_some() && bootstraps.as_ref().is_some_and(|s| s.phases().len() > 1);
         let mut bootstraps = bootstraps;
+        let flow = Dataflow::fused(plan, true);
+        // Before the full circuit moves into the bootstrapper: the pairs need its shape.
+        let pairs = bootstraps.as_ref().map_or_else(
+            || BootstrapPairs::none(plan.instrs.len()),
+            |set| BootstrapPairs::find(plan, set, &flow.deps, flow.single_assignment),
+        );
         let circuit: Option<BootstrapCircuit> = bootstraps
             .as_mut()
             .and_then(PlanBootstraps::bootstrapper_circuit);
@@ -562,7 +582,14 @@ impl<'p> PlanExecutor<'p> {
             encoder: Encoder::new(params),
             drift_budget: 64.0 * drift,
             product_scales: exact_product_scales(plan, params),
-            flow: Dataflow::fused(plan, true),
+            paired_product_scales: if pairs.shifts.is_empty() {
+                HashMap::new()
+            } else {
+                exact_product_scales_with(plan, params, &|i| {
+                    plan.instrs[i].log_scale + pairs.shifts.get(&i).copied().unwrap_or(0.0)
+                })
+            },
+            flow,
             unfused_flow: OnceLock::new(),
             sums_flow: OnceLock::new(),
             fuse: true,
@@ -575,6 +602,9 @@ impl<'p> PlanExecutor<'p> {
             }),
             bootstraps,
             phased,
+            pairs,
+            no_pairs: BootstrapPairs::none(plan.instrs.len()),
+            pair_bootstraps: true,
         })
     }
 
@@ -671,6 +701,35 @@ impl<'p> PlanExecutor<'p> {
     /// of one by P and one by q_l (tested against the unfused run and the simulator).
     pub fn set_product_fusion(&mut self, on: bool) {
         self.fuse_products = on;
+    }
+
+    /// Whether runs refresh the plan's independent full-slot bootstraps two at a time, each pair as
+    /// one paired bootstrap (`exec::bootstraps::BootstrapPairs`; on by default): the first of a pair
+    /// waits until the second's input is computed (its cone runs first), then both run as one step.
+    /// Off: today's schedule and ciphertexts exactly.
+    pub fn set_bootstrap_pairing(&mut self, on: bool) {
+        self.pair_bootstraps = on;
+    }
+
+    /// The bootstrap pairs the plan has (whether or not runs pair them), in plan order.
+    pub fn bootstrap_pairs(&self) -> &[(usize, usize)] {
+        &self.pairs.pairs
+    }
+
+    /// The plan's log2 scale of instruction `index`'s value, lowered where a pair relabels its
+    /// input's cone (`BootstrapPairs::shifts`, with pairing on).
+    fn label(&self, index: usize) -> f64 {
+        self.plan.instrs[index].log_scale
+            + self.pairing().shifts.get(&index).copied().unwrap_or(0.0)
+    }
+
+    /// The pairs runs use now.
+    fn pairing(&self) -> &BootstrapPairs {
+        if self.pair_bootstraps {
+            &self.pairs
+        } else {
+            &self.no_pairs
+        }
     }
 
     /// The tolerance on log2(scale) of the check after each instruction.
@@ -827,7 +886,8 @@ impl<'p> PlanExecutor<'p> {
             let boots = batch
                 .iter()
                 .filter(|&&i| matches!(plan.instrs[i].op, CtOp::Bootstrap { .. }))
-                .count();
+                .map(|&i| 1 + usize::from(self.pairing().partner(i).is_some()))
+                .sum::<usize>();
             if let (Some(pb), true) = (&options.progress, boots > 0) {
                 pb.set_message(format!(
                     "bootstrapping ({} of {total_bootstraps})",
@@ -934,6 +994,20 @@ impl<'p> PlanExecutor<'p> {
                 state.live_bytes += step.hoisted.iter().map(|(_, c)| ct_bytes(c)).sum::<u64>();
                 state.hoisted.extend(step.hoisted);
                 executed.push(step.index);
+                // A paired bootstrap's second: stored and retired with its lead.
+                if let Some((second, result)) = step.paired {
+                    let out = plan.instrs[second].out;
+                    if let Some(slots) = block_of_value.get(&out) {
+                        for &(b, k) in slots {
+                            if options.keep_blocks {
+                                blocks[b][k] = Some(result.clone());
+                            }
+                            block_done_at[b] = now;
+                        }
+                    }
+                    state.store_value(out, result);
+                    executed.push(second);
+                }
             }
             stats.peak_live_ciphertexts = stats
                 .peak_live_ciphertexts
@@ -1046,23 +1120,45 @@ impl<'p> PlanExecutor<'p> {
         eval: &Evaluator,
     ) -> Vec<usize> {
         let plan = self.plan;
-        let first = state.next;
+        let pairs = self.pairing();
+        let deps_done = |j: usize| flow.deps[j].iter().all(|&d| state.done[d]);
+        // A pair's lead waits for its second's input too; the second is computed by the lead.
+        let ready = |j: usize| {
+            !state.done[j]
+                && !pairs.is_second(j)
+                && deps_done(j)
+                && pairs.partner(j).is_none_or(deps_done)
+        };
+        // A pair's lead and its second's result.
+        let result_bytes =
+            |j: usize| flow.result_bytes[j] + pairs.partner(j).map_or(0, |b| flow.result_bytes[b]);
+        let horizon = (state.next + LOOKAHEAD).min(plan.instrs.len());
+        // The oldest instruction that can run: the oldest not yet run, unless it leads a pair whose
+        // second's input is still to come (then the oldest of that input's cone that is ready, or an
+        // unrelated one; neither depends on the lead).
+        let first = if pairs.pairs.is_empty() {
+            state.next
+        } else {
+            (state.next..horizon)
+                .find(|&j| ready(j))
+                .unwrap_or(state.next)
+        };
         let mut batch = vec![first];
         if width <= 1 {
             return batch;
         }
         let mut computing = usize::from(!flow.is_move(plan, first));
         let live = state.values.len() + state.hoisted.len();
-        let mut bytes = state.live_bytes + flow.result_bytes[first];
+        let mut bytes = state.live_bytes + result_bytes(first);
         let end = (first + LOOKAHEAD).min(plan.instrs.len());
         for j in first + 1..end {
             if computing >= width || live + batch.len() >= limits.count {
                 break;
             }
-            if bytes + flow.result_bytes[j] > limits.bytes {
+            if bytes + result_bytes(j) > limits.bytes {
                 continue;
             }
-            if state.done[j] || !flow.deps[j].iter().all(|&d| state.done[d]) {
+            if !ready(j) {
                 continue;
             }
             // Only the oldest instruction loads keys: the window grows in plan order.
@@ -1079,7 +1175,7 @@ impl<'p> PlanExecutor<'p> {
                 continue;
             }
             batch.push(j);
-            bytes += flow.result_bytes[j];
+            bytes += result_bytes(j);
             if !flow.is_move(plan, j) {
                 computing += 1;
             }
@@ -1179,6 +1275,7 @@ impl<'p> PlanExecutor<'p> {
             seconds: 0.0,
             result,
             hoisted: Vec::new(),
+            paired: None,
             counts,
         })
     }
@@ -1212,6 +1309,7 @@ impl<'p> PlanExecutor<'p> {
         let get = |v: CtId| live_value(values, v, index, op);
         let mut counts = StepCounts::default();
         let mut hoisted = Vec::new();
+        let mut paired = None;
         let eval = engine.eval();
         // The operand `take_dying` handed over (it dies here), else a copy of the stored one.
         let in_place = owned.is_some();
@@ -1233,6 +1331,7 @@ impl<'p> PlanExecutor<'p> {
                 seconds: started.elapsed().as_secs_f64(),
                 result,
                 hoisted,
+                paired: None,
                 counts,
             });
         }
@@ -1244,6 +1343,7 @@ impl<'p> PlanExecutor<'p> {
                 seconds: started.elapsed().as_secs_f64(),
                 result,
                 hoisted,
+                paired: None,
                 counts,
             });
         }
@@ -1366,6 +1466,20 @@ impl<'p> PlanExecutor<'p> {
                 })?;
                 eval.drop_level(xv, to).map_err(wrap)?
             }
+            CtOp::Bootstrap { x, .. } if self.pairing().partner(index).is_some() => {
+                let (Engine::Bootstrapping(b), Some(set), Some(second)) =
+                    (engine, &self.bootstraps, self.pairing().partner(index))
+                else {
+                    return Err(ExecError::BootstrapUnsupported {
+                        index,
+                        node: node_label(plan, ins),
+                    });
+                };
+                let (r, other) =
+                    self.bootstrap_pair(b, set, index, x, second, values, &mut counts)?;
+                paired = Some((second, other));
+                r
+            }
             CtOp::Bootstrap { x, slots } => match (engine, &self.bootstraps) {
                 (Engine::Bootstrapping(b), Some(set)) => {
                     // Out at the circuit's output level and the default scale, which is what the
@@ -1393,17 +1507,91 @@ impl<'p> PlanExecutor<'p> {
             seconds: started.elapsed().as_secs_f64(),
             result,
             hoisted,
+            paired,
             counts,
         })
     }
 
+    /// A pair's lead (`index`, reading `x`) and its second (`second`) refreshed by one paired
+    /// bootstrap; the second's result is checked against the plan here, the lead's by the caller.
+    /// The pairs are found with equal plan scales (or an input above level 0, which the paired
+    /// bootstrap aligns with a product and a rescale): two level-0 inputs whose true scales drifted
+    /// apart (nominally equal) have the second relabelled onto the lead's, as an addition's
+    /// operands are (`aligned_to`, counted in `scale_alignments`).
+    #[allow(
+        clippy::too_many_arguments,
+        reason = "the pair, the stored values and the step's counters"
+    )]
+    fn bootstrap_pair(
+        &self,
+        boot: &Bootstrapper,
+        set: &PlanBootstraps,
+        index: usize,
+        x: CtId,
+        second: usize,
+        values: &HashMap<CtId, Ciphertext>,
+        counts: &mut StepCounts,
+    ) -> Result<(Ciphertext, Ciphertext), ExecError> {
+        let plan = self.plan;
+        let ins = &plan.instrs[index];
+        let other = &plan.instrs[second];
+        let CtOp::Bootstrap { x: y, .. } = other.op else {
+            return Err(ExecError::Malformed {
+                index: second,
+                op: other.op.name(),
+                what: "a bootstrap pair's second is not a bootstrap".into(),
+            });
+        };
+        let xa = live_value(values, x, index, ins.op.name())?;
+        let xb = live_value(values, y, second, other.op.name())?;
+        let relabelled;
+        let xb = if xa.level() == 0 && xb.level() == 0 && xa.scale() != xb.scale() {
+            let mut c = xb.clone();
+            let rel = (xa.scale() / xb.scale() - 1.0).abs();
+            if rel > 1e-12 {
+                counts.scale_alignments += 1;
+                counts.max_alignment_rel = counts.max_alignment_rel.max(rel);
+            }
+            boot.evaluator()
+                .set_scale(&mut c, xa.scale())
+                .map_err(|source| ExecError::Instr {
+                    index: second,
+                    op: other.op.name(),
+                    node: node_label(plan, other),
+                    source,
+                })?;
+            relabelled = c;
+            &relabelled
+        } else {
+            xb
+        };
+        let (ra, rb) = set.bootstrap_pair(boot, xa, xb).map_err(|e| match e {
+            ExecError::Runtime(source) => ExecError::Instr {
+                index,
+                op: ins.op.name(),
+                node: node_label(plan, ins),
+                source,
+            },
+            other => other,
+        })?;
+        self.check(second, other, &rb)?;
+        counts.bootstraps += 2;
+        counts.paired_bootstraps += 1;
+        Ok((ra, rb))
+    }
+
     /// The scale of a plaintext or constant factor: the one the scale pre-pass chose, else the one that
     /// puts the product exactly on the plan's scale (else the nominal 2^pt_log_scale if that is below 1).
-    fn product_scale(&self, index: usize, ins: &Instr, x_scale: f64, pt_log_scale: f64) -> f64 {
-        if let Some(&s) = self.product_scales.get(&index) {
+    fn product_scale(&self, index: usize, _ins: &Instr, x_scale: f64, pt_log_scale: f64) -> f64 {
+        let scales = if self.pair_bootstraps && !self.pairs.shifts.is_empty() {
+            &self.paired_product_scales
+        } else {
+            &self.product_scales
+        };
+        if let Some(&s) = scales.get(&index) {
             return s;
         }
-        nominal_product_scale(ins, x_scale, pt_log_scale)
+        nominal_product_scale(self.label(index), x_scale, pt_log_scale)
     }
 
     /// The cache key of the plaintext `ins` (instruction `index`) needs, if its operand is defined.
@@ -1860,14 +2048,15 @@ impl<'p> PlanExecutor<'p> {
         scale: f64,
     ) -> Result<(), ExecError> {
         let log_scale = scale.log2();
-        let tolerance = self.log_scale_tolerance(ins.log_scale);
-        if level != ins.level as usize || (log_scale - ins.log_scale).abs() > tolerance {
+        let label = self.label(index);
+        let tolerance = self.log_scale_tolerance(label);
+        if level != ins.level as usize || (log_scale - label).abs() > tolerance {
             return Err(ExecError::Diverged {
                 index,
                 op: ins.op.name(),
                 node: node_label(self.plan, ins),
                 plan_level: ins.level,
-                plan_log_scale: ins.log_scale,
+                plan_log_scale: label,
                 level,
                 log_scale,
                 tolerance,
@@ -1956,8 +2145,8 @@ fn first_bootstrap(plan: &Plan) -> Option<usize> {
 }
 
 /// The factor scale that puts a product exactly on the plan's stated scale.
-fn nominal_product_scale(ins: &Instr, x_scale: f64, pt_log_scale: f64) -> f64 {
-    let exact = ins.log_scale.exp2() / x_scale;
+fn nominal_product_scale(log_scale: f64, x_scale: f64, pt_log_scale: f64) -> f64 {
+    let exact = log_scale.exp2() / x_scale;
     if exact.is_finite() && exact >= 1.0 {
         exact
     } else {
@@ -1972,6 +2161,16 @@ fn nominal_product_scale(ins: &Instr, x_scale: f64, pt_log_scale: f64) -> f64 {
 /// conjugation, relinearisation, rescaling, level drops, plaintext/constant additions) is corrected so
 /// that both agree exactly, instead of relabelling the operand at run time (which changes its value).
 pub fn exact_product_scales(plan: &Plan, params: &Parameters) -> HashMap<usize, f64> {
+    exact_product_scales_with(plan, params, &|i| plan.instrs[i].log_scale)
+}
+
+/// [`exact_product_scales`] with the plan's log2 scale of each instruction given by `label` (the
+/// plan's own, or lowered for a bootstrap pair).
+fn exact_product_scales_with(
+    plan: &Plan,
+    params: &Parameters,
+    label: &dyn Fn(usize) -> f64,
+) -> HashMap<usize, f64> {
     let q = params.q();
     let mut uses: HashMap<CtId, usize> = HashMap::new();
     for ins in &plan.instrs {
@@ -2038,7 +2237,7 @@ pub fn exact_product_scales(plan: &Plan, params: &Parameters) -> HashMap<usize, 
             | CtOp::MulConst {
                 x, pt_log_scale, ..
             } => get(x).map(|sx| {
-                let p = nominal_product_scale(ins, sx, pt_log_scale);
+                let p = nominal_product_scale(label(index), sx, pt_log_scale);
                 factor.insert(index, p);
                 sx * p
             }),
@@ -2051,7 +2250,7 @@ pub fn exact_product_scales(plan: &Plan, params: &Parameters) -> HashMap<usize, 
                     // Both operands adjustable: both onto the plan's nominal scale. Moving one onto the
                     // other's drifted scale instead was measured worse at N = 2^16: the drift then
                     // propagates into the next squarings, which double it each time.
-                    let nominal = ins.log_scale.exp2();
+                    let nominal = label(index).exp2();
                     let corrections: Vec<(Vec<usize>, f64)> = match (
                         adjustable_tree(a, &def, &uses),
                         adjustable_tree(b, &def, &uses),
