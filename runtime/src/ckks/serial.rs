@@ -30,7 +30,16 @@ const MAGIC: &[u8; 8] = b"FHECKKS\0";
 /// 1-2 drew them from ChaCha20, one stream per polynomial: an older key's seed would expand to another
 /// polynomial, so those kinds are refused below version 3. Ciphertexts and secret keys carry no seed and
 /// still load from version 1.
-pub const FORMAT_VERSION: u16 = 3;
+/// Version 4: evaluation keys carry a checksum per limb in a table before the residues (see
+/// `EvaluationKeys::to_bytes`), so that a load cut to a level reads and checks only the limbs it keeps;
+/// version 3 evaluation keys (one checksum over the whole file) still load. The other kinds are laid
+/// out as in version 3.
+pub const FORMAT_VERSION: u16 = 4;
+
+/// The first version whose evaluation keys have the per-limb layout.
+const EVAL_KEYS_PER_LIMB_VERSION: u16 = 4;
+/// Header: magic, version, kind, fingerprint.
+const HEADER_LEN: usize = 8 + 2 + 1 + 8;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 #[repr(u8)]
@@ -100,15 +109,85 @@ fn checksum(bytes: &[u8]) -> u64 {
     h
 }
 
+const FNV_OFFSET: u64 = 0xcbf2_9ce4_8422_2325;
+const FNV_PRIME: u64 = 0x0000_0100_0000_01b3;
+
+/// The version-4 checksum of one limb's residues: word-wise FNV-1a in four interleaved lanes (word i
+/// feeds lane i mod 4), the four lane hashes then folded by FNV-1a. Why four lanes: one FNV-1a chain is
+/// latency-bound (a dependent multiply per word, ~85 us per 2^16-word limb); four independent chains
+/// run at the multiplier's throughput. The strength is FNV-1a's: each step h -> (h ^ w) P is a bijection
+/// of h for a fixed word and of w for a fixed h, so changing any one word of a limb always changes its
+/// lane's hash and hence the folded one; other damage passes with probability ~2^-64. Like version 3's
+/// checksum it guards against corruption and truncation of a file the server holds, not against
+/// someone able to rewrite the file (who could recompute any unkeyed checksum): the same threat.
+pub(crate) fn limb_checksum(words: &[u64]) -> u64 {
+    let mut lanes = [FNV_OFFSET; 4];
+    let mut quads = words.chunks_exact(4);
+    for q in &mut quads {
+        for (h, &w) in lanes.iter_mut().zip(q) {
+            *h = (*h ^ w).wrapping_mul(FNV_PRIME);
+        }
+    }
+    for (h, &w) in lanes.iter_mut().zip(quads.remainder()) {
+        *h = (*h ^ w).wrapping_mul(FNV_PRIME);
+    }
+    fold_lanes(lanes)
+}
+
+fn fold_lanes(lanes: [u64; 4]) -> u64 {
+    lanes
+        .iter()
+        .fold(FNV_OFFSET, |h, &l| (h ^ l).wrapping_mul(FNV_PRIME))
+}
+
+/// Decodes one stored limb (`raw`: little-endian words) into `out` in one pass: returns the limb's
+/// `limb_checksum` and the index of the first residue not below `q`, if any (found in a second pass:
+/// the first pass only or-s the comparisons, so that it stays branch-free).
+fn decode_limb(raw: &[u8], q: u64, out: &mut [u64]) -> (u64, Option<usize>) {
+    let mut lanes = [FNV_OFFSET; 4];
+    let mut high = false;
+    let mut words = raw.chunks_exact(32).zip(out.chunks_exact_mut(4));
+    for (bytes, outs) in &mut words {
+        for (j, (h, o)) in lanes.iter_mut().zip(outs.iter_mut()).enumerate() {
+            let mut b = [0u8; 8];
+            b.copy_from_slice(&bytes[8 * j..8 * j + 8]);
+            let x = u64::from_le_bytes(b);
+            *h = (*h ^ x).wrapping_mul(FNV_PRIME);
+            high |= x >= q;
+            *o = x;
+        }
+    }
+    // A limb of fewer than 4 words or not a multiple of 4 (only in tests of tiny rings).
+    let done = out.len() / 4 * 4;
+    for (i, o) in out[done..].iter_mut().enumerate() {
+        let mut b = [0u8; 8];
+        b.copy_from_slice(&raw[8 * (done + i)..8 * (done + i) + 8]);
+        let x = u64::from_le_bytes(b);
+        lanes[i] = (lanes[i] ^ x).wrapping_mul(FNV_PRIME);
+        high |= x >= q;
+        *o = x;
+    }
+    let bad = if high {
+        out.iter().position(|&x| x >= q)
+    } else {
+        None
+    };
+    (fold_lanes(lanes), bad)
+}
+
 struct Writer {
     buf: Vec<u8>,
 }
 
 impl Writer {
     fn new(kind: Kind, fingerprint: u64, capacity: usize) -> Self {
+        Self::with_version(kind, fingerprint, capacity, FORMAT_VERSION)
+    }
+    /// A writer of another version's header (the layout that follows is the caller's).
+    fn with_version(kind: Kind, fingerprint: u64, capacity: usize, version: u16) -> Self {
         let mut buf = Vec::with_capacity(capacity + 32);
         buf.extend_from_slice(MAGIC);
-        buf.extend_from_slice(&FORMAT_VERSION.to_le_bytes());
+        buf.extend_from_slice(&version.to_le_bytes());
         buf.push(kind as u8);
         buf.extend_from_slice(&fingerprint.to_le_bytes());
         Self { buf }
@@ -125,13 +204,16 @@ impl Writer {
     fn bytes(&mut self, v: &[u8]) {
         self.buf.extend_from_slice(v);
     }
-    fn poly(&mut self, p: &RnsPoly) {
+    fn poly_header(&mut self, p: &RnsPoly) {
         self.u32(p.q_len() as u32);
         self.u32(p.p_len() as u32);
         self.u8(match p.form() {
             Form::Coeff => 0,
             Form::Ntt => 1,
         });
+    }
+    fn poly(&mut self, p: &RnsPoly) {
+        self.poly_header(p);
         self.buf.reserve(p.data().len() * 8);
         for &x in p.data() {
             self.buf.extend_from_slice(&x.to_le_bytes());
@@ -517,7 +599,68 @@ fn read_switching_key_up_to(
 }
 
 impl EvaluationKeys {
+    /// The version-4 file:
+    /// ```text
+    /// header | table length u64 | table | table checksum u64 | residues
+    /// table:    relinearisation flag u8 [| key] | count u32 | per Galois key: element u64 | key
+    /// key:      seed [u8; 32] | max level u32 | digits u32 | per digit b_d:
+    ///           q_len u32 | p_len u32 | form u8 | one checksum u64 per limb (q limbs, then P)
+    /// residues: the limbs of every b_d in the table's order, N little-endian u64 each
+    /// ```
+    /// The table checksum is version 3's word-wise FNV-1a over everything before it; each limb has its
+    /// own (`limb_checksum`). So a load cut to a level (`read_up_to`) reads the table and then only the
+    /// limbs it keeps, each straight into the key's buffer and checked there, in parallel; version 3
+    /// had one checksum over the whole file, which a load had to read and hash whole, serially.
     pub fn to_bytes(&self) -> Vec<u8> {
+        use rayon::prelude::*;
+        let keys = || self.relin.iter().chain(self.galois.values());
+        let residues: usize = keys()
+            .map(|k| k.b.iter().map(|p| p.data().len() * 8).sum::<usize>())
+            .sum();
+        let mut table = Writer { buf: Vec::new() };
+        let key_table = |t: &mut Writer, k: &SwitchingKey| {
+            t.bytes(&k.seed);
+            t.u32(k.max_level() as u32);
+            t.u32(k.b.len() as u32);
+            for b in &k.b {
+                t.poly_header(b);
+                let sums: Vec<u64> = b.data().par_chunks(b.n()).map(limb_checksum).collect();
+                sums.iter().for_each(|&s| t.u64(s));
+            }
+        };
+        match &self.relin {
+            Some(k) => {
+                table.u8(1);
+                key_table(&mut table, k);
+            }
+            None => table.u8(0),
+        }
+        table.u32(self.galois.len() as u32);
+        for (&g, k) in &self.galois {
+            table.u64(g);
+            key_table(&mut table, k);
+        }
+        let mut w = Writer::new(
+            Kind::EvaluationKeys,
+            self.fingerprint,
+            table.buf.len() + 16 + residues,
+        );
+        w.u64(table.buf.len() as u64);
+        w.bytes(&table.buf);
+        let sum = checksum(&w.buf);
+        w.u64(sum);
+        for b in keys().flat_map(|k| &k.b) {
+            for &x in b.data() {
+                w.buf.extend_from_slice(&x.to_le_bytes());
+            }
+        }
+        w.buf
+    }
+
+    /// The version-3 file (one checksum over everything), as older fhec wrote it: kept so that the
+    /// tests can show such files still load.
+    #[cfg(test)]
+    pub(crate) fn to_bytes_v3(&self) -> Vec<u8> {
         let key_size = |k: &SwitchingKey| k.b.iter().map(|p| p.data().len() * 8).sum::<usize>();
         let size = self
             .relin
@@ -525,7 +668,7 @@ impl EvaluationKeys {
             .chain(self.galois.values())
             .map(key_size)
             .sum();
-        let mut w = Writer::new(Kind::EvaluationKeys, self.fingerprint, size);
+        let mut w = Writer::with_version(Kind::EvaluationKeys, self.fingerprint, size, 3);
         match &self.relin {
             Some(k) => {
                 w.u8(1);
@@ -548,6 +691,49 @@ impl EvaluationKeys {
     /// As `from_bytes`, with every key cut to ciphertext levels <= `cut` (`None`: as stored) as it is
     /// read: the limbs and digits beyond are neither parsed nor expanded.
     pub fn from_bytes_up_to(
+        params: &Parameters,
+        bytes: &[u8],
+        cut: Option<usize>,
+    ) -> Result<Self, RuntimeError> {
+        if version_of(bytes).is_some_and(|v| v >= EVAL_KEYS_PER_LIMB_VERSION) {
+            let head = &bytes[..bytes.len().min(HEADER_LEN + 8)];
+            return read_eval_keys_v4(params, bytes, head, cut).map_err(|e| match e {
+                KeyReadError::Format(e) => e,
+                // A slice fails a read only past its end, which the size checks before rule out.
+                KeyReadError::Io(e) => RuntimeError::Corrupt {
+                    kind: Kind::EvaluationKeys.name(),
+                    offset: bytes.len(),
+                    what: format!("cannot read: {e}"),
+                },
+            });
+        }
+        Self::from_bytes_v3_up_to(params, bytes, cut)
+    }
+
+    /// As `from_bytes_up_to`, from `src` (one item of a key file on disk, say): a version-4 file is
+    /// read table first and then limb by limb, only the limbs kept, each into the key's own buffer
+    /// (no copy of the whole file, none of the limbs a cut skips); an older one is read whole and
+    /// parsed as before.
+    pub fn read_up_to(
+        params: &Parameters,
+        src: &(impl ReadAt + ?Sized),
+        cut: Option<usize>,
+    ) -> Result<Self, KeyReadError> {
+        let size = src.size();
+        let mut head = vec![0u8; size.min((HEADER_LEN + 8) as u64) as usize];
+        src.read_exact_at(&mut head, 0).map_err(KeyReadError::Io)?;
+        if version_of(&head).is_some_and(|v| v >= EVAL_KEYS_PER_LIMB_VERSION) {
+            return read_eval_keys_v4(params, src, &head, cut);
+        }
+        let len = usize::try_from(size)
+            .map_err(|_| KeyReadError::Io(std::io::ErrorKind::InvalidData.into()))?;
+        let mut bytes = vec![0u8; len];
+        src.read_exact_at(&mut bytes, 0).map_err(KeyReadError::Io)?;
+        Ok(Self::from_bytes_v3_up_to(params, &bytes, cut)?)
+    }
+
+    /// `from_bytes_up_to` of a file of version 3 or older (whose header says so).
+    fn from_bytes_v3_up_to(
         params: &Parameters,
         bytes: &[u8],
         cut: Option<usize>,
@@ -594,6 +780,392 @@ impl EvaluationKeys {
             galois,
         })
     }
+}
+
+/// The version of a file whose magic is ours (None: too short, or not an fhec CKKS file).
+fn version_of(bytes: &[u8]) -> Option<u16> {
+    (bytes.len() >= MAGIC.len() + 2 && &bytes[..MAGIC.len()] == MAGIC)
+        .then(|| u16::from_le_bytes([bytes[8], bytes[9]]))
+}
+
+/// Where `EvaluationKeys::read_up_to` reads from: a slice, or (`exec::files`) one item of a key file.
+pub trait ReadAt: Sync {
+    /// The length in bytes.
+    fn size(&self) -> u64;
+    /// Fills `buf` from `offset` on (an error if the source ends first).
+    fn read_exact_at(&self, buf: &mut [u8], offset: u64) -> std::io::Result<()>;
+}
+
+impl ReadAt for [u8] {
+    fn size(&self) -> u64 {
+        self.len() as u64
+    }
+    fn read_exact_at(&self, buf: &mut [u8], offset: u64) -> std::io::Result<()> {
+        let from = usize::try_from(offset)
+            .ok()
+            .and_then(|s| self.get(s..s.checked_add(buf.len())?));
+        match from {
+            Some(from) => {
+                buf.copy_from_slice(from);
+                Ok(())
+            }
+            None => Err(std::io::ErrorKind::UnexpectedEof.into()),
+        }
+    }
+}
+
+/// Why `EvaluationKeys::read_up_to` failed.
+#[derive(Debug)]
+pub enum KeyReadError {
+    /// The source could not be read (the caller knows its name).
+    Io(std::io::Error),
+    /// It was read and is not a valid evaluation-keys file.
+    Format(RuntimeError),
+}
+
+impl From<RuntimeError> for KeyReadError {
+    fn from(e: RuntimeError) -> Self {
+        KeyReadError::Format(e)
+    }
+}
+
+/// One switching key's entry in a version-4 table.
+struct KeyTable {
+    /// None: the relinearisation key; else the Galois element.
+    element: Option<u64>,
+    seed: [u8; 32],
+    level: usize,
+    /// Per digit: the form and the checksum of every stored limb.
+    digits: Vec<(Form, Vec<u64>)>,
+}
+
+impl KeyTable {
+    fn name(&self) -> String {
+        match self.element {
+            None => "the relinearisation key".into(),
+            Some(g) => format!("the Galois key of element {g}"),
+        }
+    }
+}
+
+/// One switching key's table entry (checked as `read_switching_key_up_to` checks a version-3 key).
+fn read_key_table(
+    r: &mut Reader<'_>,
+    params: &Parameters,
+    element: Option<u64>,
+) -> Result<KeyTable, RuntimeError> {
+    let seed = r.seed()?;
+    let level = r.u32()? as usize;
+    if level > params.max_level() {
+        return Err(r.corrupt(format!(
+            "switching key made for level {level}, above the parameters' top level {}",
+            params.max_level()
+        )));
+    }
+    let digits = r.u32()? as usize;
+    if digits != params.digits_at(level) {
+        return Err(r.corrupt(format!(
+            "switching key up to level {level} has {digits} digits, the parameters use {} there",
+            params.digits_at(level)
+        )));
+    }
+    let (q_len, p_len) = (level + 1, params.p().len());
+    let mut table = Vec::with_capacity(digits);
+    for _ in 0..digits {
+        let (ql, pl) = (r.u32()? as usize, r.u32()? as usize);
+        if ql != q_len || pl != p_len {
+            return Err(r.corrupt(format!(
+                "polynomial has {ql}+{pl} limbs, expected {q_len}+{p_len}"
+            )));
+        }
+        let form = match r.u8()? {
+            0 => Form::Coeff,
+            1 => Form::Ntt,
+            f => return Err(r.corrupt(format!("unknown polynomial form {f}"))),
+        };
+        let sums = (0..q_len + p_len)
+            .map(|_| r.u64())
+            .collect::<Result<Vec<_>, _>>()?;
+        table.push((form, sums));
+    }
+    Ok(KeyTable {
+        element,
+        seed,
+        level,
+        digits: table,
+    })
+}
+
+/// One kept limb to read: where it is stored, where it goes, what it must hash to.
+struct LimbJob<'a> {
+    out: &'a mut [u64],
+    offset: u64,
+    sum: u64,
+    q: u64,
+    key: usize,
+    digit: usize,
+    limb: usize,
+}
+
+/// Why a limb was refused (the first in file order is reported).
+struct LimbFault {
+    offset: u64,
+    key: usize,
+    digit: usize,
+    limb: usize,
+    what: LimbFaultKind,
+}
+
+enum LimbFaultKind {
+    Io(std::io::Error),
+    Checksum,
+    Residue { index: usize, x: u64, q: u64 },
+}
+
+thread_local! {
+    /// One limb's bytes as read, reused by the loads on this thread (taken out while in use).
+    static LIMB_BYTES: std::cell::RefCell<Vec<u8>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+fn read_limb(src: &(impl ReadAt + ?Sized), job: LimbJob<'_>) -> Result<(), LimbFault> {
+    let mut raw = LIMB_BYTES.with(|b| std::mem::take(&mut *b.borrow_mut()));
+    // Grows (and zeroes) only the first time on a thread: every byte is read over below.
+    raw.resize(job.out.len() * 8, 0);
+    let what = match src.read_exact_at(&mut raw, job.offset) {
+        Err(e) => Some(LimbFaultKind::Io(e)),
+        Ok(()) => match decode_limb(&raw, job.q, job.out) {
+            (sum, _) if sum != job.sum => Some(LimbFaultKind::Checksum),
+            (_, Some(index)) => Some(LimbFaultKind::Residue {
+                index,
+                x: job.out[index],
+                q: job.q,
+            }),
+            _ => None,
+        },
+    };
+    LIMB_BYTES.with(|b| *b.borrow_mut() = raw);
+    match what {
+        None => Ok(()),
+        Some(what) => Err(LimbFault {
+            offset: job.offset,
+            key: job.key,
+            digit: job.digit,
+            limb: job.limb,
+            what,
+        }),
+    }
+}
+
+/// A version-4 evaluation-keys file from `src` (`head`: its first bytes, up to the table length),
+/// every key cut to ciphertext levels <= `cut`: the table is read and checked, then the kept limbs
+/// are read, decoded and checked limb by limb in parallel, beside the expansion of the seeded halves;
+/// the limbs and digits a cut drops are not read at all. Nothing is returned unless every kept limb
+/// holds; the first fault in file order is the error.
+fn read_eval_keys_v4(
+    params: &Parameters,
+    src: &(impl ReadAt + ?Sized),
+    head: &[u8],
+    cut: Option<usize>,
+) -> Result<EvaluationKeys, KeyReadError> {
+    use rayon::prelude::*;
+    let kind = Kind::EvaluationKeys;
+    let name = kind.name();
+    // Magic, version, kind and fingerprint (the table length stands where `open_unchecked` expects a
+    // checksum, so a file shorter than a header and the length is refused as truncated).
+    Reader::open_unchecked(head, kind, params)?;
+    let size = src.size();
+    let table_len =
+        u64::from_le_bytes(head[HEADER_LEN..HEADER_LEN + 8].try_into().map_err(|_| {
+            RuntimeError::Truncated {
+                kind: name,
+                offset: head.len(),
+                needed: 8,
+            }
+        })?);
+    let table_end = ((HEADER_LEN + 8) as u64)
+        .checked_add(table_len)
+        .and_then(|e| e.checked_add(8))
+        .filter(|&e| e <= size)
+        .ok_or_else(|| RuntimeError::Corrupt {
+            kind: name,
+            offset: HEADER_LEN,
+            what: format!(
+                "a key table of {table_len} bytes does not fit in the file's {size} bytes: the file \
+                 is truncated or was modified"
+            ),
+        })?;
+    let mut table = vec![0u8; table_end as usize];
+    src.read_exact_at(&mut table, 0).map_err(KeyReadError::Io)?;
+    let (body, sum) = table.split_at(table.len() - 8);
+    let mut stored = [0u8; 8];
+    stored.copy_from_slice(sum);
+    if checksum(body) != u64::from_le_bytes(stored) {
+        return Err(RuntimeError::Corrupt {
+            kind: name,
+            offset: body.len(),
+            what: "the key table fails its checksum: the file is truncated or was modified".into(),
+        }
+        .into());
+    }
+    let mut r = Reader {
+        bytes: body,
+        offset: HEADER_LEN + 8,
+        kind: name,
+    };
+    let mut keys = Vec::new();
+    match r.u8()? {
+        0 => {}
+        1 => keys.push(read_key_table(&mut r, params, None)?),
+        f => {
+            return Err(r
+                .corrupt(format!("relinearisation flag {f} is neither 0 nor 1"))
+                .into())
+        }
+    }
+    let count = r.u32()? as usize;
+    let two_n = 2 * params.n() as u64;
+    for _ in 0..count {
+        let g = r.u64()?;
+        if g % 2 == 0 || g >= two_n {
+            return Err(r
+                .corrupt(format!("Galois element {g} is not odd and below 2N"))
+                .into());
+        }
+        keys.push(read_key_table(&mut r, params, Some(g))?);
+    }
+    r.end()?;
+
+    let (n, p_len) = (params.n(), params.p().len());
+    let limb_bytes = (n * 8) as u64;
+    let stored_limbs: u64 = keys
+        .iter()
+        .map(|k| (k.digits.len() * (k.level + 1 + p_len)) as u64)
+        .sum();
+    let expected = table_end + stored_limbs * limb_bytes;
+    if size < expected {
+        return Err(RuntimeError::Truncated {
+            kind: name,
+            offset: size as usize,
+            needed: (expected - size) as usize,
+        }
+        .into());
+    }
+    if size > expected {
+        return Err(RuntimeError::Corrupt {
+            kind: name,
+            offset: expected as usize,
+            what: format!("{} unexpected trailing bytes", size - expected),
+        }
+        .into());
+    }
+    // (kept level, kept digits) per key.
+    let kept: Vec<(usize, usize)> = keys
+        .iter()
+        .map(|k| {
+            let level = cut.map_or(k.level, |c| c.min(k.level));
+            (level, params.digits_at(level).min(k.digits.len()))
+        })
+        .collect();
+    // Every limb is written by its job below (or the polynomials are dropped with the error).
+    let mut b: Vec<Vec<RnsPoly>> = keys
+        .iter()
+        .zip(&kept)
+        .map(|(k, &(level, digits))| {
+            k.digits[..digits]
+                .iter()
+                .map(|&(form, _)| RnsPoly::pooled_uninit(n, level + 1, p_len, form))
+                .collect()
+        })
+        .collect();
+    let ring = params.ring();
+    let mut jobs = Vec::new();
+    let mut at = table_end;
+    for (key, (k, polys)) in keys.iter().zip(b.iter_mut()).enumerate() {
+        let q_len = k.level + 1;
+        let mut polys = polys.iter_mut();
+        for (digit, (_, sums)) in k.digits.iter().enumerate() {
+            if let Some(poly) = polys.next() {
+                let keep_q = poly.q_len();
+                for (i, out) in poly.data_mut().chunks_mut(n).enumerate() {
+                    // Limb i of the kept polynomial is stored limb `limb` (the P limbs follow all q ones).
+                    let limb = if i < keep_q { i } else { q_len + i - keep_q };
+                    jobs.push(LimbJob {
+                        out,
+                        offset: at + limb as u64 * limb_bytes,
+                        sum: sums[limb],
+                        q: ring.modulus(q_len, limb).value(),
+                        key,
+                        digit,
+                        limb,
+                    });
+                }
+            }
+            at += (q_len + p_len) as u64 * limb_bytes;
+        }
+    }
+    let (fault, a) = rayon::join(
+        || {
+            jobs.into_par_iter()
+                .filter_map(|job| read_limb(src, job).err())
+                .min_by_key(|f| f.offset)
+        },
+        || {
+            keys.par_iter()
+                .zip(&kept)
+                .map(|(k, &(level, digits))| {
+                    crate::ckks::sampling::uniform_polys_from_seed(
+                        ring,
+                        &k.seed,
+                        digits,
+                        level + 1,
+                        p_len,
+                    )
+                })
+                .collect::<Vec<_>>()
+        },
+    );
+    if let Some(f) = fault {
+        let key = keys[f.key].name();
+        let (digit, limb) = (f.digit, f.limb);
+        let corrupt = |offset: u64, what: String| {
+            KeyReadError::Format(RuntimeError::Corrupt {
+                kind: name,
+                offset: offset as usize,
+                what,
+            })
+        };
+        return Err(match f.what {
+            LimbFaultKind::Io(e) => KeyReadError::Io(e),
+            LimbFaultKind::Checksum => corrupt(
+                f.offset,
+                format!(
+                    "limb {limb} of digit {digit} of {key} fails its checksum: the file is \
+                     truncated or was modified"
+                ),
+            ),
+            LimbFaultKind::Residue { index, x, q } => corrupt(
+                f.offset + index as u64 * 8,
+                format!(
+                    "residue {x} is not below its prime {q} (limb {limb} of digit {digit} of {key})"
+                ),
+            ),
+        });
+    }
+    let mut out = EvaluationKeys {
+        fingerprint: params.fingerprint(),
+        relin: None,
+        galois: BTreeMap::new(),
+    };
+    for ((k, b), a) in keys.into_iter().zip(b).zip(a) {
+        let key = SwitchingKey { seed: k.seed, b, a };
+        match k.element {
+            None => out.relin = Some(key),
+            Some(g) => {
+                out.galois.insert(g, key);
+            }
+        }
+    }
+    Ok(out)
 }
 
 /// The two bootstrapping encapsulation keys (public evaluation material: no secret is written): the
@@ -686,15 +1258,16 @@ mod tests {
     use crate::ckks::{Decryptor, Encoder, Encryptor, Evaluator, KeyGenerator};
     use fhec_ir::ckks_params::AllowInsecure;
 
-    /// Evaluation keys check their checksum beside the parse (`from_bytes_up_to`): a flipped bit in a
-    /// kept limb, in the limbs and digits a cut load skips, in the seed, and in the checksum itself each
+    /// Version-3 evaluation keys (`to_bytes_v3`) check their checksum beside the parse
+    /// (`from_bytes_up_to`): a flipped bit in a kept limb, in the limbs and digits a cut load skips, in the seed, and in the checksum itself each
     /// give the checksum's error, cut or not; a flipped bit in the header's fingerprint still gives the
     /// header's error first; the untouched bytes parse to the same key either way.
     #[test]
     fn evaluation_keys_refuse_any_flipped_bit_cut_or_not() {
         let (params, mut kg) = setup();
         let keys = kg.evaluation_keys(&[1, 2], false);
-        let bytes = keys.to_bytes();
+        let bytes = keys.to_bytes_v3();
+        assert_eq!(version_of(&bytes), Some(3));
         let whole = EvaluationKeys::from_bytes(&params, &bytes).unwrap();
         let cut = EvaluationKeys::from_bytes_up_to(&params, &bytes, Some(1)).unwrap();
         assert_eq!(whole.galois.len(), 2);
@@ -900,7 +1473,7 @@ mod tests {
             }
         }
         // A level above the chain, or a digit count that does not match the level, is corrupt.
-        let mut w = Writer::new(Kind::EvaluationKeys, params.fingerprint(), 0);
+        let mut w = Writer::with_version(Kind::EvaluationKeys, params.fingerprint(), 0, 3);
         w.u8(1);
         w.bytes(&[0u8; 32]);
         w.u32(params.max_level() as u32 + 1);
@@ -909,7 +1482,7 @@ mod tests {
             EvaluationKeys::from_bytes(&params, &w.finish()),
             Err(RuntimeError::Corrupt { .. })
         ));
-        let mut w = Writer::new(Kind::EvaluationKeys, params.fingerprint(), 0);
+        let mut w = Writer::with_version(Kind::EvaluationKeys, params.fingerprint(), 0, 3);
         w.u8(1);
         w.bytes(&[0u8; 32]);
         w.u32(1);
@@ -918,5 +1491,242 @@ mod tests {
             EvaluationKeys::from_bytes(&params, &w.finish()),
             Err(RuntimeError::Corrupt { .. })
         ));
+    }
+
+    /// The four-lane checksum, written out the plain way: lane i mod 4 gets word i, then the lanes are
+    /// folded in order, FNV-1a throughout.
+    fn reference_limb_checksum(words: &[u64]) -> u64 {
+        let mut lanes = [0xcbf2_9ce4_8422_2325u64; 4];
+        for (i, &w) in words.iter().enumerate() {
+            lanes[i % 4] = (lanes[i % 4] ^ w).wrapping_mul(0x0000_0100_0000_01b3);
+        }
+        let mut h = 0xcbf2_9ce4_8422_2325u64;
+        for l in lanes {
+            h = (h ^ l).wrapping_mul(0x0000_0100_0000_01b3);
+        }
+        h
+    }
+
+    /// `decode_limb` gives back the words, the writer's `limb_checksum` of them (both equal to the plain
+    /// reference, for every length including tails of fewer than 4 words) and the first residue not
+    /// below q; and changing any single word changes the checksum (FNV-1a's steps are bijections).
+    #[test]
+    fn limb_checksums_decode_and_catch_every_single_word_change() {
+        let q = 1u64 << 40;
+        for len in 0..12usize {
+            let words: Vec<u64> = (0..len as u64)
+                .map(|i| (i * 0x9e37_79b9_7f4a) % q)
+                .collect();
+            let raw: Vec<u8> = words.iter().flat_map(|w| w.to_le_bytes()).collect();
+            let mut out = vec![0u64; len];
+            let (sum, bad) = decode_limb(&raw, q, &mut out);
+            assert_eq!(out, words, "length {len}");
+            assert_eq!(sum, reference_limb_checksum(&words), "length {len}");
+            assert_eq!(limb_checksum(&words), sum, "length {len}");
+            assert_eq!(bad, None);
+            for at in 0..len {
+                for flip in [1u64, 1 << 39, 1 << 63] {
+                    let mut w = words.clone();
+                    w[at] ^= flip;
+                    assert_ne!(
+                        limb_checksum(&w),
+                        sum,
+                        "length {len}, word {at}, flip {flip:x}"
+                    );
+                }
+                let mut high = raw.clone();
+                high[8 * at..8 * at + 8].copy_from_slice(&q.to_le_bytes());
+                let (_, bad) = decode_limb(&high, q, &mut out);
+                assert_eq!(bad, Some(at));
+            }
+        }
+    }
+
+    /// Version 4 (what `to_bytes` writes): the same keys as version 3 at every cut, from bytes and
+    /// through `read_up_to`; the file is the version-3 one plus 8 bytes a limb and the table's length
+    /// (the table's checksum stands for the file's).
+    #[test]
+    fn version_4_keys_are_the_version_3_keys_at_every_cut() {
+        let (params, mut kg) = setup();
+        let keys = kg.evaluation_keys(&[1, 3], true);
+        let (v4, v3) = (keys.to_bytes(), keys.to_bytes_v3());
+        assert_eq!(version_of(&v4), Some(FORMAT_VERSION));
+        let limbs: usize = keys
+            .relin
+            .iter()
+            .chain(keys.galois.values())
+            .map(|k| k.b.iter().map(|b| b.q_len() + b.p_len()).sum::<usize>())
+            .sum();
+        assert_eq!(v4.len(), v3.len() + 8 * limbs + 8);
+        assert_eq!(EvaluationKeys::from_bytes(&params, &v4).unwrap(), keys);
+        for cut in [
+            None,
+            Some(0),
+            Some(1),
+            Some(2),
+            Some(params.max_level() + 3),
+        ] {
+            let want = EvaluationKeys::from_bytes_up_to(&params, &v3, cut).unwrap();
+            assert_eq!(
+                EvaluationKeys::from_bytes_up_to(&params, &v4, cut).unwrap(),
+                want
+            );
+            assert_eq!(
+                EvaluationKeys::read_up_to(&params, &v4[..], cut).unwrap(),
+                want
+            );
+            assert_eq!(
+                EvaluationKeys::read_up_to(&params, &v3[..], cut).unwrap(),
+                want
+            );
+        }
+        // No keys at all.
+        let none = EvaluationKeys {
+            fingerprint: params.fingerprint(),
+            relin: None,
+            galois: BTreeMap::new(),
+        };
+        assert_eq!(
+            EvaluationKeys::from_bytes(&params, &none.to_bytes()).unwrap(),
+            none
+        );
+    }
+
+    /// Version 4 refuses damage in what it reads: in a whole load every byte (the header's errors; the
+    /// table's checksum; a limb's checksum, naming limb, digit and key); in a cut load the same in the
+    /// table and the limbs it keeps, while the limbs it drops are not read (their damage is the key
+    /// file's item checksum's to find, at open: `exec::files`). Every truncation is refused. A residue
+    /// above its prime under a consistent checksum is named as such.
+    #[test]
+    fn version_4_keys_refuse_damage_in_what_they_read_and_every_truncation() {
+        let (params, mut kg) = setup();
+        let keys = kg.evaluation_keys(&[1], false);
+        let g = *keys.galois.keys().next().unwrap();
+        let keys = EvaluationKeys {
+            relin: None,
+            ..keys
+        };
+        let bytes = keys.to_bytes();
+        let key = &keys.galois[&g];
+        let (n, p_len) = (params.n(), params.p().len());
+        let q_len = key.max_level() + 1;
+        // Header, table length, flag, count, element, seed, level and digits, per digit the polynomial
+        // header and the checksums, the table checksum.
+        let table_end =
+            HEADER_LEN + 8 + 1 + 4 + 8 + 32 + 8 + key.digits() * (9 + 8 * (q_len + p_len)) + 8;
+        assert_eq!(
+            bytes.len(),
+            table_end + key.digits() * (q_len + p_len) * n * 8
+        );
+        let limb_at =
+            |digit: usize, limb: usize| table_end + (digit * (q_len + p_len) + limb) * n * 8;
+        let cut = 1;
+        assert_eq!(params.digits_at(cut), 1);
+        assert!(key.digits() > 1);
+        let flipped = |at: usize| {
+            let mut t = bytes.clone();
+            t[at] ^= 0x10;
+            t
+        };
+        let is = |e: &RuntimeError, text: &str| matches!(e, RuntimeError::Corrupt { what, .. } if what.contains(text));
+        // Header.
+        assert!(matches!(
+            EvaluationKeys::from_bytes(&params, &flipped(12)),
+            Err(RuntimeError::ParamsMismatch { .. })
+        ));
+        assert!(matches!(
+            EvaluationKeys::from_bytes(&params, &flipped(0)),
+            Err(RuntimeError::BadMagic { .. })
+        ));
+        // The table length, the table (element, seed, a limb checksum) and the table's checksum.
+        for at in [
+            HEADER_LEN,
+            HEADER_LEN + 9,
+            HEADER_LEN + 20,
+            table_end - 20,
+            table_end - 1,
+        ] {
+            for level in [None, Some(cut)] {
+                let e = EvaluationKeys::from_bytes_up_to(&params, &flipped(at), level).unwrap_err();
+                assert!(
+                    is(&e, "key table") && is(&e, "truncated or was modified"),
+                    "byte {at}, cut {level:?}: {e}"
+                );
+            }
+        }
+        // Kept limbs: q limbs 0 and 1 and the first P limb of digit 0, in both loads.
+        for (digit, limb) in [(0, 0), (0, 1), (0, q_len)] {
+            for level in [None, Some(cut)] {
+                let at = limb_at(digit, limb) + 8 * 5 + 3;
+                let e = EvaluationKeys::from_bytes_up_to(&params, &flipped(at), level).unwrap_err();
+                let text = format!(
+                    "limb {limb} of digit {digit} of the Galois key of element {g} fails its checksum"
+                );
+                assert!(is(&e, &text), "byte {at}, cut {level:?}: {e}");
+            }
+        }
+        // Dropped by the cut: q limb cut + 1 of digit 0 and the last digit; a whole load refuses them.
+        let want = EvaluationKeys::from_bytes_up_to(&params, &bytes, Some(cut)).unwrap();
+        let last = key.digits() - 1;
+        for (digit, limb) in [(0, cut + 1), (last, 0), (last, q_len + p_len - 1)] {
+            let at = limb_at(digit, limb) + 17;
+            let t = flipped(at);
+            assert_eq!(
+                EvaluationKeys::from_bytes_up_to(&params, &t, Some(cut)).unwrap(),
+                want,
+                "byte {at} is not read by the cut"
+            );
+            let e = EvaluationKeys::from_bytes(&params, &t).unwrap_err();
+            assert!(is(&e, &format!("limb {limb} of digit {digit} ")), "{e}");
+        }
+        // Every truncation (and one byte too many) is an error, never a key.
+        let step = (bytes.len() / 97).max(1);
+        let lens =
+            (0..bytes.len())
+                .step_by(step)
+                .chain([bytes.len() - 1, table_end, table_end - 1]);
+        for len in lens {
+            for level in [None, Some(cut)] {
+                assert!(
+                    EvaluationKeys::from_bytes_up_to(&params, &bytes[..len], level).is_err(),
+                    "cut to {len} bytes, level {level:?}"
+                );
+            }
+        }
+        let mut long = bytes.clone();
+        long.push(0);
+        let e = EvaluationKeys::from_bytes(&params, &long).unwrap_err();
+        assert!(is(&e, "1 unexpected trailing bytes"), "{e}");
+        let e = EvaluationKeys::from_bytes(&params, &bytes[..bytes.len() - 8]).unwrap_err();
+        assert!(
+            matches!(e, RuntimeError::Truncated { needed: 8, .. }),
+            "{e}"
+        );
+        // A residue at its prime, written with a matching checksum: named as a residue, where it is.
+        let mut bad_key = key.clone();
+        let q0 = params.q()[0];
+        bad_key.b[0].data_mut()[7] = q0;
+        let mut bad = keys.clone();
+        bad.galois.insert(g, bad_key);
+        let e = EvaluationKeys::from_bytes_up_to(&params, &bad.to_bytes(), Some(cut)).unwrap_err();
+        let text = format!("residue {q0} is not below its prime {q0} (limb 0 of digit 0 ");
+        assert!(
+            matches!(&e, RuntimeError::Corrupt { what, offset, .. }
+                if what.contains(&text) && *offset == limb_at(0, 0) + 7 * 8),
+            "{e}"
+        );
+        // A table whose key is made for a level above the chain (its checksum right) is corrupt.
+        let mut table = Writer { buf: Vec::new() };
+        table.u8(1);
+        table.bytes(&[0u8; 32]);
+        table.u32(params.max_level() as u32 + 1);
+        table.u32(1);
+        let mut w = Writer::new(Kind::EvaluationKeys, params.fingerprint(), 0);
+        w.u64(table.buf.len() as u64);
+        w.bytes(&table.buf);
+        let sum = checksum(&w.buf);
+        w.u64(sum);
+        let e = EvaluationKeys::from_bytes(&params, &w.buf).unwrap_err();
+        assert!(is(&e, "above the parameters' top level"), "{e}");
     }
 }

@@ -29,6 +29,7 @@ use std::path::{Path, PathBuf};
 use fhec_ir::plan::{CtOp, Plan};
 use rayon::prelude::*;
 
+use crate::ckks::serial::{KeyReadError, ReadAt};
 use crate::ckks::{Ciphertext, EvaluationKeys, Parameters, PublicKey, SecretKey, SwitchingKey};
 use crate::exec::client::EncapsulationKeys;
 use crate::exec::error::ExecError;
@@ -334,6 +335,35 @@ impl Source {
     }
 }
 
+/// One item of a container as a source of its own (offsets from the item's first byte).
+struct ItemView<'a> {
+    src: &'a Source,
+    offset: u64,
+    len: u64,
+}
+
+impl ReadAt for ItemView<'_> {
+    fn size(&self) -> u64 {
+        self.len
+    }
+    fn read_exact_at(&self, buf: &mut [u8], offset: u64) -> std::io::Result<()> {
+        // Never past the item's end, into the next item or the index.
+        if offset.saturating_add(buf.len() as u64) > self.len {
+            return Err(std::io::ErrorKind::UnexpectedEof.into());
+        }
+        self.src.read_at(self.offset + offset, buf)
+    }
+}
+
+/// How errors name a switching key of the file.
+fn key_label(tag: u64) -> String {
+    if tag == RELINEARIZATION_TAG {
+        "the relinearisation key".into()
+    } else {
+        format!("the Galois key for element {tag}")
+    }
+}
+
 /// Where one item lies.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 struct Entry {
@@ -358,12 +388,14 @@ fn bad(file: &str, what: impl Into<String>) -> ExecError {
 }
 
 fn io_err(file: &str) -> impl Fn(std::io::Error) -> ExecError + '_ {
-    move |e| {
-        if e.kind() == std::io::ErrorKind::UnexpectedEof {
-            bad(file, "truncated: the file is incomplete; make it again")
-        } else {
-            bad(file, format!("cannot read: {e}"))
-        }
+    move |e| bad(file, io_what(&e))
+}
+
+fn io_what(e: &std::io::Error) -> String {
+    if e.kind() == std::io::ErrorKind::UnexpectedEof {
+        "truncated: the file is incomplete; make it again".into()
+    } else {
+        format!("cannot read: {e}")
     }
 }
 
@@ -962,12 +994,19 @@ impl EvalKeyFile {
                 ),
             )
         })?;
-        let bytes = self
-            .src
-            .read_vec(entry.offset, entry.len)
-            .map_err(io_err(&self.name))?;
-        let mut one = EvaluationKeys::from_bytes_up_to(&self.params, &bytes, level)
-            .map_err(ckks_err(&self.name))?;
+        // A version-4 item is read table first and then only the limbs the cut keeps, each checked by
+        // its own checksum; a version-3 one is read whole and checked by its CKKS file's checksum.
+        let item = ItemView {
+            src: &self.src,
+            offset: entry.offset,
+            len: entry.len,
+        };
+        let label = key_label(tag);
+        let mut one =
+            EvaluationKeys::read_up_to(&self.params, &item, level).map_err(|e| match e {
+                KeyReadError::Io(e) => bad(&self.name, format!("{label}: {}", io_what(&e))),
+                KeyReadError::Format(e) => bad(&self.name, format!("{label}: {e}")),
+            })?;
         let key = if tag == RELINEARIZATION_TAG {
             one.galois.is_empty().then_some(one.relin.take()).flatten()
         } else {
@@ -1344,6 +1383,121 @@ mod tests {
         let other =
             Parameters::preset("TEST_INSECURE_N11_L6", AllowInsecure::YesForTestsOnly).unwrap();
         assert!(EncapsulationKeys::from_bytes(&other, &extra.to_bytes(&params)).is_err());
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    /// Key files of fhec before version 4 (container items holding version-3 CKKS files) still load, to
+    /// the same keys at every cut; a version-4 key file changed under an open reader gives an error that
+    /// names the file and the key, whether a kept limb was flipped or the item lost its end; and keys
+    /// made for one plan are refused by another.
+    #[test]
+    fn version_3_key_files_still_load_and_version_4_errors_name_the_file_and_the_key() {
+        let params = small();
+        let mut kg = KeyGenerator::new(&params).unwrap();
+        let keys = kg.evaluation_keys(&[1, 5], false);
+        let p = plan(&params, false, "files-test-v3");
+        let item = |tag: u64, k: &SwitchingKey, v3: bool| {
+            let mut one = EvaluationKeys {
+                fingerprint: params.fingerprint(),
+                relin: None,
+                galois: BTreeMap::new(),
+            };
+            if tag == RELINEARIZATION_TAG {
+                one.relin = Some(k.clone());
+            } else {
+                one.galois.insert(tag, k.clone());
+            }
+            if v3 {
+                one.to_bytes_v3()
+            } else {
+                one.to_bytes()
+            }
+        };
+        let items = |v3: bool| {
+            let mut items = vec![Item {
+                tag: RELINEARIZATION_TAG,
+                bytes: item(RELINEARIZATION_TAG, keys.relin.as_ref().unwrap(), v3),
+            }];
+            for (&g, k) in &keys.galois {
+                items.push(Item {
+                    tag: g,
+                    bytes: item(g, k, v3),
+                });
+            }
+            items
+        };
+        let v3 = write_container(FileKind::EvaluationKeys, &p, &[items(true)]);
+        let v4 = write_container(FileKind::EvaluationKeys, &p, &[items(false)]);
+        assert_eq!(
+            v4,
+            eval_keys_to_bytes(&p, &keys),
+            "keygen's file is version 4"
+        );
+        let (f3, f4) = (
+            EvalKeyFile::from_bytes(v3.clone(), &p, &params, "old.keys").unwrap(),
+            EvalKeyFile::from_bytes(v4.clone(), &p, &params, "new.keys").unwrap(),
+        );
+        assert_eq!(f3.load_all().unwrap(), keys);
+        let g = *keys.galois.keys().next().unwrap();
+        for level in 0..=params.max_level() {
+            let want = truncate_key(&params, keys.galois[&g].clone(), level);
+            assert_eq!(
+                f3.load_up_to(g, Some(level)).unwrap(),
+                want,
+                "level {level}"
+            );
+            assert_eq!(
+                f4.load_up_to(g, Some(level)).unwrap(),
+                want,
+                "level {level}"
+            );
+        }
+        // Another plan's keys.
+        let other = plan(&params, false, "another model");
+        let e = EvalKeyFile::from_bytes(v4.clone(), &other, &params, "new.keys").unwrap_err();
+        assert!(matches!(e, ExecError::PlanMismatch { .. }), "{e}");
+
+        // On disk, changed under the open reader (the item checksums were checked at open).
+        let dir = std::env::temp_dir().join(format!("fhec-files-v4-test-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("eval.keys");
+        std::fs::write(&path, &v4).unwrap();
+        let file = EvalKeyFile::open(&path, &p, &params).unwrap();
+        let entry = file.keys[&g];
+        // A residue of q limb 0 of digit 0, after the item's table.
+        let n = params.n();
+        let table = entry.len as usize
+            - keys.galois[&g].digits()
+                * (keys.galois[&g].max_level() + 1 + params.p().len())
+                * n
+                * 8;
+        let mut t = v4.clone();
+        t[entry.offset as usize + table + 8 * 3] ^= 4;
+        std::fs::write(&path, &t).unwrap();
+        let e = file.load_up_to(g, Some(0)).unwrap_err().to_string();
+        assert!(
+            e.contains(&path.display().to_string())
+                && e.contains(&format!("the Galois key for element {g}"))
+                && e.contains("limb 0 of digit 0")
+                && e.contains("fails its checksum"),
+            "{e}"
+        );
+        // The relinearisation key, untouched, still loads from the changed file.
+        assert_eq!(
+            file.load(RELINEARIZATION_TAG).unwrap(),
+            keys.relin.clone().unwrap()
+        );
+        // The file cut short: the last key's limbs are gone.
+        let last = *keys.galois.keys().last().unwrap();
+        let end = file.keys[&last].offset as usize + 100;
+        std::fs::write(&path, &v4[..end]).unwrap();
+        let e = file.load(last).unwrap_err().to_string();
+        assert!(
+            e.contains(&path.display().to_string())
+                && e.contains(&format!("the Galois key for element {last}"))
+                && e.contains("truncated"),
+            "{e}"
+        );
         let _ = std::fs::remove_dir_all(&dir);
     }
 }
