@@ -769,13 +769,14 @@ fn infer_plan_json_report() {
     assert!(reported < 5e-3, "max abs error {reported}");
     assert!(r["r2"].as_f64().unwrap() > 0.999, "{}", r["r2"]);
     assert!(r["peak_rss_bytes"].as_u64().unwrap() > 0);
-    // The executor's counters are part of the JSON contract (added in sessions 8 and 9).
+    // The executor's counters are part of the JSON contract (added in sessions 8, 9 and 10).
     for key in [
         "fused_sums",
         "fused_products",
         "fused_fallbacks",
         "in_place_ops",
         "fused_mul_rescales",
+        "paired_bootstraps",
     ] {
         assert!(r["run"][key].is_u64(), "run.{key} missing in {text}");
     }
