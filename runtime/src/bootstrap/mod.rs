@@ -544,15 +544,7 @@ impl Bootstrapper {
             let plan = if i == 0 { s2c_first } else { real_plan };
             // The single bootstrap's targets (`bootstrap_timed_with`).
             let remaining = stages - i;
-            let primes: f64 = (0..remaining)
-                .map(|j| (params.q()[z.level - j] as f64).log2())
-                .sum();
-            let log_share = (output_scale.log2() + primes - z.scale.log2()) / remaining as f64;
-            let target = if remaining == 1 {
-                output_scale
-            } else {
-                (log_share + z.scale.log2() - (params.q()[z.level] as f64).log2()).exp2()
-            };
+            let target = s2c_stage_target(params, &z, remaining, output_scale);
             if remaining == 1 {
                 // z = (A + i B) / 2 (the 1/2 is in `s2c_first`): z + conj z = A, z - conj z = i B, with
                 // one conjugation before the rescale.
@@ -713,15 +705,7 @@ impl Bootstrapper {
             // 1 / scale) equally small. With q_l as the targets instead, the first stage's diagonals ran at
             // 2^20 (EvalMod ends at 2^60 over 40-bit primes): 24.6 instead of 26.7 bits at N = 2^11.
             let remaining = stages - i;
-            let primes: f64 = (0..remaining)
-                .map(|j| (params.q()[z.level - j] as f64).log2())
-                .sum();
-            let log_share = (output_scale.log2() + primes - z.scale.log2()) / remaining as f64;
-            let target = if remaining == 1 {
-                output_scale
-            } else {
-                (log_share + z.scale.log2() - (params.q()[z.level] as f64).log2()).exp2()
-            };
+            let target = s2c_stage_target(params, &z, remaining, output_scale);
             if remaining == 1 && layout.is_full() && circuit.boot.real_slots {
                 // y + conj y before the last rescale, at the products' scale (~2^79), where the
                 // conjugation's key-switch noise vanishes, and with one rescale rounding for the sum
@@ -864,6 +848,25 @@ impl Bootstrapper {
         ct.polys.iter_mut().for_each(|p| ring.mul_assign(p, &unit));
         Ok(())
     }
+}
+
+/// The scale SlotsToCoeffs' next stage delivers, with `remaining` stages left (this one included) and
+/// `output_scale` wanted after the last: every remaining stage gets the same share of the product of
+/// scales, so each diagonal's rounding (relative 1 / scale) is equally small.
+fn s2c_stage_target(
+    params: &Parameters,
+    z: &Ciphertext,
+    remaining: usize,
+    output_scale: f64,
+) -> f64 {
+    if remaining == 1 {
+        return output_scale;
+    }
+    let primes: f64 = (0..remaining)
+        .map(|j| (params.q()[z.level - j] as f64).log2())
+        .sum();
+    let log_share = (output_scale.log2() + primes - z.scale.log2()) / remaining as f64;
+    (log_share + z.scale.log2() - (params.q()[z.level] as f64).log2()).exp2()
 }
 
 /// The trace of the sparse packing (`Bootstrapper::trace`), on `eval`'s keys: x <- x + rot_k(x) for each
